@@ -1,0 +1,111 @@
+"""Barrier functions and their relative-degree-2 CBF constraint terms, vectorised over pairs.
+
+Agent-to-agent (paper eq. h_ij and h_constr), for the relative motion xi_ij = p_i - p_j,
+v_ij = v_i - v_j (eq. diff_motion):
+
+    h_ij  = xi_ij^T xi_ij - r^2
+    F_ij  = h'' + l1 h' + l0 h = a_ij + b_ij (u_i - u_j) >= 0
+    a_ij  = 2 v_ij^T v_ij + 2 l1 xi_ij^T v_ij + l0 (xi_ij^T xi_ij - r^2)
+    b_ij  = 2 xi_ij^T
+
+Arena wall (our choice; the paper only says "a static outer circle ... acts as an additional
+(soft) barrier constraint"). Agent i must stay fully inside the circle of radius R0, i.e. its
+centre inside R_w = R0 - r0. We use the same distance-squared form and the same l0, l1:
+
+    h_w,i = R_w^2 - p_i^T p_i
+    F_w,i = a_w,i + b_w,i u_i + s_i >= 0,   s_i >= 0 penalised by rho s_i^2 in the QP cost
+    a_w,i = -2 v_i^T v_i - 2 l1 p_i^T v_i + l0 (R_w^2 - p_i^T p_i)
+    b_w,i = -2 p_i^T
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+@lru_cache(maxsize=64)
+def pair_index(n_agents: int) -> tuple[IntArray, IntArray]:
+    """Indices (i, j), i < j, of all unordered agent pairs, each shape (n_agents (n_agents-1)/2,)."""
+    iu, ju = np.triu_indices(n_agents, 1)
+    iu.setflags(write=False)
+    ju.setflags(write=False)
+    return iu, ju
+
+
+@dataclass(frozen=True)
+class PairTerms:
+    """Constraint terms for every pair (i, j), i < j (arrays of length P = N(N-1)/2).
+
+    ``F_ij = a[k] + b[k] @ (u_i - u_j)`` for pair k = (iu[k], ju[k]).
+    """
+
+    iu: IntArray
+    ju: IntArray
+    h: FloatArray  # (P,) h_ij with the policy's r^2
+    a: FloatArray  # (P,) a_ij
+    b: FloatArray  # (P, 2) b_ij = 2 xi_ij
+
+
+@dataclass(frozen=True)
+class WallTerms:
+    """Wall constraint terms for every agent: ``F_w,i = a[i] + b[i] @ u_i`` (arrays of length N)."""
+
+    h: FloatArray  # (N,)
+    a: FloatArray  # (N,)
+    b: FloatArray  # (N, 2)
+
+
+def pair_terms(p: FloatArray, v: FloatArray, r_sq: float, l0: float, l1: float) -> PairTerms:
+    """a_ij, b_ij (eq. h_constr) for all pairs i < j; p, v of shape (n_agents, 2)."""
+    iu, ju = pair_index(p.shape[0])
+    xi = p[iu] - p[ju]
+    vij = v[iu] - v[ju]
+    xx = np.einsum("ij,ij->i", xi, xi)
+    xv = np.einsum("ij,ij->i", xi, vij)
+    vv = np.einsum("ij,ij->i", vij, vij)
+    h = xx - r_sq  # eq. h_ij
+    a = 2.0 * vv + 2.0 * l1 * xv + l0 * h  # eq. h_constr
+    return PairTerms(iu, ju, h, a, 2.0 * xi)
+
+
+def wall_terms(p: FloatArray, v: FloatArray, wall_radius: float, l0: float, l1: float) -> WallTerms:
+    """Arena-wall constraint terms for every agent (module docstring)."""
+    pp = np.einsum("ij,ij->i", p, p)
+    pv = np.einsum("ij,ij->i", p, v)
+    vv = np.einsum("ij,ij->i", v, v)
+    h = wall_radius * wall_radius - pp
+    a = -2.0 * vv - 2.0 * l1 * pv + l0 * h
+    return WallTerms(h, a, -2.0 * p)
+
+
+def pair_h(p: FloatArray, r_sq: float) -> FloatArray:
+    """h_ij = |p_i - p_j|^2 - r^2 for all pairs i < j, shape (P,)."""
+    iu, ju = pair_index(p.shape[0])
+    xi = p[iu] - p[ju]
+    return np.einsum("ij,ij->i", xi, xi) - r_sq
+
+
+def h_min_per_agent(p: FloatArray, r_sq: float) -> FloatArray:
+    """For each agent, min over its partners of h_ij; +inf for a lone agent. Shape (n_agents,)."""
+    n = p.shape[0]
+    out = np.full(n, np.inf)
+    if n < 2:
+        return out
+    iu, ju = pair_index(n)
+    h = pair_h(p, r_sq)
+    np.minimum.at(out, iu, h)
+    np.minimum.at(out, ju, h)
+    return out
+
+
+def pair_constraint_values(terms: PairTerms, u: FloatArray) -> FloatArray:
+    """F_ij = a_ij + b_ij (u_i - u_j) for all pairs given every agent's control u (n_agents, 2)."""
+    du = u[terms.iu] - u[terms.ju]
+    return terms.a + np.einsum("ij,ij->i", terms.b, du)

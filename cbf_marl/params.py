@@ -1,0 +1,131 @@
+"""Simulation and controller parameters: one frozen object with the paper's Sec. V defaults.
+
+Variants are made with :func:`dataclasses.replace`; derived values (``r``, ``lambda1``,
+``max_cycles`` ...) are properties so they never go stale when a field is overridden.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+
+@dataclass(frozen=True)
+class ArenaParams:
+    """Parameters of the arena, the agents and the CBF constraints (paper Sec. III and V).
+
+    Attributes:
+        n_agents: number of agents N_a (paper: 5).
+        agent_radius: r0, radius of each circular agent (paper: 2).
+        arena_radius: R0, radius of the enclosing circle, a soft barrier (paper: 11).
+        dt: controller sample time Delta T in seconds (paper: 0.05).
+        horizon: simulated time per trial in seconds (paper: 100).
+        l0, l1: coefficients of the second-order barrier dynamics
+            ``h'' + l1 h' + l0 h >= 0`` (eq. r2_barrier); need ``l1**2 >= 4 l0`` (paper: 6, 5).
+        lqr_q: LQR state weight q, Q = q I4 (paper: 0.2).
+        lqr_r: LQR input weight, R = r I2 (paper: 1).
+        goal_pos_tol: converged when within this distance of the goal (paper: 0.1).
+        goal_vel_tol: ... and slower than this speed (paper: 0.1).
+        barrier_margin: m >= 0 added to r^2: r^2 = (2 r0)^2 + m (Table II uses |h_min| of Table I).
+        wall_weight: rho, the quadratic penalty on the arena-wall slack (our choice, see barriers).
+        max_accel: per-component bound on the applied acceleration (the env's action box).
+            The paper has no limit; 30 binds on no step of the paper's Monte Carlo (README).
+    """
+
+    n_agents: int = 5
+    agent_radius: float = 2.0
+    arena_radius: float = 11.0
+    dt: float = 0.05
+    horizon: float = 100.0
+    l0: float = 6.0
+    l1: float = 5.0
+    lqr_q: float = 0.2
+    lqr_r: float = 1.0
+    goal_pos_tol: float = 0.1
+    goal_vel_tol: float = 0.1
+    barrier_margin: float = 0.0
+    wall_weight: float = 1000.0
+    max_accel: float = 30.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("int",):
+                if isinstance(v, bool) or not isinstance(v, int):
+                    raise ValueError(f"{f.name} must be an integer, got {v!r}")
+            else:
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise ValueError(f"{f.name} must be a real number, got {v!r}")
+                if not math.isfinite(v):
+                    raise ValueError(f"{f.name} must be finite, got {v!r}")
+        positive = (
+            "agent_radius", "arena_radius", "dt", "horizon", "l0", "l1", "lqr_q", "lqr_r",
+            "goal_pos_tol", "goal_vel_tol", "wall_weight", "max_accel",
+        )
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.n_agents < 1:
+            raise ValueError(f"n_agents must be >= 1, got {self.n_agents!r}")
+        if self.barrier_margin < 0:
+            raise ValueError(f"barrier_margin must be >= 0, got {self.barrier_margin!r}")
+        if self.arena_radius <= self.agent_radius:
+            raise ValueError(
+                f"arena_radius must be > agent_radius ({self.agent_radius}), "
+                f"got {self.arena_radius!r}"
+            )
+        if self.l1**2 < 4 * self.l0:
+            raise ValueError(
+                f"l1 must satisfy l1**2 >= 4*l0 so both roots of s^2 + l1 s + l0 are real "
+                f"(eq. r2_barrier); got l0={self.l0}, l1={self.l1}"
+            )
+        if self.dt > self.horizon:
+            raise ValueError(f"dt must be <= horizon ({self.horizon}), got {self.dt!r}")
+
+    # ----- derived values -------------------------------------------------------------------
+    @property
+    def r_sq(self) -> float:
+        """r^2 = (2 r0)^2 + m, the squared safe distance used in the barrier h_ij (eq. h_ij)."""
+        return (2.0 * self.agent_radius) ** 2 + self.barrier_margin
+
+    @property
+    def r(self) -> float:
+        """Safe center-to-center distance r >= 2 r0."""
+        return math.sqrt(self.r_sq)
+
+    @property
+    def true_r_sq(self) -> float:
+        """(2 r0)^2: h_min is always reported against the agents' true size."""
+        return (2.0 * self.agent_radius) ** 2
+
+    @property
+    def wall_radius(self) -> float:
+        """R0 - r0: the largest distance of an agent's centre from the arena centre."""
+        return self.arena_radius - self.agent_radius
+
+    @property
+    def lambda1(self) -> float:
+        """lambda_1 = (l1 + sqrt(l1^2 - 4 l0)) / 2, the larger root magnitude (Sec. II)."""
+        return 0.5 * (self.l1 + math.sqrt(self.l1**2 - 4.0 * self.l0))
+
+    @property
+    def lambda2(self) -> float:
+        """lambda_2 = (l1 - sqrt(l1^2 - 4 l0)) / 2."""
+        return 0.5 * (self.l1 - math.sqrt(self.l1**2 - 4.0 * self.l0))
+
+    @property
+    def max_cycles(self) -> int:
+        """Number of control steps in the horizon (paper: 100 s / 50 ms = 2000)."""
+        return int(round(self.horizon / self.dt))
+
+
+def scaled_arena_radius(n_agents: int, base: ArenaParams | None = None) -> float:
+    """Arena radius that keeps the paper's agent density (N / R0^2) for ``n_agents`` agents.
+
+    The free area per agent is kept: (R0 - r0)^2 / N is held at its N = 5 value.
+    """
+    base = base or ArenaParams()
+    if n_agents < 1:
+        raise ValueError(f"n_agents must be >= 1, got {n_agents!r}")
+    inner = base.wall_radius * math.sqrt(n_agents / 5.0)
+    return max(inner + base.agent_radius, base.arena_radius if n_agents <= 5 else 0.0)

@@ -1,0 +1,1 @@
+"""CBF safety filters of the paper (Sec. IV) and the policy registry."""

@@ -1,0 +1,69 @@
+"""Nominal (performance) controllers u_0: the paper's LQR, and the protocol every nominal obeys.
+
+A nominal controller maps the arena state to each agent's preferred acceleration u_0i, computed
+independently of collision avoidance (paper Sec. IV). Each agent's u_0i depends only on what that
+agent knows (its own state and goal for LQR; its own observation for a learned policy).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from cbf_marl.dynamics import continuous_matrices
+from cbf_marl.params import ArenaParams
+
+FloatArray = NDArray[np.float64]
+
+
+@runtime_checkable
+class NominalController(Protocol):
+    """Anything that gives every agent's nominal control u_0, shape (n_agents, 2)."""
+
+    def reset(self, goals: FloatArray) -> None:
+        """Start of a trial: goals has shape (n_agents, 2)."""
+
+    def __call__(self, p: FloatArray, v: FloatArray, a_prev: FloatArray) -> FloatArray:
+        """Nominal controls from positions p, velocities v and last applied accelerations
+        a_prev (each shape (n_agents, 2)); returns u_0 of shape (n_agents, 2)."""
+        ...
+
+
+def lqr_gain(q: float = 0.2, r: float = 1.0) -> FloatArray:
+    """Continuous-time LQR gain K (shape (2, 4)) of one double-integrator agent, Q = q I4, R = r I2.
+
+    Solved from the continuous algebraic Riccati equation. Closed form per axis:
+    K = [sqrt(q/r), sqrt(q/r + 2 sqrt(q/r))].
+    """
+    A, B = continuous_matrices()
+    Q = q * np.eye(4)
+    R = r * np.eye(2)
+    P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    return np.linalg.solve(R, B.T @ P)
+
+
+class LQR:
+    """The paper's nominal controller: u_0i = -K (x_i - x_goal_i), K from the CARE (Sec. V).
+
+    The goal state is (goal position, zero velocity). Continuous-time gain applied at the sample
+    rate, as in the paper (which gives Q, R but not a discrete design).
+    """
+
+    def __init__(self, params: ArenaParams | None = None) -> None:
+        self.params = params or ArenaParams()
+        self.K = lqr_gain(self.params.lqr_q, self.params.lqr_r)
+        self._kp = self.K[:, :2]
+        self._kv = self.K[:, 2:]
+        self.goals: FloatArray | None = None
+
+    def reset(self, goals: FloatArray) -> None:
+        self.goals = np.array(goals, dtype=float)
+
+    def __call__(self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None) -> FloatArray:
+        if self.goals is None:
+            raise RuntimeError("LQR.reset(goals) must be called before use")
+        # u0_i = -K [p_i - g_i; v_i]; K is block-diagonal per axis so this is a row operation
+        return -(p - self.goals) @ self._kp.T - v @ self._kv.T

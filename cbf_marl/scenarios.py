@@ -1,0 +1,209 @@
+"""Start/goal scenarios: the paper's randomised trials (Sec. V) and its named figures.
+
+The sampler draws every agent's start and goal uniformly over the disc in which an agent lies
+fully inside the arena (|p| <= R0 - r0) and redraws the *whole* set of starts (and, separately,
+of goals) until no two overlap (centre distance >= 2 r0), as the paper describes ("new beginning
+and end locations are assigned until feasible"). That is exact rejection sampling: the result is
+uniform over non-overlapping configurations. For crowded arenas (N >= 10) joint rejection
+becomes hopeless, so ``method="sequential"`` redraws one agent at a time instead.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbf_marl.params import ArenaParams
+
+FloatArray = NDArray[np.float64]
+
+#: Densest packing of equal discs in the plane (hexagonal), an upper bound on what fits.
+_HEX_DENSITY = math.pi / (2.0 * math.sqrt(3.0))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Starts and goals of one trial.
+
+    Attributes:
+        starts: initial positions, shape (n_agents, 2).
+        goals: goal positions, shape (n_agents, 2).
+        velocities: initial velocities, shape (n_agents, 2); zero by default.
+        name: optional label (named scenarios).
+    """
+
+    starts: FloatArray
+    goals: FloatArray
+    velocities: FloatArray | None = None
+    name: str = ""
+    _checked: bool = field(default=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        starts = np.array(self.starts, dtype=float)
+        goals = np.array(self.goals, dtype=float)
+        if starts.ndim != 2 or starts.shape[1] != 2 or starts.shape[0] < 1:
+            raise ValueError(f"starts must have shape (n_agents, 2), got {starts.shape}")
+        if goals.shape != starts.shape:
+            raise ValueError(
+                f"goals must have the same shape as starts {starts.shape}, got {goals.shape}"
+            )
+        vel = np.zeros_like(starts) if self.velocities is None else np.array(self.velocities, float)
+        if vel.shape != starts.shape:
+            raise ValueError(f"velocities must have shape {starts.shape}, got {vel.shape}")
+        for name, arr in (("starts", starts), ("goals", goals), ("velocities", vel)):
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"{name} must be finite (no NaN or inf)")
+            arr.setflags(write=False)
+        object.__setattr__(self, "starts", starts)
+        object.__setattr__(self, "goals", goals)
+        object.__setattr__(self, "velocities", vel)
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.starts.shape[0])
+
+    def validate(self, params: ArenaParams) -> Scenario:
+        """Check the scenario fits ``params``: every agent inside the arena, no overlaps.
+
+        Raises ValueError naming the offending agents. Returns self for chaining.
+        """
+        R = params.wall_radius
+        d = 2.0 * params.agent_radius
+        for name, pts in (("starts", self.starts), ("goals", self.goals)):
+            out = np.flatnonzero(np.linalg.norm(pts, axis=1) > R + 1e-9)
+            if out.size:
+                raise ValueError(
+                    f"{name}: agents {out.tolist()} are not fully inside the arena "
+                    f"(need |p| <= R0 - r0 = {R:g})"
+                )
+            i, j = _first_overlap(pts, d)
+            if i >= 0:
+                dist = float(np.linalg.norm(pts[i] - pts[j]))
+                raise ValueError(
+                    f"{name}: agents {i} and {j} overlap (centre distance {dist:.3g} < 2 r0 = {d:g})"
+                )
+        return self
+
+
+def _first_overlap(pts: FloatArray, d: float) -> tuple[int, int]:
+    n = pts.shape[0]
+    if n < 2:
+        return -1, -1
+    diff = pts[:, None, :] - pts[None, :, :]
+    dist2 = np.einsum("ijk,ijk->ij", diff, diff)
+    iu, ju = np.triu_indices(n, 1)
+    bad = np.flatnonzero(dist2[iu, ju] < d * d)
+    if bad.size:
+        return int(iu[bad[0]]), int(ju[bad[0]])
+    return -1, -1
+
+
+def check_fits(n_agents: int, params: ArenaParams) -> None:
+    """Raise ValueError when ``n_agents`` discs of radius r0 cannot possibly fit the arena."""
+    if n_agents < 1:
+        raise ValueError(f"n_agents must be >= 1, got {n_agents!r}")
+    r0, R0 = params.agent_radius, params.arena_radius
+    # centres live in a disc of radius R0 - r0 and are >= 2 r0 apart: discs of radius r0 around
+    # them lie in the arena of radius R0, so N pi r0^2 <= hex density * pi R0^2 is necessary.
+    if n_agents * r0 * r0 > _HEX_DENSITY * R0 * R0 and n_agents > 1:
+        cap = int(_HEX_DENSITY * R0 * R0 / (r0 * r0))
+        raise ValueError(
+            f"n_agents={n_agents} agents of radius {r0:g} cannot fit an arena of radius {R0:g} "
+            f"(at most about {cap} fit); enlarge arena_radius or shrink agent_radius"
+        )
+
+
+def _uniform_disc(rng: np.random.Generator, shape: tuple[int, ...], radius: float) -> FloatArray:
+    rad = radius * np.sqrt(rng.random(shape))
+    th = 2.0 * np.pi * rng.random(shape)
+    return np.stack([rad * np.cos(th), rad * np.sin(th)], axis=-1)
+
+
+def _sample_positions(
+    rng: np.random.Generator, n: int, params: ArenaParams, method: str, max_attempts: int
+) -> FloatArray:
+    R = params.wall_radius
+    d2 = (2.0 * params.agent_radius) ** 2
+    if method == "joint":
+        iu, ju = np.triu_indices(n, 1)
+        batch = 64
+        for _ in range(max(1, max_attempts // batch)):
+            pts = _uniform_disc(rng, (batch, n), R)  # (batch, n, 2)
+            diff = pts[:, iu, :] - pts[:, ju, :]
+            ok = np.all(np.einsum("bpk,bpk->bp", diff, diff) >= d2, axis=1)
+            hit = np.flatnonzero(ok)
+            if hit.size:
+                return pts[hit[0]]
+        raise ValueError(
+            f"could not place {n} non-overlapping agents of radius {params.agent_radius:g} in an "
+            f"arena of radius {params.arena_radius:g} after {max_attempts} joint draws; "
+            "use method='sequential' for crowded arenas"
+        )
+    if method == "sequential":
+        pts = np.empty((n, 2))
+        for k in range(n):
+            for _ in range(max_attempts):
+                cand = _uniform_disc(rng, (), R)
+                if k == 0 or np.min(np.sum((pts[:k] - cand) ** 2, axis=1)) >= d2:
+                    pts[k] = cand
+                    break
+            else:
+                raise ValueError(
+                    f"could not place agent {k} of {n} (radius {params.agent_radius:g}) in an "
+                    f"arena of radius {params.arena_radius:g} after {max_attempts} attempts"
+                )
+        return pts
+    raise ValueError(f"method must be 'joint' or 'sequential', got {method!r}")
+
+
+def sample_scenario(
+    rng: np.random.Generator | int | None,
+    params: ArenaParams | None = None,
+    n_agents: int | None = None,
+    method: str = "auto",
+    max_attempts: int = 100_000,
+) -> Scenario:
+    """Draw one random trial (paper Sec. V): starts and goals uniform in |p| <= R0 - r0.
+
+    Args:
+        rng: a numpy Generator or a seed.
+        params: arena parameters (defaults to the paper's).
+        n_agents: number of agents (defaults to ``params.n_agents``).
+        method: ``"joint"`` (redraw all agents until none overlap; exact), ``"sequential"``
+            (redraw one agent at a time), or ``"auto"`` (joint for N <= 8, else sequential).
+        max_attempts: bound on redraws before a ValueError.
+    """
+    params = params or ArenaParams()
+    n = params.n_agents if n_agents is None else int(n_agents)
+    check_fits(n, params)
+    if max_attempts < 1:
+        raise ValueError(f"max_attempts must be >= 1, got {max_attempts!r}")
+    if method == "auto":
+        method = "joint" if n <= 8 else "sequential"
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    starts = _sample_positions(gen, n, params, method, max_attempts)
+    goals = _sample_positions(gen, n, params, method, max_attempts)
+    return Scenario(starts, goals)
+
+
+def sample_trials(
+    n_trials: int,
+    seed: int = 0,
+    params: ArenaParams | None = None,
+    n_agents: int | None = None,
+    method: str = "auto",
+) -> list[Scenario]:
+    """The Monte Carlo trial set: ``n_trials`` scenarios drawn from one seeded generator.
+
+    Trial k depends only on (seed, k): each trial has its own child generator, so the first
+    k trials are the same whatever ``n_trials`` is.
+    """
+    if n_trials < 0:
+        raise ValueError(f"n_trials must be >= 0, got {n_trials!r}")
+    seqs = np.random.SeedSequence(seed).spawn(n_trials)
+    return [
+        sample_scenario(np.random.default_rng(s), params, n_agents, method) for s in seqs
+    ]
