@@ -1,0 +1,63 @@
+"""The ``cbf-marl`` command line.
+
+Each sub-command lives in its own module under :mod:`cbf_marl.commands` and exposes
+``add_parser(subparsers)`` (which registers its arguments and sets ``func``). Adding a command
+is one module and one line in ``COMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: sub-command modules, in the order ``--help`` lists them
+COMMANDS = [
+    "demo",
+    "table",
+    "figures",
+    "animate",
+    "bench",
+    "train",
+    "falsify",
+]
+
+
+class CLIError(Exception):
+    """A user error: printed as one line on stderr, exit code 2, no traceback."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cbf-marl",
+        description="Safe multi-agent navigation with CBF safety filters (Jankovic & Santillo).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"cbf_marl.commands.{name}")
+        except ModuleNotFoundError as exc:  # a command whose module is not written yet
+            if exc.name == f"cbf_marl.commands.{name}":
+                continue
+            raise
+        mod.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        rc = args.func(args)
+    except (CLIError, ValueError, FileNotFoundError) as exc:
+        print(f"cbf-marl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"cbf-marl {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Sub-commands of ``cbf-marl`` (see :mod:`cbf_marl.cli`)."""
