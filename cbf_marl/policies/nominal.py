@@ -67,3 +67,28 @@ class LQR:
             raise RuntimeError("LQR.reset(goals) must be called before use")
         # u0_i = -K [p_i - g_i; v_i]; K is block-diagonal per axis so this is a row operation
         return -(p - self.goals) @ self._kp.T - v @ self._kv.T
+
+
+def make_nominal(spec: str | NominalController, params: ArenaParams | None = None) -> NominalController:
+    """A nominal controller from a spec: ``"lqr"``, ``"rl:PATH"`` (SB3 model zip), or an object.
+
+    An object is returned as is (it must have ``reset(goals)`` and ``__call__(p, v, a_prev)``).
+    """
+    params = params or ArenaParams()
+    if not isinstance(spec, str):
+        if not (callable(spec) and hasattr(spec, "reset")):
+            raise ValueError(
+                "nominal must be 'lqr', 'rl:PATH' or an object with reset(goals) and "
+                f"__call__(p, v, a_prev); got {spec!r}"
+            )
+        return spec
+    if spec == "lqr":
+        return LQR(params)
+    if spec.startswith("rl:"):
+        path = spec[3:]
+        if not path:
+            raise ValueError("nominal 'rl:PATH' needs a model path after 'rl:'")
+        from cbf_marl.policies.rl import RLNominal  # optional dependency (the rl extra)
+
+        return RLNominal(path, params)
+    raise ValueError(f"nominal must be 'lqr' or 'rl:PATH', got {spec!r}")

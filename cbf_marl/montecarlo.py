@@ -1,0 +1,208 @@
+"""Trials: one closed-loop simulation of a policy on a scenario (paper Sec. V).
+
+``run_trial`` is a lean array loop (no PettingZoo dicts) over the very same pieces the env uses:
+:func:`cbf_marl.dynamics.step`, the env's acceleration clipping, and
+:func:`cbf_marl.metrics.agents_converged`. ``tests/test_montecarlo.py`` checks that it produces
+the same trajectory as stepping the env through the shield.
+
+Trial semantics: up to ``params.horizon`` seconds; converged when every agent is within
+``goal_pos_tol`` of its goal with speed below ``goal_vel_tol``, and the trial stops there.
+``h_min`` is min over pairs and samples of |xi_ij|^2 - (2 r0)^2, the initial instant included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbf_marl.barriers import pair_h
+from cbf_marl.dynamics import step as zoh_step
+from cbf_marl.metrics import agents_converged
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies import SafetyFilter, make_policy
+from cbf_marl.policies.base import LEAST_INFEASIBLE, PublicState
+from cbf_marl.policies.nominal import NominalController, make_nominal
+from cbf_marl.scenarios import Scenario
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class TrialResult:
+    """Outcome of one trial.
+
+    Attributes:
+        policy: registry key of the filter.
+        converge_time: seconds until every agent converged, or None (not within the horizon).
+        h_min: min over pairs and time of |xi_ij|^2 - (2 r0)^2 (true size, initial instant in).
+        infeasible: any QP of the trial infeasible (any agent, any sample).
+        steps: samples simulated.
+        n_infeasible_steps: samples at which at least one agent's QP was infeasible.
+        n_least_infeasible: agent-samples that applied a least-infeasible or braking control.
+        collided: h_min < 0.
+        n_clipped: agent-samples whose control exceeded ``max_accel`` and was clipped.
+        max_accel_used: largest |u| component the filter asked for.
+        max_wall_slack: largest wall slack s_i over the trial.
+        time_to_goal: per agent, first time it was converged (None if never), shape (n_agents,).
+        path_length: per agent distance travelled, shape (n_agents,).
+        p, v, u: trajectory (steps+1, N, 2), (steps+1, N, 2), (steps, N, 2) when recorded.
+    """
+
+    policy: str
+    converge_time: float | None
+    h_min: float
+    infeasible: bool
+    steps: int
+    n_infeasible_steps: int = 0
+    n_least_infeasible: int = 0
+    collided: bool = False
+    n_clipped: int = 0
+    max_accel_used: float = 0.0
+    max_wall_slack: float = 0.0
+    time_to_goal: list[float | None] = field(default_factory=list)
+    path_length: list[float] = field(default_factory=list)
+    scenario: Scenario | None = None
+    p: FloatArray | None = None
+    v: FloatArray | None = None
+    u: FloatArray | None = None
+
+    @property
+    def converged(self) -> bool:
+        return self.converge_time is not None
+
+    def summary(self) -> dict[str, Any]:
+        """The scalar fields, for tables and records."""
+        return {
+            "policy": self.policy,
+            "converge_time": self.converge_time,
+            "h_min": self.h_min,
+            "infeasible": self.infeasible,
+            "steps": self.steps,
+            "n_infeasible_steps": self.n_infeasible_steps,
+            "collided": self.collided,
+            "n_clipped": self.n_clipped,
+            "max_accel_used": self.max_accel_used,
+            "max_wall_slack": self.max_wall_slack,
+        }
+
+
+def clip_accel(u: FloatArray, max_accel: float) -> tuple[FloatArray, int]:
+    """The env's action box: clip each component to [-max_accel, max_accel]; count clipped."""
+    over = np.abs(u) > max_accel
+    n = int(np.count_nonzero(over))
+    if n:
+        u = np.clip(u, -max_accel, max_accel)
+    return u, n
+
+
+def run_trial(
+    policy: str | SafetyFilter,
+    scenario: Scenario,
+    params: ArenaParams | None = None,
+    nominal: str | NominalController = "lqr",
+    record: bool = True,
+    max_steps: int | None = None,
+    **policy_options: Any,
+) -> TrialResult:
+    """Simulate one trial of ``policy`` on ``scenario``.
+
+    Args:
+        policy: a registry key (``"centralized"``, ``"df"``, ``"dr"``, ``"ccs2"``, ``"pcca"``,
+            ``"pcca_lpf"``, or ``"none"`` for no filter) or a SafetyFilter instance.
+        scenario: starts and goals; the number of agents comes from it.
+        params: arena/controller parameters (paper defaults); ``n_agents`` is overridden by the
+            scenario's.
+        nominal: ``"lqr"``, ``"rl:PATH"`` (a trained SB3 model) or a NominalController.
+        record: keep the trajectory (p, v, u).
+        max_steps: stop after this many samples (default: the horizon, ``params.max_cycles``).
+        **policy_options: passed to the policy, e.g. ``lowpass_tau=0.1``.
+    """
+    params = params or ArenaParams()
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario must be a cbf_marl.scenarios.Scenario, got {type(scenario)}")
+    n = scenario.n_agents
+    if params.n_agents != n:
+        params = replace(params, n_agents=n)
+    scenario.validate(params)
+    if isinstance(policy, SafetyFilter):
+        if policy_options:
+            raise ValueError("policy_options are only accepted with a policy name")
+        filt = policy
+    else:
+        filt = make_policy(policy, params, **policy_options)
+    nom = make_nominal(nominal, params)
+    horizon = params.max_cycles if max_steps is None else int(max_steps)
+    if horizon < 0:
+        raise ValueError(f"max_steps must be >= 0, got {max_steps!r}")
+
+    goals = scenario.goals
+    p = scenario.starts.copy()
+    v = scenario.velocities.copy()
+    a_prev = np.zeros((n, 2))
+    filt.reset(n)
+    nom.reset(goals)
+    dt, umax, true_r_sq = params.dt, params.max_accel, params.true_r_sq
+
+    h_min = float(np.min(pair_h(p, true_r_sq))) if n > 1 else float("inf")
+    ps, vs, us = ([p], [v], []) if record else (None, None, None)
+    t_goal = np.full(n, np.nan)
+    path = np.zeros(n)
+    n_inf_steps = n_li = n_clip = 0
+    u_max_used = slack_max = 0.0
+    any_inf = False
+    converge_time: float | None = None
+    k = 0
+    while True:
+        conv = agents_converged(p, v, goals, params)
+        newly = conv & np.isnan(t_goal)
+        if newly.any():
+            t_goal[newly] = k * dt
+        if conv.all():
+            converge_time = k * dt
+            break
+        if k >= horizon:
+            break
+        u0 = nom(p, v, a_prev)
+        res = filt(PublicState(p, v, a_prev, k), u0)
+        if res.infeasible.any():
+            any_inf = True
+            n_inf_steps += 1
+        n_li += int(np.count_nonzero(res.status >= LEAST_INFEASIBLE))
+        u_max_used = max(u_max_used, float(np.max(np.abs(res.u))))
+        slack_max = max(slack_max, float(np.max(res.wall_slack)))
+        u, nc = clip_accel(res.u, umax)
+        n_clip += nc
+        p_next, v = zoh_step(p, v, u, dt)
+        path += np.linalg.norm(p_next - p, axis=1)
+        p = p_next
+        a_prev = u
+        if n > 1:
+            h_min = min(h_min, float(np.min(pair_h(p, true_r_sq))))
+        k += 1
+        if record:
+            ps.append(p)
+            vs.append(v)
+            us.append(u)
+
+    return TrialResult(
+        policy=filt.name,
+        converge_time=converge_time,
+        h_min=h_min,
+        infeasible=any_inf,
+        steps=k,
+        n_infeasible_steps=n_inf_steps,
+        n_least_infeasible=n_li,
+        collided=h_min < 0.0,
+        n_clipped=n_clip,
+        max_accel_used=u_max_used,
+        max_wall_slack=slack_max,
+        time_to_goal=[None if np.isnan(t) else float(t) for t in t_goal],
+        path_length=path.tolist(),
+        scenario=scenario,
+        p=np.array(ps) if record else None,
+        v=np.array(vs) if record else None,
+        u=np.array(us).reshape(-1, n, 2) if record else None,
+    )

@@ -1,0 +1,304 @@
+"""Safety filters: (public state, nominal controls) -> safe controls + diagnostics.
+
+Information structure is built in. A :class:`DecentralizedFilter` never hands an agent anything
+but a :class:`LocalObservation`: the public state (everyone's positions, velocities and last
+applied accelerations) plus *its own* nominal control. Its per-agent :class:`LocalAgent` objects
+keep their own memory. No code path gives agent i another agent's nominal control u_0j.
+
+Every filter enforces the agent-to-agent constraints F_ij >= 0 (eq. h_constr) as hard rows and
+the arena wall as a soft row with slack s_i penalised by rho s_i^2 (see :mod:`cbf_marl.barriers`).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbf_marl.barriers import PairTerms, WallTerms, pair_terms, wall_terms
+from cbf_marl.params import ArenaParams
+from cbf_marl.qp import get_backend
+
+FloatArray = NDArray[np.float64]
+
+#: per-agent status codes in :class:`FilterResult`
+NOMINAL = 0  #: no constraint active at the unconstrained optimum: no QP needed, exact
+QP = 1  #: QP solved to optimality
+LEAST_INFEASIBLE = 2  #: QP infeasible (or the solver failed): least-infeasible point applied
+BRAKE = 3  #: the solver failed twice: proportional braking u_i = -lambda1 v_i (paper Remark 1)
+STATUS_NAMES = {NOMINAL: "nominal", QP: "qp", LEAST_INFEASIBLE: "least_infeasible", BRAKE: "brake"}
+
+
+@dataclass(frozen=True)
+class PublicState:
+    """What every agent observes at a sample.
+
+    Attributes:
+        p: positions, shape (n_agents, 2).
+        v: velocities, shape (n_agents, 2).
+        a_prev: accelerations every agent applied at the previous sample, shape (n_agents, 2)
+            (zeros at the first sample). PCCA measures these (paper Sec. V, last paragraph).
+        step: sample index k (0 at reset).
+    """
+
+    p: FloatArray
+    v: FloatArray
+    a_prev: FloatArray
+    step: int = 0
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.p.shape[0])
+
+
+@dataclass(frozen=True)
+class LocalObservation:
+    """All a decentralized agent i may use: public information and its own nominal control.
+
+    Attributes:
+        i: the host agent's index.
+        state: the public state.
+        pairs: a_ij, b_ij for every pair (computed from public positions/velocities).
+        wall: the wall terms of every agent (public too).
+        u0_i: the host's own nominal control, shape (2,). Nobody else's.
+    """
+
+    i: int
+    state: PublicState
+    pairs: PairTerms
+    wall: WallTerms
+    u0_i: FloatArray
+
+
+@dataclass
+class FilterResult:
+    """Output of a filter at one sample.
+
+    Attributes:
+        u: applied controls, shape (n_agents, 2).
+        status: per-agent status code (NOMINAL, QP, LEAST_INFEASIBLE, BRAKE), shape (n_agents,).
+        infeasible: per-agent flag, the agent's QP was infeasible at this sample, (n_agents,).
+        violation: largest constraint violation of the applied least-infeasible point (0 when
+            feasible), shape (n_agents,).
+        wall_slack: the agent's own wall slack s_i, shape (n_agents,).
+    """
+
+    u: FloatArray
+    status: NDArray[np.int8]
+    infeasible: NDArray[np.bool_]
+    violation: FloatArray
+    wall_slack: FloatArray
+
+    @classmethod
+    def empty(cls, n: int) -> FilterResult:
+        return cls(
+            np.zeros((n, 2)), np.zeros(n, np.int8), np.zeros(n, bool), np.zeros(n), np.zeros(n)
+        )
+
+    def info(self, i: int) -> dict[str, Any]:
+        """Diagnostics of agent i as a plain dict (for PettingZoo infos)."""
+        return {
+            "status": STATUS_NAMES[int(self.status[i])],
+            "infeasible": bool(self.infeasible[i]),
+            "violation": float(self.violation[i]),
+            "wall_slack": float(self.wall_slack[i]),
+        }
+
+
+class SafetyFilter(abc.ABC):
+    """Maps every agent's nominal control u_0 to safe controls.
+
+    Subclasses set ``name`` (registry key), ``display_name`` (table label) and ``decentralized``.
+    Usage: ``f.reset(n_agents)`` at the start of a trial, then ``f(state, u_nom)`` each sample.
+    """
+
+    name: ClassVar[str] = ""
+    display_name: ClassVar[str] = ""
+    decentralized: ClassVar[bool] = True
+    equation: ClassVar[str] = ""
+
+    def __init__(self, params: ArenaParams | None = None, solver: str = "daqp") -> None:
+        self.params = params or ArenaParams()
+        get_backend(solver)  # fail early on an unknown solver name
+        self.solver = solver
+        self.n_agents = 0
+
+    def terms(self, state: PublicState) -> tuple[PairTerms, WallTerms]:
+        """Constraint terms from public positions/velocities with this filter's r^2."""
+        prm = self.params
+        return (
+            pair_terms(state.p, state.v, prm.r_sq, prm.l0, prm.l1),
+            wall_terms(state.p, state.v, prm.wall_radius, prm.l0, prm.l1),
+        )
+
+    def reset(self, n_agents: int) -> None:
+        if n_agents < 1:
+            raise ValueError(f"n_agents must be >= 1, got {n_agents!r}")
+        self.n_agents = n_agents
+
+    @abc.abstractmethod
+    def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
+        """Safe controls for every agent; u_nom has shape (n_agents, 2)."""
+
+    def _check(self, state: PublicState, u_nom: FloatArray) -> FloatArray:
+        n = state.n_agents
+        if n != self.n_agents:
+            raise ValueError(
+                f"{self.name}: reset({n}) must be called before filtering {n} agents "
+                f"(reset for {self.n_agents})"
+            )
+        u_nom = np.asarray(u_nom, dtype=float)
+        if u_nom.shape != (n, 2):
+            raise ValueError(f"u_nom must have shape ({n}, 2), got {u_nom.shape}")
+        if not np.all(np.isfinite(u_nom)):
+            raise ValueError("u_nom must be finite (no NaN or inf)")
+        return u_nom
+
+
+class LocalAgent(abc.ABC):
+    """The on-board controller of one agent of a decentralized policy."""
+
+    def __init__(self, i: int, n_agents: int, params: ArenaParams, solver: str) -> None:
+        self.i = i
+        self.n_agents = n_agents
+        self.params = params
+        self.solver = solver
+
+    @abc.abstractmethod
+    def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
+        """(u_i (2,), status, infeasible, violation, wall_slack) from the agent's own view."""
+
+
+class DecentralizedFilter(SafetyFilter):
+    """A decentralized policy: one :class:`LocalAgent` per agent, each fed only its own view.
+
+    Subclasses implement :meth:`make_agent`; ``__call__`` is the only place that touches the
+    full nominal array, and it hands agent i nothing but ``u_nom[i]``.
+    """
+
+    decentralized = True
+
+    def reset(self, n_agents: int) -> None:
+        super().reset(n_agents)
+        self.agents: list[LocalAgent] = [self.make_agent(i, n_agents) for i in range(n_agents)]
+
+    @abc.abstractmethod
+    def make_agent(self, i: int, n_agents: int) -> LocalAgent:
+        """A fresh on-board controller for agent i."""
+
+    def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
+        u_nom = self._check(state, u_nom)
+        pairs, wall = self.terms(state)
+        res = FilterResult.empty(state.n_agents)
+        for i, agent in enumerate(self.agents):
+            obs = LocalObservation(i, state, pairs, wall, u_nom[i].copy())
+            u_i, st, inf, viol, slack = agent.act(obs)
+            res.u[i] = u_i
+            res.status[i] = st
+            res.infeasible[i] = inf
+            res.violation[i] = viol
+            res.wall_slack[i] = slack
+        return res
+
+
+@dataclass
+class _Layout:
+    """Pre-built index arrays of a joint QP over n agents' controls plus W wall slacks."""
+
+    n: int
+    wall_agents: NDArray[np.intp]
+    rho: float
+    H: FloatArray = field(init=False)
+    A: FloatArray = field(init=False)
+
+    def __post_init__(self) -> None:
+        from cbf_marl.barriers import pair_index
+
+        n, W = self.n, self.wall_agents.size
+        self.iu, self.ju = pair_index(n)
+        P = self.iu.size
+        self.P, self.W, self.nz = P, W, 2 * n + W
+        self.H = np.diag(np.concatenate([np.ones(2 * n), np.full(W, self.rho)]))
+        self.Hdiag = np.diag(self.H).copy()
+        self.A = np.zeros((P + W, self.nz))
+        self.rows_p = np.arange(P)
+        self.rows_w = P + np.arange(W)
+        if W:
+            self.A[self.rows_w, 2 * n + np.arange(W)] = 1.0
+        self.lb = np.zeros(P + W)
+        self.f = np.zeros(self.nz)
+
+
+class JointQP:
+    """The QP that decides every agent's control at once (Centralized, CCS2, PCCA).
+
+        min  sum_j |z_j - zref_j|^2 + rho sum_w s_w^2
+        s.t. a_jk + b_jk ((z_j + c_j) - (z_k + c_k)) >= 0          for all pairs j < k
+             a_w,j + b_w,j (z_j + cw_j) + s_j >= 0                 for j in wall_agents
+
+    The three policies differ only in zref (cost centre) and the offsets c, cw (see each).
+    """
+
+    def __init__(self, n: int, wall_agents: NDArray[np.intp], rho: float, solver: str) -> None:
+        self.L = _Layout(n, np.asarray(wall_agents, dtype=np.intp), rho)
+        self.solver = solver
+        self.backend = get_backend(solver)
+
+    def solve(
+        self,
+        pairs: PairTerms,
+        wall: WallTerms,
+        zref: FloatArray,
+        c: FloatArray,
+        cw: FloatArray,
+        lambda1: float,
+        v: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, int, bool, float]:
+        """Returns (z (n,2), slack (n,) per agent, status, infeasible, violation)."""
+        L = self.L
+        n, wa = L.n, L.wall_agents
+        # constraint values at the unconstrained optimum z = zref, s = 0
+        y = zref + c
+        Fp = pairs.a + np.einsum("ij,ij->i", pairs.b, y[L.iu] - y[L.ju])
+        yw = zref[wa] + cw[wa]
+        Fw = wall.a[wa] + np.einsum("ij,ij->i", wall.b[wa], yw)
+        slack = np.zeros(n)
+        if (Fp.size == 0 or Fp.min() >= 0.0) and (Fw.size == 0 or Fw.min() >= 0.0):
+            return zref.copy(), slack, NOMINAL, False, 0.0
+        A = L.A
+        b = pairs.b
+        i2, j2 = 2 * L.iu, 2 * L.ju
+        A[L.rows_p, i2] = b[:, 0]
+        A[L.rows_p, i2 + 1] = b[:, 1]
+        A[L.rows_p, j2] = -b[:, 0]
+        A[L.rows_p, j2 + 1] = -b[:, 1]
+        dc = c[L.iu] - c[L.ju]
+        lb = L.lb
+        lb[: L.P] = -pairs.a - np.einsum("ij,ij->i", b, dc)
+        if L.W:
+            w2 = 2 * wa
+            A[L.rows_w, w2] = wall.b[wa, 0]
+            A[L.rows_w, w2 + 1] = wall.b[wa, 1]
+            lb[L.P :] = -wall.a[wa] - np.einsum("ij,ij->i", wall.b[wa], cw[wa])
+        f = L.f
+        f[: 2 * n] = -zref.ravel()
+        sol = self.backend(L.H, f, A, lb)
+        if sol.found:
+            z = sol.x
+            slack[wa] = np.maximum(z[2 * n :], 0.0)
+            return z[: 2 * n].reshape(n, 2), slack, QP, False, 0.0
+        from cbf_marl.qp import solve_least_infeasible
+
+        hard = np.zeros(L.P + L.W, dtype=bool)
+        hard[: L.P] = True
+        sol2, viol = solve_least_infeasible(L.H, f, A, lb, self.solver, hard=hard)
+        # stage 1 may find the rows satisfiable after all (a solver's false alarm)
+        infeasible = viol > 1e-6
+        if sol2.found:
+            z = sol2.x
+            slack[wa] = np.maximum(z[2 * n :], 0.0)
+            return z[: 2 * n].reshape(n, 2), slack, LEAST_INFEASIBLE, infeasible, viol
+        return -lambda1 * v, slack, BRAKE, True, float("inf")

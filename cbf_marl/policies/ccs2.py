@@ -1,0 +1,64 @@
+"""Complete Constraint Set 2 (paper eq. rQPccs): agent i decides everyone's control, with
+zeros in place of the unknown nominal controls u_0j.
+
+    min_{u_i1..u_iN}  sum_j |u_ij|^2 + rho sum_j s_j^2
+    s.t.  a_ij + 2 b_ij u_0i + b_ij (u_ii - u_ij) >= 0          for j != i
+          a_jk + b_jk (u_ij - u_ik) >= 0                        for j, k != i, j != k
+          wall rows (soft), see below
+
+and agent i applies u_i = u_ii* + u_0i. Always feasible (Proposition 1).
+
+Wall rows (the paper is silent): the host's own row acts on its applied control
+u_ii + u_0i; by default the copy also carries every other agent's wall row on u_ij
+(``others_wall=True``): the host assumes the others respect the arena too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies.base import (
+    BRAKE,
+    DecentralizedFilter,
+    FloatArray,
+    JointQP,
+    LocalAgent,
+    LocalObservation,
+)
+
+
+class CCS2Agent(LocalAgent):
+    def __init__(self, i: int, n_agents: int, params: ArenaParams, solver: str, others_wall: bool):
+        super().__init__(i, n_agents, params, solver)
+        wall_agents = np.arange(n_agents) if others_wall else np.array([i])
+        self.qp = JointQP(n_agents, wall_agents, params.wall_weight, solver)
+        self.zref = np.zeros((n_agents, 2))
+        self.c = np.zeros((n_agents, 2))
+        self.cw = np.zeros((n_agents, 2))
+
+    def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
+        i, u0 = self.i, obs.u0_i
+        self.c[i] = 2.0 * u0  # the "x 2" multiplier of eq. rQPccs
+        self.cw[i] = u0  # the host's wall row acts on its applied u_ii + u_0i
+        z, slack, status, infeasible, viol = self.qp.solve(
+            obs.pairs, obs.wall, self.zref, self.c, self.cw, self.params.lambda1, obs.state.v
+        )
+        if status == BRAKE:
+            return -self.params.lambda1 * obs.state.v[i], status, True, viol, 0.0
+        return z[i] + u0, status, infeasible, viol, float(slack[i])
+
+
+class CCS2(DecentralizedFilter):
+    """CCS2 (eq. rQPccs). Option ``others_wall`` (default True): include other agents' walls."""
+
+    name = "ccs2"
+    display_name = "CCS2"
+    equation = "rQPccs"
+
+    def __init__(self, params: ArenaParams | None = None, solver: str = "daqp", others_wall: bool = True):
+        super().__init__(params, solver)
+        self.others_wall = bool(others_wall)
+
+    def make_agent(self, i: int, n_agents: int) -> LocalAgent:
+        return CCS2Agent(i, n_agents, self.params, self.solver, self.others_wall)

@@ -1,0 +1,129 @@
+"""Predictor-Corrector for Collision Avoidance (paper eq. rQPp and hatwj).
+
+Agent i decides everyone's control and corrects its copies u_ij by the estimated mismatch
+w_hat_j between what agent j actually applied and what i computed for it:
+
+    min_{u_i1..u_iN}  |u_ii - u_0i|^2 + sum_{j != i} |u_ij|^2 + rho sum_j s_j^2
+    s.t.  a_ij + b_ij (u_ii - u_ij - w_hat_j) >= 0                      for j != i
+          a_jk + b_jk (u_ij + w_hat_j - u_ik - w_hat_k) >= 0            for j, k != i
+          wall rows (soft) on u_ii and on u_ij + w_hat_j
+
+    w_hat_j = u_j - u*_ij                                               (eq. hatwj)
+
+and agent i applies u_i = u_ii*. The static loop between the QP and eq. hatwj is broken by
+either
+
+* ``lowpass_tau=None`` (``pcca``): the previous sample, w_hat_j(k) = u_j(k-1) - u*_ij(k-1); or
+* ``lowpass_tau=0.2`` (``pcca_lpf``): a first-order low-pass filter with time constant tau,
+  discretised exactly (zero-order hold) at dt: w(k) = w(k-1) + alpha (e(k-1) - w(k-1)),
+  alpha = 1 - exp(-dt / tau), where e(k-1) = u_j(k-1) - u*_ij(k-1).
+
+Filter start (``lowpass_init``): at k = 0 nothing has been measured and w_hat = 0 for both.
+``"first"`` (default) seeds the filter state with the first measured error, w(1) = e(0), then
+filters; ``"zero"`` starts the filter from w(0) = 0, so it needs ~tau to catch up with the large
+initial mismatch of the first samples (agents accelerate hard at t = 0). The README measures both.
+
+Wall rows: as for CCS2, ``others_wall=True`` (default) keeps the other agents' wall rows.
+The others' applied accelerations u_j(k-1) come from the public state (``a_prev``): PCCA
+assumes they are measured (paper Sec. V).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies.base import (
+    BRAKE,
+    DecentralizedFilter,
+    FloatArray,
+    JointQP,
+    LocalAgent,
+    LocalObservation,
+)
+
+
+class PCCAAgent(LocalAgent):
+    def __init__(
+        self,
+        i: int,
+        n_agents: int,
+        params: ArenaParams,
+        solver: str,
+        lowpass_tau: float | None,
+        lowpass_init: str,
+        others_wall: bool,
+    ):
+        super().__init__(i, n_agents, params, solver)
+        wall_agents = np.arange(n_agents) if others_wall else np.array([i])
+        self.qp = JointQP(n_agents, wall_agents, params.wall_weight, solver)
+        self.alpha = None if lowpass_tau is None else 1.0 - math.exp(-params.dt / lowpass_tau)
+        self.lowpass_init = lowpass_init
+        self.zref = np.zeros((n_agents, 2))
+        self.w_hat = np.zeros((n_agents, 2))  # w_hat_j; row i stays 0
+        self.u_star = np.zeros((n_agents, 2))  # u*_ij of the previous sample
+        self.k = 0  # samples seen
+
+    def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
+        i = self.i
+        if self.k > 0:
+            e = obs.state.a_prev - self.u_star  # eq. hatwj, one sample late
+            if self.alpha is None or (self.k == 1 and self.lowpass_init == "first"):
+                self.w_hat[:] = e
+            else:
+                self.w_hat += self.alpha * (e - self.w_hat)
+            self.w_hat[i] = 0.0
+        self.k += 1
+        self.zref[i] = obs.u0_i
+        z, slack, status, infeasible, viol = self.qp.solve(
+            obs.pairs, obs.wall, self.zref, self.w_hat, self.w_hat, self.params.lambda1,
+            obs.state.v,
+        )
+        if status == BRAKE:
+            self.u_star[:] = -self.params.lambda1 * obs.state.v
+            return self.u_star[i].copy(), status, True, viol, 0.0
+        self.u_star[:] = z
+        return z[i].copy(), status, infeasible, viol, float(slack[i])
+
+
+class PCCA(DecentralizedFilter):
+    """PCCA with a one-sample delay (``lowpass_tau=None``) or a low-pass filter."""
+
+    name = "pcca"
+    display_name = "PCCA"
+    equation = "rQPp"
+    default_tau: float | None = None
+
+    def __init__(
+        self,
+        params: ArenaParams | None = None,
+        solver: str = "daqp",
+        lowpass_tau: float | None = "default",  # type: ignore[assignment]
+        lowpass_init: str = "first",
+        others_wall: bool = True,
+    ):
+        super().__init__(params, solver)
+        tau = self.default_tau if lowpass_tau == "default" else lowpass_tau
+        if tau is not None and (not isinstance(tau, (int, float)) or not tau > 0):
+            raise ValueError(f"lowpass_tau must be None or > 0 seconds, got {tau!r}")
+        if lowpass_init not in ("first", "zero"):
+            raise ValueError(f"lowpass_init must be 'first' or 'zero', got {lowpass_init!r}")
+        self.lowpass_tau = tau
+        self.lowpass_init = lowpass_init
+        self.others_wall = bool(others_wall)
+
+    def make_agent(self, i: int, n_agents: int) -> LocalAgent:
+        return PCCAAgent(
+            i, n_agents, self.params, self.solver, self.lowpass_tau, self.lowpass_init,
+            self.others_wall,
+        )
+
+
+class PCCALowPass(PCCA):
+    """PCCA_0.2: w_hat low-pass filtered with time constant 0.2 s."""
+
+    name = "pcca_lpf"
+    display_name = "PCCA_0.2"
+    default_tau = 0.2

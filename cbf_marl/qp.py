@@ -1,0 +1,211 @@
+"""The one module that talks to QP solvers.
+
+Every CBF filter of the package reduces to the small dense QP
+
+    minimise    1/2 z^T H z + f^T z
+    subject to  A z >= lb
+
+with H diagonal positive definite. :func:`solve` returns a :class:`Solution`; solver errors
+never leak (they become ``status="failed"`` or a :class:`QPError`).
+
+When the QP is infeasible, :func:`solve_least_infeasible` returns the least-infeasible point,
+lexicographically: first the smallest sum of squared violations of the hard rows, then the best
+cost among the points that achieve it (two QPs, both always feasible):
+
+    stage 1:  min_{z,e} |e|^2 + eps (z - z*)^T H (z - z*)   s.t.  A z + e >= lb
+    stage 2:  min_z 1/2 z^T H z + f^T z                       s.t.  A z >= lb - e* - tol
+
+where z* = -H^{-1} f is the unconstrained minimiser. (The paper used the ODYS solver's "least
+infeasible" mode, whose exact definition it does not give.)
+
+Solvers, selectable by name (:data:`SOLVERS`): ``"daqp"`` (DAQP's native API: dual active set,
+exact on these problems, the default and the fastest measured here, see ``benchmarks/``), and any
+solver known to qpsolvers by its qpsolvers name (``"clarabel"``, ``"quadprog"``, ``"osqp"``...),
+used as cross-checks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+_INF = 1e30  # DAQP's "no upper bound"
+
+
+class QPError(RuntimeError):
+    """Base error of the QP layer."""
+
+
+class UnknownSolverError(QPError, ValueError):
+    """A solver name that is not available."""
+
+
+@dataclass
+class Solution:
+    """Result of one QP.
+
+    Attributes:
+        x: the primal solution, shape (n,), or None when none was found.
+        status: ``"optimal"``, ``"infeasible"`` or ``"failed"`` (any other solver outcome).
+        iterations: solver iterations (-1 when the backend does not say).
+    """
+
+    x: FloatArray | None
+    status: str
+    iterations: int = -1
+
+    @property
+    def found(self) -> bool:
+        return self.status == "optimal" and self.x is not None
+
+
+def _solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> Solution:
+    import daqp
+
+    ub = np.full(lb.shape[0], _INF)
+    try:
+        x, _fval, exitflag, info = daqp.solve(H, f, A, ub, lb)
+    except Exception as exc:  # noqa: BLE001 - backend errors must not leak
+        return Solution(None, f"failed: {exc}")
+    if exitflag == 1:
+        return Solution(np.asarray(x, dtype=float), "optimal", int(info.get("iterations", -1)))
+    if exitflag == -1:
+        return Solution(None, "infeasible", int(info.get("iterations", -1)))
+    return Solution(None, f"failed: daqp exitflag {exitflag}", int(info.get("iterations", -1)))
+
+
+def _qpsolvers_raw(name: str) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
+    def _solve(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> Solution:
+        import qpsolvers
+
+        problem = qpsolvers.Problem(H, f, G=-A, h=-lb)
+        try:
+            sol = qpsolvers.solve_problem(problem, solver=name)
+        except Exception as exc:  # noqa: BLE001 - backend errors must not leak
+            return Solution(None, f"failed: {exc}")
+        if sol.found and sol.x is not None and np.all(np.isfinite(sol.x)):
+            return Solution(np.asarray(sol.x, dtype=float), "optimal")
+        return Solution(None, "failed")
+
+    return _solve
+
+
+def _qpsolvers_backend(name: str) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
+    raw = _qpsolvers_raw(name)
+
+    def _solve(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> Solution:
+        sol = raw(H, f, A, lb)
+        if sol.found:
+            return sol
+        # qpsolvers does not report infeasibility uniformly: decide it with stage 1
+        rows = np.arange(A.shape[0])
+        z, e = _stage1(A, lb, np.diag(H).copy(), np.zeros(A.shape[1]), rows, raw)
+        infeasible = z is not None and float(np.max(e, initial=0.0)) > 1e-7
+        return Solution(None, "infeasible" if infeasible else sol.status)
+
+    return _solve
+
+
+#: solver registry: name -> backend. Any other name is tried through qpsolvers.
+SOLVERS: dict[str, Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]] = {
+    "daqp": _solve_daqp,
+}
+
+
+def available_solvers() -> list[str]:
+    """Names accepted by :func:`solve`: the native ones and those qpsolvers has installed."""
+    import qpsolvers
+
+    return sorted(set(SOLVERS) | set(qpsolvers.available_solvers))
+
+
+def get_backend(solver: str) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
+    """The backend function for ``solver``; raises UnknownSolverError listing the known names."""
+    if solver in SOLVERS:
+        return SOLVERS[solver]
+    import qpsolvers
+
+    if solver in qpsolvers.available_solvers:
+        backend = _qpsolvers_backend(solver)
+        SOLVERS[solver] = backend
+        return backend
+    raise UnknownSolverError(
+        f"solver must be one of {available_solvers()}, got {solver!r}"
+    )
+
+
+def solve(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray, solver: str = "daqp") -> Solution:
+    """Solve min 1/2 z'Hz + f'z s.t. A z >= lb with the named solver.
+
+    Args:
+        H: (n, n) positive definite; f: (n,); A: (m, n); lb: (m,).
+    """
+    return get_backend(solver)(H, f, A, lb)
+
+
+def _stage1(
+    A: FloatArray,
+    lb: FloatArray,
+    Hdiag: FloatArray,
+    z_ref: FloatArray,
+    rows: NDArray[np.intp],
+    backend: Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution],
+    eps: float = 1e-6,
+) -> tuple[FloatArray | None, FloatArray]:
+    """Stage 1: min |e|^2 + eps (z - z_ref)' diag(Hdiag) (z - z_ref) s.t. A z + E e >= lb.
+
+    ``rows`` are the rows that get a violation variable e (the others stay hard).
+    Returns (z, e_full) with e_full of shape (m,) (zeros outside ``rows``), or (None, inf).
+    """
+    m, n = A.shape
+    k = rows.size
+    H1 = np.zeros((n + k, n + k))
+    H1[np.arange(n), np.arange(n)] = eps * Hdiag
+    H1[np.arange(n, n + k), np.arange(n, n + k)] = 2.0
+    f1 = np.concatenate([-eps * Hdiag * z_ref, np.zeros(k)])
+    E = np.zeros((m, k))
+    E[rows, np.arange(k)] = 1.0
+    sol = backend(H1, f1, np.hstack([A, E]), lb)
+    if not sol.found:
+        return None, np.full(m, np.inf)
+    e = np.zeros(m)
+    e[rows] = np.maximum(sol.x[n:], 0.0)
+    return sol.x[:n], e
+
+
+def solve_least_infeasible(
+    H: FloatArray,
+    f: FloatArray,
+    A: FloatArray,
+    lb: FloatArray,
+    solver: str = "daqp",
+    hard: NDArray[np.bool_] | None = None,
+    tol: float = 1e-9,
+) -> tuple[Solution, float]:
+    """The least-infeasible point of min 1/2 z'Hz + f'z s.t. A z >= lb (module docstring).
+
+    Args:
+        H: diagonal positive definite (n, n); f: (n,); A: (m, n); lb: (m,).
+        hard: mask of the rows whose violation is minimised in stage 1; the other rows stay
+            hard in both stages (default: every row may be violated).
+        tol: relative slack added in stage 2 so that it stays feasible despite round-off.
+
+    Returns:
+        (solution, violation): violation is the largest violation max(lb - A z, 0) over rows.
+    """
+    backend = get_backend(solver)
+    Hdiag = np.diag(H).copy()
+    z_ref = -f / Hdiag  # unconstrained minimiser (H diagonal)
+    rows = np.arange(A.shape[0]) if hard is None else np.flatnonzero(hard)
+    z1, e = _stage1(A, lb, Hdiag, z_ref, rows, backend)
+    if z1 is None:
+        return Solution(None, "failed: least-infeasible stage 1"), float("inf")
+    s2 = backend(H, f, A, lb - e - tol * (1.0 + np.abs(lb)))
+    x = s2.x if s2.found else z1
+    violation = float(np.max(lb - A @ x, initial=0.0))
+    return Solution(x, "optimal", s2.iterations), max(violation, 0.0)
