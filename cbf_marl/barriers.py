@@ -39,6 +39,17 @@ def pair_index(n_agents: int) -> tuple[IntArray, IntArray]:
     return iu, ju
 
 
+@lru_cache(maxsize=64)
+def difference_matrix(n_agents: int) -> FloatArray:
+    """D of shape (P, n_agents) with D @ x = x[i] - x[j] for every pair (i, j), i < j."""
+    iu, ju = pair_index(n_agents)
+    D = np.zeros((iu.size, n_agents))
+    D[np.arange(iu.size), iu] = 1.0
+    D[np.arange(iu.size), ju] = -1.0
+    D.setflags(write=False)
+    return D
+
+
 @dataclass(frozen=True)
 class PairTerms:
     """Constraint terms for every pair (i, j), i < j (arrays of length P = N(N-1)/2).
@@ -64,12 +75,14 @@ class WallTerms:
 
 def pair_terms(p: FloatArray, v: FloatArray, r_sq: float, l0: float, l1: float) -> PairTerms:
     """a_ij, b_ij (eq. h_constr) for all pairs i < j; p, v of shape (n_agents, 2)."""
-    iu, ju = pair_index(p.shape[0])
-    xi = p[iu] - p[ju]
-    vij = v[iu] - v[ju]
-    xx = np.einsum("ij,ij->i", xi, xi)
-    xv = np.einsum("ij,ij->i", xi, vij)
-    vv = np.einsum("ij,ij->i", vij, vij)
+    n = p.shape[0]
+    iu, ju = pair_index(n)
+    D = difference_matrix(n)
+    xi = D @ p  # xi_ij = p_i - p_j
+    vij = D @ v  # v_ij = v_i - v_j
+    xx = (xi * xi).sum(axis=1)
+    xv = (xi * vij).sum(axis=1)
+    vv = (vij * vij).sum(axis=1)
     h = xx - r_sq  # eq. h_ij
     a = 2.0 * vv + 2.0 * l1 * xv + l0 * h  # eq. h_constr
     return PairTerms(iu, ju, h, a, 2.0 * xi)
@@ -77,9 +90,9 @@ def pair_terms(p: FloatArray, v: FloatArray, r_sq: float, l0: float, l1: float) 
 
 def wall_terms(p: FloatArray, v: FloatArray, wall_radius: float, l0: float, l1: float) -> WallTerms:
     """Arena-wall constraint terms for every agent (module docstring)."""
-    pp = np.einsum("ij,ij->i", p, p)
-    pv = np.einsum("ij,ij->i", p, v)
-    vv = np.einsum("ij,ij->i", v, v)
+    pp = (p * p).sum(axis=1)
+    pv = (p * v).sum(axis=1)
+    vv = (v * v).sum(axis=1)
     h = wall_radius * wall_radius - pp
     a = -2.0 * vv - 2.0 * l1 * pv + l0 * h
     return WallTerms(h, a, -2.0 * p)
@@ -87,9 +100,8 @@ def wall_terms(p: FloatArray, v: FloatArray, wall_radius: float, l0: float, l1: 
 
 def pair_h(p: FloatArray, r_sq: float) -> FloatArray:
     """h_ij = |p_i - p_j|^2 - r^2 for all pairs i < j, shape (P,)."""
-    iu, ju = pair_index(p.shape[0])
-    xi = p[iu] - p[ju]
-    return np.einsum("ij,ij->i", xi, xi) - r_sq
+    xi = difference_matrix(p.shape[0]) @ p
+    return (xi * xi).sum(axis=1) - r_sq
 
 
 def h_min_per_agent(p: FloatArray, r_sq: float) -> FloatArray:

@@ -12,7 +12,7 @@ the arena wall as a soft row with slack s_i penalised by rho s_i^2 (see :mod:`cb
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
@@ -183,11 +183,26 @@ class DecentralizedFilter(SafetyFilter):
 
     def reset(self, n_agents: int) -> None:
         super().reset(n_agents)
+        self._shared_layout = None
         self.agents: list[LocalAgent] = [self.make_agent(i, n_agents) for i in range(n_agents)]
 
     @abc.abstractmethod
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
         """A fresh on-board controller for agent i."""
+
+    def layout(self, i: int, n_agents: int) -> JointLayout:
+        """Joint-QP layout for agent i's copy of everyone's controls (CCS2, PCCA).
+
+        With ``others_wall`` (default) the copy carries every agent's wall row and all agents
+        share one layout (its matrix depends on public data only); otherwise only i's own.
+        """
+        if not getattr(self, "others_wall", True):
+            return JointLayout(n_agents, np.array([i]), self.params.wall_weight)
+        shared = getattr(self, "_shared_layout", None)
+        if shared is None or shared.n != n_agents:
+            shared = JointLayout(n_agents, np.arange(n_agents), self.params.wall_weight)
+            self._shared_layout = shared
+        return shared
 
     def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
         u_nom = self._check(state, u_nom)
@@ -204,32 +219,42 @@ class DecentralizedFilter(SafetyFilter):
         return res
 
 
-@dataclass
-class _Layout:
-    """Pre-built index arrays of a joint QP over n agents' controls plus W wall slacks."""
+class JointLayout:
+    """Pre-built arrays of a joint QP over n agents' controls z (2n) plus W wall slacks s.
 
-    n: int
-    wall_agents: NDArray[np.intp]
-    rho: float
-    H: FloatArray = field(init=False)
-    A: FloatArray = field(init=False)
+    The constraint matrix depends only on public information (positions, velocities), so the
+    agents of a decentralized policy may share one layout: :meth:`fill` rebuilds ``A`` only when
+    it is handed a new :class:`PairTerms` object (once per sample). Row order: the P pair rows
+    (i < j), then the W wall rows.
+    """
 
-    def __post_init__(self) -> None:
-        from cbf_marl.barriers import pair_index
+    def __init__(self, n: int, wall_agents: NDArray[np.intp], rho: float) -> None:
+        from cbf_marl.barriers import difference_matrix
 
-        n, W = self.n, self.wall_agents.size
-        self.iu, self.ju = pair_index(n)
-        P = self.iu.size
-        self.P, self.W, self.nz = P, W, 2 * n + W
-        self.H = np.diag(np.concatenate([np.ones(2 * n), np.full(W, self.rho)]))
-        self.Hdiag = np.diag(self.H).copy()
-        self.A = np.zeros((P + W, self.nz))
-        self.rows_p = np.arange(P)
-        self.rows_w = P + np.arange(W)
+        wa = np.asarray(wall_agents, dtype=np.intp)
+        W = wa.size
+        self.n, self.wall_agents, self.W = n, wa, W
+        self.D = difference_matrix(n)  # (P, n)
+        self.P = self.D.shape[0]
+        self.nz = 2 * n + W
+        self.H = np.diag(np.concatenate([np.ones(2 * n), np.full(W, float(rho))]))
+        self.A = np.zeros((self.P + W, self.nz))
         if W:
-            self.A[self.rows_w, 2 * n + np.arange(W)] = 1.0
-        self.lb = np.zeros(P + W)
-        self.f = np.zeros(self.nz)
+            self.A[self.P + np.arange(W), 2 * n + np.arange(W)] = 1.0
+        self.Sw = np.eye(n)[wa]  # (W, n) selects the wall agents
+        self.hard = np.zeros(self.P + W, dtype=bool)
+        self.hard[: self.P] = True
+        self._filled_for: object = None
+
+    def fill(self, pairs: PairTerms, wall: WallTerms) -> None:
+        if self._filled_for is pairs:
+            return
+        n, P = self.n, self.P
+        # pair row k: +b_k on agent iu[k]'s columns, -b_k on ju[k]'s (eq. h_constr)
+        self.A[:P, : 2 * n] = (self.D[:, :, None] * pairs.b[:, None, :]).reshape(P, 2 * n)
+        if self.W:
+            self.A[P:, : 2 * n] = (self.Sw[:, :, None] * wall.b[None, :, :]).reshape(self.W, 2 * n)
+        self._filled_for = pairs
 
 
 class JointQP:
@@ -240,12 +265,15 @@ class JointQP:
              a_w,j + b_w,j (z_j + cw_j) + s_j >= 0                 for j in wall_agents
 
     The three policies differ only in zref (cost centre) and the offsets c, cw (see each).
+    When zref (with s = 0) satisfies every row it is the solution and no QP is solved.
     """
 
-    def __init__(self, n: int, wall_agents: NDArray[np.intp], rho: float, solver: str) -> None:
-        self.L = _Layout(n, np.asarray(wall_agents, dtype=np.intp), rho)
+    def __init__(self, layout: JointLayout, solver: str) -> None:
+        self.L = layout
         self.solver = solver
         self.backend = get_backend(solver)
+        self.f = np.zeros(layout.nz)
+        self.lb = np.zeros(layout.P + layout.W)
 
     def solve(
         self,
@@ -259,42 +287,31 @@ class JointQP:
     ) -> tuple[FloatArray, FloatArray, int, bool, float]:
         """Returns (z (n,2), slack (n,) per agent, status, infeasible, violation)."""
         L = self.L
-        n, wa = L.n, L.wall_agents
-        # constraint values at the unconstrained optimum z = zref, s = 0
-        y = zref + c
-        Fp = pairs.a + np.einsum("ij,ij->i", pairs.b, y[L.iu] - y[L.ju])
-        yw = zref[wa] + cw[wa]
-        Fw = wall.a[wa] + np.einsum("ij,ij->i", wall.b[wa], yw)
-        slack = np.zeros(n)
-        if (Fp.size == 0 or Fp.min() >= 0.0) and (Fw.size == 0 or Fw.min() >= 0.0):
-            return zref.copy(), slack, NOMINAL, False, 0.0
-        A = L.A
+        n, P, wa = L.n, L.P, L.wall_agents
         b = pairs.b
-        i2, j2 = 2 * L.iu, 2 * L.ju
-        A[L.rows_p, i2] = b[:, 0]
-        A[L.rows_p, i2 + 1] = b[:, 1]
-        A[L.rows_p, j2] = -b[:, 0]
-        A[L.rows_p, j2 + 1] = -b[:, 1]
-        dc = c[L.iu] - c[L.ju]
-        lb = L.lb
-        lb[: L.P] = -pairs.a - np.einsum("ij,ij->i", b, dc)
+        lb = self.lb
+        lb[:P] = -pairs.a - (b * (L.D @ c)).sum(axis=1)
+        bw = wall.b[wa]
         if L.W:
-            w2 = 2 * wa
-            A[L.rows_w, w2] = wall.b[wa, 0]
-            A[L.rows_w, w2 + 1] = wall.b[wa, 1]
-            lb[L.P :] = -wall.a[wa] - np.einsum("ij,ij->i", wall.b[wa], cw[wa])
-        f = L.f
+            lb[P:] = -wall.a[wa] - (bw * cw[wa]).sum(axis=1)
+        # rows at the unconstrained optimum z = zref, s = 0: all satisfied -> it is the solution
+        slack = np.zeros(n)
+        ok = ((b * (L.D @ zref)).sum(axis=1) >= lb[:P]).all()
+        if ok and L.W:
+            ok = ((bw * zref[wa]).sum(axis=1) >= lb[P:]).all()
+        if ok:
+            return zref.copy(), slack, NOMINAL, False, 0.0
+        L.fill(pairs, wall)
+        f = self.f
         f[: 2 * n] = -zref.ravel()
-        sol = self.backend(L.H, f, A, lb)
+        sol = self.backend(L.H, f, L.A, lb)
         if sol.found:
             z = sol.x
             slack[wa] = np.maximum(z[2 * n :], 0.0)
             return z[: 2 * n].reshape(n, 2), slack, QP, False, 0.0
         from cbf_marl.qp import solve_least_infeasible
 
-        hard = np.zeros(L.P + L.W, dtype=bool)
-        hard[: L.P] = True
-        sol2, viol = solve_least_infeasible(L.H, f, A, lb, self.solver, hard=hard)
+        sol2, viol = solve_least_infeasible(L.H, f, L.A, lb, self.solver, hard=L.hard)
         # stage 1 may find the rows satisfiable after all (a solver's false alarm)
         infeasible = viol > 1e-6
         if sol2.found:

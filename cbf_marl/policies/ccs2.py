@@ -22,6 +22,7 @@ from cbf_marl.policies.base import (
     BRAKE,
     DecentralizedFilter,
     FloatArray,
+    JointLayout,
     JointQP,
     LocalAgent,
     LocalObservation,
@@ -29,10 +30,9 @@ from cbf_marl.policies.base import (
 
 
 class CCS2Agent(LocalAgent):
-    def __init__(self, i: int, n_agents: int, params: ArenaParams, solver: str, others_wall: bool):
+    def __init__(self, i: int, n_agents: int, params: ArenaParams, solver: str, layout: JointLayout):
         super().__init__(i, n_agents, params, solver)
-        wall_agents = np.arange(n_agents) if others_wall else np.array([i])
-        self.qp = JointQP(n_agents, wall_agents, params.wall_weight, solver)
+        self.qp = JointQP(layout, solver)
         self.zref = np.zeros((n_agents, 2))
         self.c = np.zeros((n_agents, 2))
         self.cw = np.zeros((n_agents, 2))
@@ -61,4 +61,4 @@ class CCS2(DecentralizedFilter):
         self.others_wall = bool(others_wall)
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
-        return CCS2Agent(i, n_agents, self.params, self.solver, self.others_wall)
+        return CCS2Agent(i, n_agents, self.params, self.solver, self.layout(i, n_agents))

@@ -15,6 +15,7 @@ from cbf_marl.policies.base import (
     BRAKE,
     FilterResult,
     FloatArray,
+    JointLayout,
     JointQP,
     PublicState,
     SafetyFilter,
@@ -29,7 +30,8 @@ class Centralized(SafetyFilter):
 
     def reset(self, n_agents: int) -> None:
         super().reset(n_agents)
-        self.qp = JointQP(n_agents, np.arange(n_agents), self.params.wall_weight, self.solver)
+        layout = JointLayout(n_agents, np.arange(n_agents), self.params.wall_weight)
+        self.qp = JointQP(layout, self.solver)
         self._zero = np.zeros((n_agents, 2))
 
     def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:

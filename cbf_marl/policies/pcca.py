@@ -39,6 +39,7 @@ from cbf_marl.policies.base import (
     BRAKE,
     DecentralizedFilter,
     FloatArray,
+    JointLayout,
     JointQP,
     LocalAgent,
     LocalObservation,
@@ -54,11 +55,10 @@ class PCCAAgent(LocalAgent):
         solver: str,
         lowpass_tau: float | None,
         lowpass_init: str,
-        others_wall: bool,
+        layout: JointLayout,
     ):
         super().__init__(i, n_agents, params, solver)
-        wall_agents = np.arange(n_agents) if others_wall else np.array([i])
-        self.qp = JointQP(n_agents, wall_agents, params.wall_weight, solver)
+        self.qp = JointQP(layout, solver)
         self.alpha = None if lowpass_tau is None else 1.0 - math.exp(-params.dt / lowpass_tau)
         self.lowpass_init = lowpass_init
         self.zref = np.zeros((n_agents, 2))
@@ -117,7 +117,7 @@ class PCCA(DecentralizedFilter):
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
         return PCCAAgent(
             i, n_agents, self.params, self.solver, self.lowpass_tau, self.lowpass_init,
-            self.others_wall,
+            self.layout(i, n_agents),
         )
 
 
