@@ -1,0 +1,254 @@
+"""Matplotlib drawing of the arena (the look of the paper's Fig. 1), frames and animations.
+
+Only imported by render paths and figure code, so ``import cbf_marl`` does not load matplotlib.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
+from numpy.typing import ArrayLike, NDArray
+
+from cbf_marl.params import ArenaParams
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["ArenaRenderer", "agent_color", "draw_arena", "save_animation"]
+
+_FIGSIZE = (5.0, 5.0)
+_DPI = 100
+
+
+def agent_color(i: int) -> tuple[float, float, float, float]:
+    """Colour of agent i (tab10, cycling)."""
+    return matplotlib.colormaps["tab10"](i % 10)
+
+
+def _as_paths(x: ArrayLike | None, n: int, name: str) -> FloatArray | None:
+    """Paths as an array (T, N, 2); accepts an array or a list of (N, 2) snapshots."""
+    if x is None:
+        return None
+    arr = np.asarray(x, dtype=float)
+    if arr.size == 0:
+        return None
+    if arr.ndim != 3 or arr.shape[1:] != (n, 2):
+        raise ValueError(f"{name} must have shape (T, {n}, 2), got {arr.shape}")
+    return arr
+
+
+def draw_arena(
+    ax: Axes,
+    params: ArenaParams,
+    p: ArrayLike,
+    goals: ArrayLike,
+    starts: ArrayLike | None = None,
+    trails: ArrayLike | None = None,
+    future: ArrayLike | None = None,
+    title: str | None = None,
+) -> Axes:
+    """Draw the arena circle, the agents to scale, their goals, starts and paths on ``ax``.
+
+    Args:
+        ax: matplotlib axes (cleared first).
+        params: arena parameters (R0, r0).
+        p: current positions, shape (N, 2).
+        goals: goals, shape (N, 2), drawn as x markers.
+        starts: start positions, shape (N, 2), drawn as small hollow circles.
+        trails: past paths, solid lines: shape (T, N, 2) or a list of T (N, 2) snapshots.
+        future: future paths, dashed, same format.
+        title: axes title.
+
+    Returns:
+        ax.
+    """
+    p = np.asarray(p, dtype=float)
+    if p.ndim != 2 or p.shape[1] != 2:
+        raise ValueError(f"p must have shape (N, 2), got {p.shape}")
+    n = p.shape[0]
+    goals = np.asarray(goals, dtype=float)
+    if goals.shape != (n, 2):
+        raise ValueError(f"goals must have shape ({n}, 2), got {goals.shape}")
+    R0, r0 = params.arena_radius, params.agent_radius
+    ax.clear()
+    ax.add_patch(Circle((0.0, 0.0), R0, fill=False, color="black", lw=1.5, zorder=1))
+    trail_paths = _as_paths(trails, n, "trails")
+    future_paths = _as_paths(future, n, "future")
+    if starts is not None:
+        starts = np.asarray(starts, dtype=float)
+        if starts.shape != (n, 2):
+            raise ValueError(f"starts must have shape ({n}, 2), got {starts.shape}")
+    for i in range(n):
+        c = agent_color(i)
+        if trail_paths is not None and len(trail_paths) > 1:
+            ax.plot(trail_paths[:, i, 0], trail_paths[:, i, 1], "-", color=c, lw=1.2, zorder=2)
+        if future_paths is not None and len(future_paths) > 1:
+            ax.plot(future_paths[:, i, 0], future_paths[:, i, 1], "--", color=c, lw=1.0, zorder=2)
+        if starts is not None:
+            ax.plot(*starts[i], "o", mfc="none", mec=c, ms=5, zorder=3)
+        ax.plot(*goals[i], "x", color=c, ms=8, mew=2, zorder=3)
+        ax.add_patch(Circle(tuple(p[i]), r0, fc=(*c[:3], 0.35), ec=c, lw=1.5, zorder=4))
+        ax.text(p[i, 0], p[i, 1], str(i), ha="center", va="center", fontsize=8, zorder=5)
+    lim = 1.05 * R0
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def _new_agg_figure() -> tuple[Figure, FigureCanvasAgg]:
+    fig = Figure(figsize=_FIGSIZE, dpi=_DPI)
+    canvas = FigureCanvasAgg(fig)
+    return fig, canvas
+
+
+def _canvas_rgb(canvas: FigureCanvasAgg) -> NDArray[np.uint8]:
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def _interactive_backend() -> bool:
+    """True when pyplot's backend can open windows."""
+    import matplotlib.pyplot as plt  # noqa: F401  (resolves the backend)
+
+    backend = matplotlib.get_backend().lower()
+    try:
+        from matplotlib.backends import BackendFilter, backend_registry
+
+        non_interactive = set(backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE))
+    except ImportError:  # matplotlib < 3.9
+        from matplotlib import rcsetup
+
+        non_interactive = set(rcsetup.non_interactive_bk)
+    return backend not in non_interactive and "inline" not in backend
+
+
+class ArenaRenderer:
+    """The env's drawing surface: an Agg figure for frames, a pyplot window for ``human``."""
+
+    def __init__(self, params: ArenaParams, human: bool = False) -> None:
+        self.params = params
+        self.human = human
+        self._fig: Any = None
+        self._canvas: Any = None
+        self._ax: Any = None
+        self._plt: Any = None
+        self._headless = False
+
+    def _draw(self, p, goals, starts, trails, title) -> None:
+        draw_arena(self._ax, self.params, p, goals, starts, trails or None, None, title)
+
+    def frame(self, p, goals, starts, trails, title=None) -> NDArray[np.uint8]:
+        """Draw and return a uint8 (H, W, 3) RGB frame."""
+        if self._fig is None:
+            self._fig, self._canvas = _new_agg_figure()
+            self._ax = self._fig.add_subplot(111)
+        self._draw(p, goals, starts, trails, title)
+        return _canvas_rgb(self._canvas)
+
+    def show(self, p, goals, starts, trails, title=None, fps: float = 20.0) -> bool:
+        """Draw in a pyplot window; False (and no drawing) when there is no display."""
+        if self._headless:
+            return False
+        if self._fig is None:
+            if not _interactive_backend():
+                self._headless = True
+                return False
+            import matplotlib.pyplot as plt
+
+            self._plt = plt
+            self._fig = plt.figure(figsize=_FIGSIZE, dpi=_DPI)
+            self._ax = self._fig.add_subplot(111)
+            plt.ion()
+        self._draw(p, goals, starts, trails, title)
+        self._fig.canvas.draw_idle()
+        self._plt.pause(1.0 / fps)
+        return True
+
+    def close(self) -> None:
+        if self._plt is not None and self._fig is not None:
+            self._plt.close(self._fig)
+        self._fig = self._canvas = self._ax = self._plt = None
+
+
+def save_animation(
+    trajectory: ArrayLike,
+    goals: ArrayLike,
+    starts: ArrayLike | None,
+    params: ArenaParams,
+    path: str | Path,
+    fps: int = 20,
+    stride: int = 1,
+    show_future: bool = True,
+) -> Path:
+    """Write an animation of a trajectory: a GIF (PillowWriter), or an MP4 when ``path`` ends
+    in ``.mp4`` and ffmpeg is installed.
+
+    Args:
+        trajectory: positions over time, shape (T, N, 2) (T >= 1).
+        goals: goals, shape (N, 2).
+        starts: starts, shape (N, 2), or None (then ``trajectory[0]``).
+        params: arena parameters (R0, r0, dt for the time stamps).
+        path: output file, ``.gif`` or ``.mp4``.
+        fps: frames per second of the file.
+        stride: draw every ``stride``-th step (the last step is always drawn).
+        show_future: also draw each agent's future path dashed (the paper's Fig. 1).
+
+    Returns:
+        The path written.
+    """
+    from matplotlib.animation import FFMpegWriter, PillowWriter
+
+    traj = np.asarray(trajectory, dtype=float)
+    if traj.ndim != 3 or traj.shape[2] != 2 or traj.shape[0] < 1:
+        raise ValueError(f"trajectory must have shape (T, N, 2) with T >= 1, got {traj.shape}")
+    if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+    if not (isinstance(fps, (int, float)) and fps > 0):
+        raise ValueError(f"fps must be > 0, got {fps!r}")
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        writer: Any = PillowWriter(fps=fps)
+    elif suffix == ".mp4":
+        if shutil.which("ffmpeg") is None:
+            raise ValueError(
+                f"cannot write {path}: MP4 needs ffmpeg, which is not on PATH; "
+                "install ffmpeg or use a .gif path"
+            )
+        writer = FFMpegWriter(fps=fps)
+    else:
+        raise ValueError(f"path must end in .gif or .mp4, got {str(path)!r}")
+    starts = traj[0] if starts is None else starts
+    T = traj.shape[0]
+    frames = list(range(0, T, stride))
+    if frames[-1] != T - 1:
+        frames.append(T - 1)
+    fig, _canvas = _new_agg_figure()
+    ax = fig.add_subplot(111)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with writer.saving(fig, str(path), dpi=_DPI):
+        for k in frames:
+            draw_arena(
+                ax,
+                params,
+                traj[k],
+                goals,
+                starts,
+                trails=traj[: k + 1],
+                future=traj[k:] if show_future else None,
+                title=f"t = {k * params.dt:.2f} s",
+            )
+            writer.grab_frame()
+    return path
