@@ -42,6 +42,7 @@ class TrialResult:
         steps: samples simulated.
         n_infeasible_steps: samples at which at least one agent's QP was infeasible.
         n_least_infeasible: agent-samples that applied a least-infeasible or braking control.
+        infeasible_per_agent: per agent, the number of samples its QP was infeasible.
         collided: h_min < 0.
         n_clipped: agent-samples whose control exceeded ``max_accel`` and was clipped.
         max_accel_used: largest |u| component the filter asked for.
@@ -58,6 +59,7 @@ class TrialResult:
     steps: int
     n_infeasible_steps: int = 0
     n_least_infeasible: int = 0
+    infeasible_per_agent: list[int] = field(default_factory=list)
     collided: bool = False
     n_clipped: int = 0
     max_accel_used: float = 0.0
@@ -151,6 +153,7 @@ def run_trial(
     t_goal = np.full(n, np.nan)
     path = np.zeros(n)
     n_inf_steps = n_li = n_clip = 0
+    inf_agent = np.zeros(n, dtype=int)
     u_max_used = slack_max = 0.0
     any_inf = False
     converge_time: float | None = None
@@ -170,6 +173,7 @@ def run_trial(
         if res.infeasible.any():
             any_inf = True
             n_inf_steps += 1
+            inf_agent += res.infeasible
         n_li += int(np.count_nonzero(res.status >= LEAST_INFEASIBLE))
         u_max_used = max(u_max_used, float(np.max(np.abs(res.u))))
         slack_max = max(slack_max, float(np.max(res.wall_slack)))
@@ -195,6 +199,7 @@ def run_trial(
         steps=k,
         n_infeasible_steps=n_inf_steps,
         n_least_infeasible=n_li,
+        infeasible_per_agent=inf_agent.tolist(),
         collided=h_min < 0.0,
         n_clipped=n_clip,
         max_accel_used=u_max_used,

@@ -207,3 +207,44 @@ def sample_trials(
     return [
         sample_scenario(np.random.default_rng(s), params, n_agents, method) for s in seqs
     ]
+
+
+# ----- the paper's named scenarios ------------------------------------------------------------
+def fig4_df_crossing() -> Scenario:
+    """Paper Fig. 4: two agents crossing paths at right angles (slightly off centre).
+
+    Under the Decentralized Follower both agents brake, then both optimistically accelerate and
+    collide (h_min ~ -1 with the paper's parameters); Centralized and PCCA stay safe.
+    """
+    return Scenario(
+        starts=np.array([[-8.0, 0.0], [-0.5, -8.0]]),
+        goals=np.array([[8.0, 0.0], [0.5, 8.0]]),
+        name="fig4",
+    )
+
+
+def fig5_dr_stationary() -> Scenario:
+    """Paper Fig. 5: two agents pass a stationary one (agent 0, start = goal = origin) from
+    opposite directions. Under the Decentralized Reciprocal the middle agent's QP turns
+    infeasible; its expected half of the avoidance never comes and collisions follow.
+    Centralized and PCCA stay safe.
+    """
+    return Scenario(
+        starts=np.array([[0.0, 0.0], [-8.0, 0.5], [8.0, -0.5]]),
+        goals=np.array([[0.0, 0.0], [8.0, 0.5], [-8.0, -0.5]]),
+        name="fig5",
+    )
+
+
+#: the paper's named scenarios by name
+NAMED_SCENARIOS = {"fig4": fig4_df_crossing, "fig5": fig5_dr_stationary}
+
+
+def named_scenario(name: str) -> Scenario:
+    """A named scenario (``"fig4"``, ``"fig5"``); unknown names raise a ValueError listing them."""
+    try:
+        return NAMED_SCENARIOS[name]()
+    except KeyError:
+        raise ValueError(
+            f"unknown scenario {name!r}; known scenarios: {', '.join(NAMED_SCENARIOS)}"
+        ) from None
