@@ -75,11 +75,10 @@ class WallTerms:
 
 def pair_terms(p: FloatArray, v: FloatArray, r_sq: float, l0: float, l1: float) -> PairTerms:
     """a_ij, b_ij (eq. h_constr) for all pairs i < j; p, v of shape (n_agents, 2)."""
-    n = p.shape[0]
-    iu, ju = pair_index(n)
-    D = difference_matrix(n)
-    xi = D @ p  # xi_ij = p_i - p_j
-    vij = D @ v  # v_ij = v_i - v_j
+    iu, ju = pair_index(p.shape[0])
+    # (index differences, not D @ p: BLAS calls on tiny arrays cost more than they compute)
+    xi = p[iu] - p[ju]  # xi_ij = p_i - p_j
+    vij = v[iu] - v[ju]  # v_ij = v_i - v_j
     xx = (xi * xi).sum(axis=1)
     xv = (xi * vij).sum(axis=1)
     vv = (vij * vij).sum(axis=1)
@@ -100,7 +99,8 @@ def wall_terms(p: FloatArray, v: FloatArray, wall_radius: float, l0: float, l1: 
 
 def pair_h(p: FloatArray, r_sq: float) -> FloatArray:
     """h_ij = |p_i - p_j|^2 - r^2 for all pairs i < j, shape (P,)."""
-    xi = difference_matrix(p.shape[0]) @ p
+    iu, ju = pair_index(p.shape[0])
+    xi = p[iu] - p[ju]
     return (xi * xi).sum(axis=1) - r_sq
 
 

@@ -175,8 +175,8 @@ def run_trial(
             n_inf_steps += 1
             inf_agent += res.infeasible
         n_li += int(np.count_nonzero(res.status >= LEAST_INFEASIBLE))
-        u_max_used = max(u_max_used, float(np.max(np.abs(res.u))))
-        slack_max = max(slack_max, float(np.max(res.wall_slack)))
+        u_max_used = max(u_max_used, float(np.abs(res.u).max()))
+        slack_max = max(slack_max, float(res.wall_slack.max()))
         u, nc = clip_accel(res.u, umax)
         n_clip += nc
         p_next, v = zoh_step(p, v, u, dt)
@@ -184,7 +184,7 @@ def run_trial(
         p = p_next
         a_prev = u
         if n > 1:
-            h_min = min(h_min, float(np.min(pair_h(p, true_r_sq))))
+            h_min = min(h_min, float(pair_h(p, true_r_sq).min()))
         k += 1
         if record:
             ps.append(p)

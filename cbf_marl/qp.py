@@ -64,10 +64,16 @@ class Solution:
         return self.status == "optimal" and self.x is not None
 
 
+_UB: dict[int, FloatArray] = {}
+
+
 def _solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> Solution:
     import daqp
 
-    ub = np.full(lb.shape[0], _INF)
+    m = lb.shape[0]
+    ub = _UB.get(m)
+    if ub is None:
+        ub = _UB[m] = np.full(m, _INF)
     try:
         x, _fval, exitflag, info = daqp.solve(H, f, A, ub, lb)
     except Exception as exc:  # noqa: BLE001 - backend errors must not leak

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,8 +32,7 @@ BRAKE = 3  #: the solver failed twice: proportional braking u_i = -lambda1 v_i (
 STATUS_NAMES = {NOMINAL: "nominal", QP: "qp", LEAST_INFEASIBLE: "least_infeasible", BRAKE: "brake"}
 
 
-@dataclass(frozen=True)
-class PublicState:
+class PublicState(NamedTuple):
     """What every agent observes at a sample.
 
     Attributes:
@@ -54,8 +53,7 @@ class PublicState:
         return int(self.p.shape[0])
 
 
-@dataclass(frozen=True)
-class LocalObservation:
+class LocalObservation(NamedTuple):
     """All a decentralized agent i may use: public information and its own nominal control.
 
     Attributes:
@@ -209,7 +207,7 @@ class DecentralizedFilter(SafetyFilter):
         pairs, wall = self.terms(state)
         res = FilterResult.empty(state.n_agents)
         for i, agent in enumerate(self.agents):
-            obs = LocalObservation(i, state, pairs, wall, u_nom[i].copy())
+            obs = LocalObservation(i, state, pairs, wall, u_nom[i].copy())  # u_0i only
             u_i, st, inf, viol, slack = agent.act(obs)
             res.u[i] = u_i
             res.status[i] = st
@@ -229,9 +227,10 @@ class JointLayout:
     """
 
     def __init__(self, n: int, wall_agents: NDArray[np.intp], rho: float) -> None:
-        from cbf_marl.barriers import difference_matrix
+        from cbf_marl.barriers import difference_matrix, pair_index
 
         wa = np.asarray(wall_agents, dtype=np.intp)
+        self.iu, self.ju = pair_index(n)
         W = wa.size
         self.n, self.wall_agents, self.W = n, wa, W
         self.D = difference_matrix(n)  # (P, n)
@@ -290,13 +289,14 @@ class JointQP:
         n, P, wa = L.n, L.P, L.wall_agents
         b = pairs.b
         lb = self.lb
-        lb[:P] = -pairs.a - (b * (L.D @ c)).sum(axis=1)
+        iu, ju = L.iu, L.ju
+        lb[:P] = -pairs.a - (b * (c[iu] - c[ju])).sum(axis=1)
         bw = wall.b[wa]
         if L.W:
             lb[P:] = -wall.a[wa] - (bw * cw[wa]).sum(axis=1)
         # rows at the unconstrained optimum z = zref, s = 0: all satisfied -> it is the solution
         slack = np.zeros(n)
-        ok = ((b * (L.D @ zref)).sum(axis=1) >= lb[:P]).all()
+        ok = ((b * (zref[iu] - zref[ju])).sum(axis=1) >= lb[:P]).all()
         if ok and L.W:
             ok = ((bw * zref[wa]).sum(axis=1) >= lb[P:]).all()
         if ok:

@@ -57,7 +57,8 @@ class HostOnlyAgent(LocalAgent):
         b = obs.pairs.b[self.k] * self.sign[:, None]
         aw, bw = obs.wall.a[i], obs.wall.b[i]
         # nominal safe for this agent's own constraints: it is the QP's solution
-        if (a.size == 0 or np.min(a + b @ u0) >= 0.0) and aw + bw @ u0 >= 0.0:
+        bu0 = b[:, 0] * u0[0] + b[:, 1] * u0[1]  # (no BLAS for tiny products)
+        if (a.size == 0 or (a + bu0).min() >= 0.0) and aw + bw[0] * u0[0] + bw[1] * u0[1] >= 0.0:
             return u0, NOMINAL, False, 0.0, 0.0
         m = self.k.size
         self.A[:m, :2] = b

@@ -57,6 +57,10 @@ class LQR:
         self.K = lqr_gain(self.params.lqr_q, self.params.lqr_r)
         self._kp = self.K[:, :2]
         self._kv = self.K[:, 2:]
+        # Q = q I, R = r I give K = [k_p I, k_v I]: scalar gains avoid BLAS on tiny arrays
+        kp, kv = self._kp[0, 0], self._kv[0, 0]
+        scalar = np.allclose(self._kp, kp * np.eye(2)) and np.allclose(self._kv, kv * np.eye(2))
+        self._scalar = (float(kp), float(kv)) if scalar else None
         self.goals: FloatArray | None = None
 
     def reset(self, goals: FloatArray) -> None:
@@ -65,7 +69,10 @@ class LQR:
     def __call__(self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None) -> FloatArray:
         if self.goals is None:
             raise RuntimeError("LQR.reset(goals) must be called before use")
-        # u0_i = -K [p_i - g_i; v_i]; K is block-diagonal per axis so this is a row operation
+        # u0_i = -K [p_i - g_i; v_i]
+        if self._scalar is not None:
+            kp, kv = self._scalar
+            return -kp * (p - self.goals) - kv * v
         return -(p - self.goals) @ self._kp.T - v @ self._kv.T
 
 
