@@ -1,0 +1,56 @@
+"""The paper's LQR nominal controller (Sec. V: Q = 0.2 I4, R = I2)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cbf_marl.envs.arena import ArenaEnv
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies.nominal import LQR, NominalController, lqr_gain
+from cbf_marl.scenarios import Scenario
+
+
+@pytest.mark.parametrize(("q", "r"), [(0.2, 1.0), (1.0, 1.0), (3.0, 0.5), (0.01, 2.0)])
+def test_gain_matches_closed_form(q, r):
+    K = lqr_gain(q, r)
+    assert K.shape == (2, 4)
+    kp = math.sqrt(q / r)
+    kv = math.sqrt(q / r + 2 * math.sqrt(q / r))
+    expected = np.array([[kp, 0.0, kv, 0.0], [0.0, kp, 0.0, kv]])
+    np.testing.assert_allclose(K, expected, rtol=1e-8, atol=1e-10)
+
+
+def test_controller_output():
+    lqr = LQR()
+    assert isinstance(lqr, NominalController)
+    with pytest.raises(RuntimeError, match="reset"):
+        lqr(np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)))
+    lqr.reset(np.array([[1.0, 2.0], [0.0, 0.0]]))
+    p = np.array([[0.0, 0.0], [3.0, -1.0]])
+    v = np.array([[0.5, 0.0], [0.0, 1.0]])
+    u = lqr(p, v, np.zeros((2, 2)))
+    np.testing.assert_allclose(u, -(p - lqr.goals) @ lqr.K[:, :2].T - v @ lqr.K[:, 2:].T)
+    np.testing.assert_allclose(lqr(lqr.goals, np.zeros((2, 2))), 0.0)
+
+
+def test_lone_agent_converges_in_the_env():
+    params = ArenaParams(n_agents=1)
+    sc = Scenario(starts=[[-5.0, 3.0]], goals=[[5.0, 3.0]])  # 10 units away
+    env = ArenaEnv(params, scenario=sc)
+    env.reset()
+    lqr = LQR(params)
+    lqr.reset(env.goals)
+    terminated = truncated = False
+    while not (terminated or truncated):
+        _, _, terminated, truncated = env.step_accelerations(
+            lqr(env.p, env.v, env.a_prev), observe=False
+        )
+    assert terminated and not truncated
+    assert np.linalg.norm(env.p[0] - env.goals[0]) < params.goal_pos_tol
+    assert np.linalg.norm(env.v[0]) < params.goal_vel_tol
+    # a critically damped-ish axis with poles near -0.67: about 10 s from 10 units
+    assert 5.0 < env.time < 20.0
+    assert env.accel_clipped[0] == 0
