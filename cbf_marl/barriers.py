@@ -32,7 +32,7 @@ IntArray = NDArray[np.intp]
 
 @lru_cache(maxsize=64)
 def pair_index(n_agents: int) -> tuple[IntArray, IntArray]:
-    """Indices (i, j), i < j, of all unordered agent pairs, each shape (n_agents (n_agents-1)/2,)."""
+    """Indices (i, j), i < j, of all agent pairs; each of shape (N (N - 1) / 2,)."""
     iu, ju = np.triu_indices(n_agents, 1)
     iu.setflags(write=False)
     ju.setflags(write=False)

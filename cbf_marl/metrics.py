@@ -11,7 +11,9 @@ from cbf_marl.params import ArenaParams
 FloatArray = NDArray[np.float64]
 
 
-def agents_converged(p: FloatArray, v: FloatArray, goals: FloatArray, params: ArenaParams) -> NDArray[np.bool_]:
+def agents_converged(
+    p: FloatArray, v: FloatArray, goals: FloatArray, params: ArenaParams
+) -> NDArray[np.bool_]:
     """Per agent: within ``goal_pos_tol`` of its goal and slower than ``goal_vel_tol``."""
     dp = p - goals
     pos_ok = np.einsum("ij,ij->i", dp, dp) < params.goal_pos_tol**2

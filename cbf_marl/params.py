@@ -59,8 +59,18 @@ class ArenaParams:
                 if not math.isfinite(v):
                     raise ValueError(f"{f.name} must be finite, got {v!r}")
         positive = (
-            "agent_radius", "arena_radius", "dt", "horizon", "l0", "l1", "lqr_q", "lqr_r",
-            "goal_pos_tol", "goal_vel_tol", "wall_weight", "max_accel",
+            "agent_radius",
+            "arena_radius",
+            "dt",
+            "horizon",
+            "l0",
+            "l1",
+            "lqr_q",
+            "lqr_r",
+            "goal_pos_tol",
+            "goal_vel_tol",
+            "wall_weight",
+            "max_accel",
         )
         for name in positive:
             if getattr(self, name) <= 0:

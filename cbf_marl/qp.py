@@ -26,8 +26,8 @@ used as cross-checks.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -85,13 +85,21 @@ def _solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> 
     return Solution(None, f"failed: daqp exitflag {exitflag}", int(info.get("iterations", -1)))
 
 
-def _qpsolvers_raw(name: str) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
+#: extra settings per qpsolvers backend: high accuracy, as these are used as references
+_QPSOLVERS_SETTINGS: dict[str, dict[str, float]] = {
+    "clarabel": {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11},
+}
+
+
+def _qpsolvers_raw(
+    name: str,
+) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
     def _solve(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> Solution:
         import qpsolvers
 
         problem = qpsolvers.Problem(H, f, G=-A, h=-lb)
         try:
-            sol = qpsolvers.solve_problem(problem, solver=name)
+            sol = qpsolvers.solve_problem(problem, solver=name, **_QPSOLVERS_SETTINGS.get(name, {}))
         except Exception as exc:  # noqa: BLE001 - backend errors must not leak
             return Solution(None, f"failed: {exc}")
         if sol.found and sol.x is not None and np.all(np.isfinite(sol.x)):
@@ -101,7 +109,9 @@ def _qpsolvers_raw(name: str) -> Callable[[FloatArray, FloatArray, FloatArray, F
     return _solve
 
 
-def _qpsolvers_backend(name: str) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
+def _qpsolvers_backend(
+    name: str,
+) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
     raw = _qpsolvers_raw(name)
 
     def _solve(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> Solution:
@@ -130,7 +140,9 @@ def available_solvers() -> list[str]:
     return sorted(set(SOLVERS) | set(qpsolvers.available_solvers))
 
 
-def get_backend(solver: str) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
+def get_backend(
+    solver: str,
+) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
     """The backend function for ``solver``; raises UnknownSolverError listing the known names."""
     if solver in SOLVERS:
         return SOLVERS[solver]
@@ -140,12 +152,12 @@ def get_backend(solver: str) -> Callable[[FloatArray, FloatArray, FloatArray, Fl
         backend = _qpsolvers_backend(solver)
         SOLVERS[solver] = backend
         return backend
-    raise UnknownSolverError(
-        f"solver must be one of {available_solvers()}, got {solver!r}"
-    )
+    raise UnknownSolverError(f"solver must be one of {available_solvers()}, got {solver!r}")
 
 
-def solve(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray, solver: str = "daqp") -> Solution:
+def solve(
+    H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray, solver: str = "daqp"
+) -> Solution:
     """Solve min 1/2 z'Hz + f'z s.t. A z >= lb with the named solver.
 
     Args:

@@ -83,7 +83,8 @@ class Scenario:
             if i >= 0:
                 dist = float(np.linalg.norm(pts[i] - pts[j]))
                 raise ValueError(
-                    f"{name}: agents {i} and {j} overlap (centre distance {dist:.3g} < 2 r0 = {d:g})"
+                    f"{name}: agents {i} and {j} overlap "
+                    f"(centre distance {dist:.3g} < 2 r0 = {d:g})"
                 )
         return self
 
@@ -204,9 +205,7 @@ def sample_trials(
     if n_trials < 0:
         raise ValueError(f"n_trials must be >= 0, got {n_trials!r}")
     seqs = np.random.SeedSequence(seed).spawn(n_trials)
-    return [
-        sample_scenario(np.random.default_rng(s), params, n_agents, method) for s in seqs
-    ]
+    return [sample_scenario(np.random.default_rng(s), params, n_agents, method) for s in seqs]
 
 
 # ----- the paper's named scenarios ------------------------------------------------------------

@@ -30,7 +30,9 @@ from cbf_marl.policies.base import (
 
 
 class CCS2Agent(LocalAgent):
-    def __init__(self, i: int, n_agents: int, params: ArenaParams, solver: str, layout: JointLayout):
+    def __init__(
+        self, i: int, n_agents: int, params: ArenaParams, solver: str, layout: JointLayout
+    ):
         super().__init__(i, n_agents, params, solver)
         self.qp = JointQP(layout, solver)
         self.zref = np.zeros((n_agents, 2))
@@ -56,7 +58,9 @@ class CCS2(DecentralizedFilter):
     display_name = "CCS2"
     equation = "rQPccs"
 
-    def __init__(self, params: ArenaParams | None = None, solver: str = "daqp", others_wall: bool = True):
+    def __init__(
+        self, params: ArenaParams | None = None, solver: str = "daqp", others_wall: bool = True
+    ):
         super().__init__(params, solver)
         self.others_wall = bool(others_wall)
 

@@ -71,7 +71,13 @@ class HostOnlyAgent(LocalAgent):
             return sol.x[:2].copy(), QP, False, 0.0, max(float(sol.x[2]), 0.0)
         sol2, viol = solve_least_infeasible(self.H, self.f, self.A, self.lb, self.solver, self.hard)
         if sol2.found:
-            return sol2.x[:2].copy(), LEAST_INFEASIBLE, viol > 1e-6, viol, max(float(sol2.x[2]), 0.0)
+            return (
+                sol2.x[:2].copy(),
+                LEAST_INFEASIBLE,
+                viol > 1e-6,
+                viol,
+                max(float(sol2.x[2]), 0.0),
+            )
         v_i = obs.state.v[i]
         return -self.params.lambda1 * v_i, BRAKE, True, float("inf"), 0.0
 

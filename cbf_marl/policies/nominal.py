@@ -66,7 +66,9 @@ class LQR:
     def reset(self, goals: FloatArray) -> None:
         self.goals = np.array(goals, dtype=float)
 
-    def __call__(self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None) -> FloatArray:
+    def __call__(
+        self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None
+    ) -> FloatArray:
         if self.goals is None:
             raise RuntimeError("LQR.reset(goals) must be called before use")
         # u0_i = -K [p_i - g_i; v_i]
@@ -76,7 +78,9 @@ class LQR:
         return -(p - self.goals) @ self._kp.T - v @ self._kv.T
 
 
-def make_nominal(spec: str | NominalController, params: ArenaParams | None = None) -> NominalController:
+def make_nominal(
+    spec: str | NominalController, params: ArenaParams | None = None
+) -> NominalController:
     """A nominal controller from a spec: ``"lqr"``, ``"rl:PATH"`` (SB3 model zip), or an object.
 
     An object is returned as is (it must have ``reset(goals)`` and ``__call__(p, v, a_prev)``).

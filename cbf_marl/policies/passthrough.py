@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from cbf_marl.policies.base import (
     NOMINAL,
     DecentralizedFilter,

@@ -78,7 +78,12 @@ class PCCAAgent(LocalAgent):
         self.k += 1
         self.zref[i] = obs.u0_i
         z, slack, status, infeasible, viol = self.qp.solve(
-            obs.pairs, obs.wall, self.zref, self.w_hat, self.w_hat, self.params.lambda1,
+            obs.pairs,
+            obs.wall,
+            self.zref,
+            self.w_hat,
+            self.w_hat,
+            self.params.lambda1,
             obs.state.v,
         )
         if status == BRAKE:
@@ -116,7 +121,12 @@ class PCCA(DecentralizedFilter):
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
         return PCCAAgent(
-            i, n_agents, self.params, self.solver, self.lowpass_tau, self.lowpass_init,
+            i,
+            n_agents,
+            self.params,
+            self.solver,
+            self.lowpass_tau,
+            self.lowpass_init,
             self.layout(i, n_agents),
         )
 
