@@ -446,20 +446,12 @@ class ArenaEnv(ParallelEnv):
             self.render()
         return obs, rewards, terminated, truncated
 
-    def step(
-        self, actions: dict[str, Any]
-    ) -> tuple[
-        dict[str, NDArray[np.float32]],
-        dict[str, float],
-        dict[str, bool],
-        dict[str, bool],
-        dict[str, dict[str, Any]],
-    ]:
-        """Step every live agent; ``actions`` maps each agent name to its acceleration (2,)."""
-        if not self._started:
-            raise RuntimeError("call reset() before step()")
-        if not self.agents:
-            raise RuntimeError("the episode is over (all agents are done); call reset()")
+    def actions_to_array(self, actions: dict[str, Any]) -> FloatArray:
+        """Validate an actions dict (agent name -> (2,) acceleration) into an (N, 2) array.
+
+        Raises ValueError naming unknown or missing agents and malformed actions; values are
+        not clipped here (``step_accelerations`` does that).
+        """
         if not isinstance(actions, dict):
             raise ValueError(
                 f"actions must be a dict of agent name -> (2,) array, got {type(actions).__name__}"
@@ -486,6 +478,23 @@ class ArenaEnv(ParallelEnv):
             if arr.shape != (2,):
                 raise ValueError(f"action of {name} must have shape (2,), got {arr.shape}")
             u[i] = arr
+        return u
+
+    def step(
+        self, actions: dict[str, Any]
+    ) -> tuple[
+        dict[str, NDArray[np.float32]],
+        dict[str, float],
+        dict[str, bool],
+        dict[str, bool],
+        dict[str, dict[str, Any]],
+    ]:
+        """Step every live agent; ``actions`` maps each agent name to its acceleration (2,)."""
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError("the episode is over (all agents are done); call reset()")
+        u = self.actions_to_array(actions)
         obs, rewards, terminated, truncated = self.step_accelerations(u)
         names = self.possible_agents
         observations = dict(zip(names, obs, strict=True))

@@ -1,0 +1,107 @@
+"""The safety shield: any nominal controller -> a CBF filter -> the arena.
+
+:class:`SafetyShield` is a PettingZoo ParallelEnv wrapper. The caller (an RL policy, the LQR, a
+person) gives every agent's *nominal* acceleration; the shield applies the chosen filter of
+:mod:`cbf_marl.policies` and steps the wrapped arena with the safe accelerations. Each
+``infos[agent]["filter"]`` then carries the filter's diagnostics for that agent:
+
+| key          | meaning                                                              |
+|--------------|----------------------------------------------------------------------|
+| status       | "nominal" (no QP needed), "qp", "least_infeasible" or "brake"       |
+| infeasible   | the agent's QP was infeasible at this step                           |
+| violation    | largest constraint violation of the applied least-infeasible point   |
+| wall_slack   | the agent's arena-wall slack s_i                                     |
+| u_nominal    | the nominal acceleration it was given, (2,)                          |
+| u_safe       | the acceleration the filter chose (before the env's ±max_accel clip) |
+| n_infeasible | samples so far this episode at which its QP was infeasible           |
+
+Example::
+
+    from cbf_marl.shield import shielded_env
+    env = shielded_env("pcca", n_agents=5)
+    obs, infos = env.reset(seed=0)
+    while env.agents:
+        actions = {a: my_policy(obs[a]) for a in env.agents}
+        obs, rew, term, trunc, infos = env.step(actions)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+from cbf_marl.envs.arena import ArenaEnv
+from cbf_marl.envs.arena import parallel_env as arena_parallel_env
+from cbf_marl.policies import PublicState, SafetyFilter, make_policy
+from cbf_marl.policies.base import FilterResult
+
+
+class SafetyShield(BaseParallelWrapper):
+    """Wraps an :class:`ArenaEnv` so that every step goes through a CBF safety filter.
+
+    Args:
+        env: the arena (``cbf_marl.arena_v0.parallel_env(...)``), possibly wrapped.
+        policy: a policy registry key (``"centralized"``, ``"pcca"``, ...) or a SafetyFilter;
+            ``"none"`` passes the nominal through (diagnostics still reported).
+        **policy_options: passed to the policy (e.g. ``lowpass_tau=0.1``).
+    """
+
+    def __init__(self, env: Any, policy: str | SafetyFilter = "centralized", **policy_options: Any):
+        base = getattr(env, "unwrapped", env)
+        if not isinstance(base, ArenaEnv):
+            raise ValueError(f"env must be a cbf_marl arena env, got {type(base).__name__}")
+        super().__init__(env)
+        self.arena: ArenaEnv = base
+        if isinstance(policy, SafetyFilter):
+            if policy_options:
+                raise ValueError("policy_options are only accepted with a policy name")
+            self.filter = policy
+        else:
+            self.filter = make_policy(policy, base.params, **policy_options)
+        self.last_result: FilterResult | None = None
+        self._n_inf = np.zeros(base.n, dtype=int)
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):  # type: ignore[override]
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self.filter.reset(self.arena.n)
+        self._n_inf = np.zeros(self.arena.n, dtype=int)
+        self.last_result = None
+        return obs, infos
+
+    def filter_actions(self, u_nom: np.ndarray) -> FilterResult:
+        """The filter's answer for nominal accelerations ``u_nom`` (N, 2) at the current state."""
+        a = self.arena
+        return self.filter(PublicState(a.p, a.v, a.a_prev, a.num_steps), u_nom)
+
+    def step(self, actions: dict[str, Any]):  # type: ignore[override]
+        a = self.arena
+        if not a.agents:
+            raise RuntimeError("the episode is over (all agents are done); call reset()")
+        u_nom = a.actions_to_array(actions)
+        if not np.all(np.isfinite(u_nom)):
+            bad = [a.possible_agents[i] for i in np.flatnonzero(~np.isfinite(u_nom).all(1))]
+            raise ValueError(f"nominal actions of {bad} are not finite (NaN or inf)")
+        res = self.filter_actions(u_nom)
+        self.last_result = res
+        self._n_inf += res.infeasible
+        names = a.possible_agents
+        obs, rew, term, trunc, infos = self.env.step(dict(zip(names, res.u, strict=True)))
+        for i, name in enumerate(names):
+            d = res.info(i)
+            d["u_nominal"] = u_nom[i].copy()
+            d["u_safe"] = res.u[i].copy()
+            d["n_infeasible"] = int(self._n_inf[i])
+            infos[name]["filter"] = d
+        return obs, rew, term, trunc, infos
+
+
+def shielded_env(
+    policy: str | SafetyFilter = "centralized",
+    *,
+    policy_options: dict[str, Any] | None = None,
+    **env_kwargs: Any,
+) -> SafetyShield:
+    """``SafetyShield(arena_v0.parallel_env(**env_kwargs), policy, **policy_options)``."""
+    return SafetyShield(arena_parallel_env(**env_kwargs), policy, **(policy_options or {}))
