@@ -244,11 +244,14 @@ class JointLayout:
         self.hard = np.zeros(self.P + W, dtype=bool)
         self.hard[: self.P] = True
         self._filled_for: object = None
+        self.Au = self.A[:, : 2 * n]  # the rows' control columns (a view)
+        self.neg_a = np.zeros(self.P + W)
 
     def fill(self, pairs: PairTerms, wall: WallTerms) -> None:
         if self._filled_for is pairs:
             return
         n, P = self.n, self.P
+        self.neg_a = np.concatenate([-pairs.a, -wall.a[self.wall_agents]])
         # pair row k: +b_k on agent iu[k]'s columns, -b_k on ju[k]'s (eq. h_constr)
         self.A[:P, : 2 * n] = (self.D[:, :, None] * pairs.b[:, None, :]).reshape(P, 2 * n)
         if self.W:
@@ -287,23 +290,20 @@ class JointQP:
         """Returns (z (n,2), slack (n,) per agent, status, infeasible, violation)."""
         L = self.L
         n, P, wa = L.n, L.P, L.wall_agents
-        b = pairs.b
-        lb = self.lb
-        iu, ju = L.iu, L.ju
-        lb[:P] = -pairs.a - (b * (c[iu] - c[ju])).sum(axis=1)
-        bw = wall.b[wa]
-        if L.W:
-            lb[P:] = -wall.a[wa] - (bw * cw[wa]).sum(axis=1)
-        # rows at the unconstrained optimum z = zref, s = 0: all satisfied -> it is the solution
+        L.fill(pairs, wall)  # once per sample for all hosts sharing the layout
+        Au = L.Au
+        # lb = -a - (rows' b) . offsets; pair rows use c, wall rows cw
+        if cw is c:
+            lb = L.neg_a - Au @ c.ravel()
+        else:
+            lb = L.neg_a - np.concatenate([Au[:P] @ c.ravel(), Au[P:] @ cw.ravel()])
+        zr = zref.ravel()
         slack = np.zeros(n)
-        ok = ((b * (zref[iu] - zref[ju])).sum(axis=1) >= lb[:P]).all()
-        if ok and L.W:
-            ok = ((bw * zref[wa]).sum(axis=1) >= lb[P:]).all()
-        if ok:
+        # every row holds at the unconstrained optimum z = zref, s = 0: it is the solution
+        if (Au @ zr - lb).min() >= 0.0:
             return zref.copy(), slack, NOMINAL, False, 0.0
-        L.fill(pairs, wall)
         f = self.f
-        f[: 2 * n] = -zref.ravel()
+        f[: 2 * n] = -zr
         sol = self.backend(L.H, f, L.A, lb)
         if sol.found:
             z = sol.x

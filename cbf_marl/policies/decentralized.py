@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cbf_marl.barriers import PairTerms, WallTerms
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.base import (
     BRAKE,
@@ -29,23 +30,49 @@ from cbf_marl.policies.base import (
 from cbf_marl.qp import get_backend, solve_least_infeasible
 
 
+class HostOnlyRows:
+    """Every host's constraint rows at one sample, from public data only (shared by the hosts).
+
+    Row block of host i: ``A[i] u_i >= lb[i]`` with the m = N - 1 rows
+    ``b_ij u_i >= -gamma a_ij`` (b_ij = 2 xi_ij, signed for the host) and the wall row
+    ``b_w,i u_i (+ s_i) >= -a_w,i``. Rebuilt when handed a new PairTerms object.
+    """
+
+    def __init__(self, n_agents: int, gamma: float) -> None:
+        from cbf_marl.barriers import pair_index
+
+        iu, ju = pair_index(n_agents)
+        # K[i] = the pairs that involve i; sign +1 where i is the pair's first index
+        self.K = np.array(
+            [np.flatnonzero((iu == i) | (ju == i)) for i in range(n_agents)], dtype=np.intp
+        ).reshape(n_agents, n_agents - 1)
+        self.sign = np.where(iu[self.K] == np.arange(n_agents)[:, None], 1.0, -1.0)[:, :, None]
+        self.gamma = gamma
+        self.A = np.zeros((n_agents, n_agents, 2))
+        self.lb = np.zeros((n_agents, n_agents))
+        self._for: object = None
+
+    def update(self, pairs: PairTerms, wall: WallTerms) -> None:
+        if self._for is pairs:
+            return
+        m = self.K.shape[1]
+        self.A[:, :m] = pairs.b[self.K] * self.sign
+        self.A[:, m] = wall.b
+        self.lb[:, :m] = -self.gamma * pairs.a[self.K]
+        self.lb[:, m] = -wall.a
+        self._for = pairs
+
+
 class HostOnlyAgent(LocalAgent):
     """On-board QP of agent i with only its own control as decision variable."""
 
-    def __init__(self, i: int, n_agents: int, params: ArenaParams, solver: str, gamma: float):
+    def __init__(self, i: int, n_agents: int, params: ArenaParams, solver: str, rows: HostOnlyRows):
         super().__init__(i, n_agents, params, solver)
-        from cbf_marl.barriers import pair_index
-
-        self.gamma = gamma
-        iu, ju = pair_index(n_agents)
-        self.k = np.flatnonzero((iu == i) | (ju == i))  # pairs that involve i
-        # b_ij = 2 xi_ij = +b_k when i is the first index of pair k, -b_k otherwise
-        self.sign = np.where(iu[self.k] == i, 1.0, -1.0)
-        m = self.k.size
+        self.rows = rows
+        m = n_agents - 1
         self.H = np.diag([1.0, 1.0, params.wall_weight])
         self.A = np.zeros((m + 1, 3))
-        self.A[m, 2] = 1.0
-        self.lb = np.zeros(m + 1)
+        self.A[m, 2] = 1.0  # the wall slack
         self.f = np.zeros(3)
         self.hard = np.ones(m + 1, dtype=bool)
         self.hard[m] = False
@@ -53,33 +80,21 @@ class HostOnlyAgent(LocalAgent):
 
     def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
         i, u0 = self.i, obs.u0_i
-        a = self.gamma * obs.pairs.a[self.k]
-        b = obs.pairs.b[self.k] * self.sign[:, None]
-        aw, bw = obs.wall.a[i], obs.wall.b[i]
-        # nominal safe for this agent's own constraints: it is the QP's solution
-        bu0 = b[:, 0] * u0[0] + b[:, 1] * u0[1]  # (no BLAS for tiny products)
-        if (a.size == 0 or (a + bu0).min() >= 0.0) and aw + bw[0] * u0[0] + bw[1] * u0[1] >= 0.0:
+        self.rows.update(obs.pairs, obs.wall)
+        A2, lb = self.rows.A[i], self.rows.lb[i]
+        # every row holds at u_i = u_0i (no slack): the nominal is the QP's solution
+        if (A2 @ u0 - lb).min() >= 0.0:
             return u0, NOMINAL, False, 0.0, 0.0
-        m = self.k.size
-        self.A[:m, :2] = b
-        self.A[m, :2] = bw
-        self.lb[:m] = -a
-        self.lb[m] = -aw
+        self.A[:, :2] = A2
         self.f[:2] = -u0
-        sol = self.backend(self.H, self.f, self.A, self.lb)
+        sol = self.backend(self.H, self.f, self.A, lb)
         if sol.found:
             return sol.x[:2].copy(), QP, False, 0.0, max(float(sol.x[2]), 0.0)
-        sol2, viol = solve_least_infeasible(self.H, self.f, self.A, self.lb, self.solver, self.hard)
+        sol2, viol = solve_least_infeasible(self.H, self.f, self.A, lb, self.solver, self.hard)
         if sol2.found:
-            return (
-                sol2.x[:2].copy(),
-                LEAST_INFEASIBLE,
-                viol > 1e-6,
-                viol,
-                max(float(sol2.x[2]), 0.0),
-            )
-        v_i = obs.state.v[i]
-        return -self.params.lambda1 * v_i, BRAKE, True, float("inf"), 0.0
+            x = sol2.x
+            return x[:2].copy(), LEAST_INFEASIBLE, viol > 1e-6, viol, max(float(x[2]), 0.0)
+        return -self.params.lambda1 * obs.state.v[i], BRAKE, True, float("inf"), 0.0
 
 
 class DecentralizedFollower(DecentralizedFilter):
@@ -90,8 +105,12 @@ class DecentralizedFollower(DecentralizedFilter):
     equation = "rQPd"
     gamma = 1.0
 
+    def reset(self, n_agents: int) -> None:
+        self._rows = HostOnlyRows(n_agents, self.gamma) if n_agents > 0 else None
+        super().reset(n_agents)
+
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
-        return HostOnlyAgent(i, n_agents, self.params, self.solver, self.gamma)
+        return HostOnlyAgent(i, n_agents, self.params, self.solver, self._rows)
 
 
 class DecentralizedReciprocal(DecentralizedFollower):

@@ -65,6 +65,7 @@ class PCCAAgent(LocalAgent):
         self.w_hat = np.zeros((n_agents, 2))  # w_hat_j; row i stays 0
         self.u_star = np.zeros((n_agents, 2))  # u*_ij of the previous sample
         self.k = 0  # samples seen
+        self.lambda1 = params.lambda1
 
     def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
         i = self.i

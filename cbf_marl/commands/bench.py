@@ -1,0 +1,73 @@
+"""``cbf-marl bench``: time whole control steps of the filters (see :mod:`cbf_marl.bench`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+
+from cbf_marl.policies import POLICIES, get_policy_class
+
+
+def _csv(kind):
+    def parse(text: str):
+        try:
+            return [kind(x) for x in text.split(",") if x]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+
+    return parse
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="time one control step (all agents' QPs) per policy and N")
+    p.add_argument(
+        "--policies",
+        type=_csv(str),
+        default=["pcca", "centralized"],
+        help="comma-separated registry keys, or 'all' (default: pcca,centralized)",
+    )
+    p.add_argument(
+        "--n-agents",
+        type=_csv(int),
+        default=[5, 20, 50],
+        help="comma-separated agent counts (default: 5,20,50)",
+    )
+    p.add_argument("--steps", type=int, default=200, help="timed steps per case (default 200)")
+    p.add_argument("--solver", default="daqp", help="QP solver (default daqp)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None, help="write the results as a JSON list here")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from cbf_marl.bench import bench_step
+
+    policies = list(POLICIES) if args.policies == ["all"] else args.policies
+    for name in policies:
+        get_policy_class(name)  # unknown names: ValueError listing the known ones
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    if any(n < 1 for n in args.n_agents):
+        raise ValueError(f"--n-agents must be positive, got {args.n_agents}")
+    rows = []
+    print(f"{'policy':<12} {'N':>4} {'solver':<9} {'median':>10} {'p99':>10}  real-time margin")
+    for name in policies:
+        for n in args.n_agents:
+            r = bench_step(name, n, args.steps, args.solver, args.seed)
+            rows.append(r)
+            margin = 0.05 / r["median_s"]
+            print(
+                f"{name:<12} {n:>4} {args.solver:<9} {r['median_s'] * 1e6:>8.0f}us "
+                f"{r['p99_s'] * 1e6:>8.0f}us  {margin:8.1f}x (dt = 50 ms)",
+                flush=True,
+            )
+    if args.json:
+        d = os.path.dirname(os.path.abspath(args.json))
+        os.makedirs(d, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(rows, fh, indent=1)
+        os.replace(tmp, args.json)
+    return 0
