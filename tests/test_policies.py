@@ -266,3 +266,32 @@ def test_wall_stops_lone_agent_pushed_outward():
     for policy in POLICIES:
         r = run_trial(policy, sc, nominal=Outward(), max_steps=200)
         assert np.linalg.norm(r.p, axis=2).max() <= PRM.wall_radius + 0.05, policy
+
+
+def test_mixed_population_runs_each_agents_own_policy():
+    from cbf_marl.policies.mixed import Mixed, parse_mix
+
+    assert parse_mix("pcca:3,none,df:1") == ["pcca"] * 3 + ["none", "df"]
+    s = state(**SQUEEZE)
+    u0 = np.random.default_rng(1).normal(0, 3, (5, 2))
+    mixed = make_policy("pcca:2,df:2,none:1")
+    assert isinstance(mixed, Mixed)
+    mixed.reset(5)
+    res = mixed(s, u0)
+    np.testing.assert_array_equal(res.u[4], u0[4])  # "none" follows its nominal
+    for name, idx in (("pcca", [0, 1]), ("df", [2, 3])):
+        f = make_policy(name)
+        f.reset(5)
+        np.testing.assert_array_equal(res.u[idx], f(s, u0).u[idx])
+
+
+def test_mixed_population_errors():
+    with pytest.raises(ValueError, match="centralized"):
+        make_policy("centralized:4,none:1")
+    with pytest.raises(ValueError, match="unknown policy"):
+        make_policy("pcca:4,zzz:1")
+    with pytest.raises(ValueError, match="bad count"):
+        make_policy("pcca:x")
+    f = make_policy("pcca:4,none:1")
+    with pytest.raises(ValueError, match="assigns 5 agents"):
+        f.reset(3)

@@ -51,7 +51,15 @@ def get_policy_class(policy: str) -> type[SafetyFilter]:
 
 
 def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) -> SafetyFilter:
-    """Instantiate a registered filter: ``make_policy("pcca_lpf", params, lowpass_tau=0.1)``."""
+    """Instantiate a registered filter: ``make_policy("pcca_lpf", params, lowpass_tau=0.1)``.
+
+    A spec with counts (``"pcca:4,none:1"``) makes a :class:`~cbf_marl.policies.mixed.Mixed`
+    population: agent i runs the i-th listed policy.
+    """
+    if ":" in policy or "," in policy:  # a mixed population, e.g. "pcca:4,none:1"
+        from cbf_marl.policies.mixed import Mixed
+
+        return Mixed(params, assignment=policy, **options)
     cls = get_policy_class(policy)
     try:
         return cls(params, **options)

@@ -1,0 +1,95 @@
+"""Mixed populations: every agent runs its own decentralized policy (paper Sec. I motivation).
+
+``Mixed(params, assignment=["pcca", "pcca", "pcca", "pcca", "none"])`` gives agent i the
+on-board controller of ``assignment[i]``; ``"none"`` follows its nominal and ignores everyone
+(a non-cooperating agent). A spec string ``"pcca:4,none:1"`` means the first four agents run
+PCCA and the last one none (see :func:`parse_mix`). The Centralized policy needs every agent's
+nominal control (communication), so it cannot be one agent's policy.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies.base import DecentralizedFilter, LocalAgent, SafetyFilter
+
+
+def parse_mix(spec: str) -> list[str]:
+    """``"pcca:4,none:1"`` -> ``["pcca"] * 4 + ["none"]`` (a count of 1 may be omitted)."""
+    out: list[str] = []
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        name, _, count = part.partition(":")
+        try:
+            k = int(count) if count else 1
+        except ValueError:
+            raise ValueError(f"mix: bad count in {part!r} (expected policy:count)") from None
+        if k < 1:
+            raise ValueError(f"mix: count must be >= 1 in {part!r}")
+        out += [name.strip()] * k
+    if not out:
+        raise ValueError(f"mix: empty spec {spec!r} (expected e.g. 'pcca:4,none:1')")
+    return out
+
+
+class Mixed(DecentralizedFilter):
+    """Per-agent decentralized policies. ``assignment[i]`` is agent i's registry key."""
+
+    name = "mixed"
+    display_name = "Mixed"
+    equation = ""
+
+    def __init__(
+        self,
+        params: ArenaParams | None = None,
+        solver: str = "daqp",
+        assignment: list[str] | str = (),
+        **policy_options: Any,
+    ) -> None:
+        from cbf_marl.policies import get_policy_class
+
+        super().__init__(params, solver)
+        names = parse_mix(assignment) if isinstance(assignment, str) else list(assignment)
+        if not names:
+            raise ValueError("assignment must name one policy per agent, e.g. 'pcca:4,none:1'")
+        for nm in names:
+            cls = get_policy_class(nm)  # unknown names: ValueError listing the known ones
+            if not issubclass(cls, DecentralizedFilter):
+                raise ValueError(
+                    f"policy {nm!r} cannot run on one agent of a mixed population: it is "
+                    "centralized (it needs every agent's nominal control); use a decentralized "
+                    "policy (df, dr, ccs2, pcca, pcca_lpf) or none"
+                )
+        self.assignment = names
+        self.policy_options = policy_options
+        self.spec = ",".join(names)
+
+    def reset(self, n_agents: int) -> None:
+        from cbf_marl.policies import make_policy
+
+        if n_agents != len(self.assignment):
+            raise ValueError(
+                f"the mix assigns {len(self.assignment)} agents ({self.spec}) but the trial has "
+                f"{n_agents}"
+            )
+        SafetyFilter.reset(self, n_agents)
+        subs: dict[str, DecentralizedFilter] = {}
+        for nm in dict.fromkeys(self.assignment):
+            sub = make_policy(nm, self.params, solver=self.solver, **self._options_for(nm))
+            sub.reset(n_agents)
+            subs[nm] = sub  # type: ignore[assignment]
+        self.agents: list[LocalAgent] = [subs[nm].agents[i] for i, nm in enumerate(self.assignment)]
+
+    def _options_for(self, name: str) -> dict[str, Any]:
+        import inspect
+
+        from cbf_marl.policies import get_policy_class
+
+        accepted = inspect.signature(get_policy_class(name).__init__).parameters
+        return {k: v for k, v in self.policy_options.items() if k in accepted}
+
+    def make_agent(self, i: int, n_agents: int) -> LocalAgent:  # pragma: no cover - see reset
+        raise NotImplementedError
