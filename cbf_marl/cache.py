@@ -1,0 +1,235 @@
+"""Per-trial result cache of the Monte Carlo tables: keys, atomic files, validation.
+
+One small JSON file per (table, policy, trial) under ``DIR/cache/table<t>/<policy>/``, written
+atomically (temporary file in the same directory, then :func:`os.replace`), so a crash leaves
+either the previous file or the new one, never half of one.
+
+An entry is reused only when its stored key equals the key of the trial about to run:
+
+    key = sha256(policy, policy options, ArenaParams (barrier margin included),
+                 the scenario arrays, the nominal spec (an RL model by its file hash),
+                 max_steps, code version)
+
+with code version = ``cbf_marl.__version__`` + a hash of the source of the modules that affect
+results (``cbf_marl/*.py`` and ``cbf_marl/policies/*.py``). An unparseable entry ("corrupt") or
+one whose key or fields do not match ("stale") is reported and recomputed, never reused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cbf_marl.params import ArenaParams
+from cbf_marl.scenarios import Scenario
+
+#: bump when the layout of a cache entry changes
+CACHE_FORMAT = 1
+
+#: source files (relative to the package) whose content is part of the code version
+RESULT_MODULE_GLOBS: tuple[str, ...] = ("*.py", "policies/*.py")
+
+#: fields every cached trial result carries (TrialResult.summary() plus per-agent lists)
+RESULT_FIELDS: tuple[str, ...] = (
+    "converge_time",
+    "h_min",
+    "infeasible",
+    "steps",
+    "n_infeasible_steps",
+    "n_least_infeasible",
+    "collided",
+    "n_clipped",
+    "max_accel_used",
+    "max_wall_slack",
+    "infeasible_per_agent",
+    "time_to_goal",
+    "path_length",
+)
+
+
+# ----- code version and keys ------------------------------------------------------------------
+@functools.lru_cache(maxsize=1)
+def code_version() -> str:
+    """``__version__`` + sha256 (first 16 hex digits) of the result-affecting sources."""
+    import cbf_marl
+
+    root = Path(cbf_marl.__file__).resolve().parent
+    h = hashlib.sha256()
+    files = sorted({f for pattern in RESULT_MODULE_GLOBS for f in root.glob(pattern)})
+    for f in files:
+        h.update(f.relative_to(root).as_posix().encode())
+        h.update(b"\0")
+        h.update(f.read_bytes())
+        h.update(b"\0")
+    return f"{cbf_marl.__version__}+{h.hexdigest()[:16]}"
+
+
+def nominal_fingerprint(nominal: str) -> str:
+    """The nominal spec as it enters the key: ``"lqr"``, or ``"rl:sha256=<hash of the model>"``.
+
+    A model is identified by its content, so retraining into the same path is never reused.
+    Raises FileNotFoundError when an ``rl:PATH`` model does not exist.
+    """
+    if not isinstance(nominal, str):
+        raise ValueError(f"nominal must be a spec string ('lqr' or 'rl:PATH'), got {nominal!r}")
+    if nominal.startswith("rl:"):
+        path = Path(nominal[3:])
+        if not path.is_file() and path.with_suffix(".zip").is_file():
+            path = path.with_suffix(".zip")
+        if not path.is_file():
+            raise FileNotFoundError(f"RL model {nominal[3:]!r} not found")
+        return "rl:sha256=" + hashlib.sha256(path.read_bytes()).hexdigest()
+    return nominal
+
+
+def _array_digest(a: np.ndarray) -> str:
+    a = np.ascontiguousarray(a, dtype="<f8")
+    return f"{a.shape}:" + hashlib.sha256(a.tobytes()).hexdigest()
+
+
+def trial_key(
+    policy: str,
+    options: Mapping[str, Any],
+    params: ArenaParams,
+    scenario: Scenario,
+    nominal_fp: str,
+    max_steps: int | None = None,
+    version: str | None = None,
+) -> str:
+    """The cache key of one trial (hex sha256); see the module docstring."""
+    payload = {
+        "format": CACHE_FORMAT,
+        "policy": policy,
+        "options": {k: options[k] for k in sorted(options)},
+        "params": dataclasses.asdict(params),
+        "starts": _array_digest(scenario.starts),
+        "goals": _array_digest(scenario.goals),
+        "velocities": _array_digest(scenario.velocities),
+        "nominal": nominal_fp,
+        "max_steps": max_steps,
+        "code": code_version() if version is None else version,
+    }
+    blob = json.dumps(payload, sort_keys=True, default=repr).encode()
+    return hashlib.sha256(blob).hexdigest()
+
+
+# ----- atomic files ---------------------------------------------------------------------------
+def _file_mode() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+#: permissions of the files we write (mkstemp would leave them 0600)
+_FILE_MODE = _file_mode()
+
+
+def atomic_write_text(path: str | Path, text: str, fsync: bool = True) -> Path:
+    """Write ``text`` to ``path`` atomically: a temp file in the same directory, then replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.chmod(tmp, _FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+# ----- the cache ------------------------------------------------------------------------------
+def _valid_result(r: Any) -> bool:
+    if not isinstance(r, dict) or any(f not in r for f in RESULT_FIELDS):
+        return False
+    ct = r["converge_time"]
+    if ct is not None and not (isinstance(ct, (int, float)) and math.isfinite(ct)):
+        return False
+    if not isinstance(r["h_min"], (int, float)) or isinstance(r["h_min"], bool):
+        return False
+    if not isinstance(r["infeasible"], bool) or not isinstance(r["collided"], bool):
+        return False
+    return isinstance(r["steps"], int) and r["steps"] >= 0
+
+
+class TrialCache:
+    """The per-trial entries of one output directory (``DIR/cache``)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    def path(self, table: int, policy: str, trial: int) -> Path:
+        return self.root / f"table{table}" / policy / f"trial_{trial:05d}.json"
+
+    def load(self, table: int, policy: str, trial: int, key: str) -> tuple[str, dict | None]:
+        """Look an entry up: ``("hit", result)``, ``("missing"|"corrupt"|"stale", None)``."""
+        path = self.path(table, policy, trial)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            return "missing", None
+        except OSError:
+            return "corrupt", None
+        try:
+            entry = json.loads(text)
+        except ValueError:
+            return "corrupt", None
+        if not isinstance(entry, dict) or not _valid_result(entry.get("result")):
+            return "corrupt", None
+        if (
+            entry.get("key") != key
+            or entry.get("format") != CACHE_FORMAT
+            or entry.get("table") != table
+            or entry.get("policy") != policy
+            or entry.get("trial") != trial
+        ):
+            return "stale", None
+        return "hit", entry["result"]
+
+    def store(
+        self,
+        table: int,
+        policy: str,
+        trial: int,
+        key: str,
+        result: Mapping[str, Any],
+        margin: float,
+        elapsed: float,
+    ) -> Path:
+        """Store one finished trial atomically (no fsync: a torn entry is caught as corrupt)."""
+        entry = {
+            "format": CACHE_FORMAT,
+            "key": key,
+            "table": table,
+            "policy": policy,
+            "trial": trial,
+            "margin": margin,
+            "elapsed": elapsed,
+            "result": dict(result),
+        }
+        return atomic_write_text(self.path(table, policy, trial), json.dumps(entry), fsync=False)
+
+    def elapsed(self, table: int, policy: str, trial: int) -> float | None:
+        """Compute seconds recorded with an entry (None when absent or unreadable)."""
+        try:
+            return float(json.loads(self.path(table, policy, trial).read_text())["elapsed"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return None

@@ -1,0 +1,121 @@
+"""``cbf-marl table``: the paper's Monte Carlo Tables I and II (logic in cbf_marl.experiment)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from cbf_marl.experiment import BACKENDS
+
+_HELP_SUPPRESS = argparse.SUPPRESS
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "table",
+        help="Monte Carlo Tables I and II of the paper (resumable, parallel)",
+        description="Run every policy on the same random trials and write Table I (no radius "
+        "margin) and Table II (margin m = |h_min| of Table I per policy) as CSV, Markdown and "
+        "JSON, with per-trial records. Finished trials are cached in OUT/cache, so a rerun "
+        "resumes and only recomputes what is missing or changed.",
+    )
+    p.add_argument("--trials", type=int, default=100, help="Monte Carlo trials (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the trial set (default 0)")
+    p.add_argument(
+        "--policies", default="all", help="'all' or comma-separated registry keys (default all)"
+    )
+    p.add_argument("--nominal", default="lqr", help="nominal controller: lqr or rl:PATH")
+    p.add_argument("--n-agents", type=int, default=5, help="agents per trial (default 5)")
+    p.add_argument("--tables", default="1,2", help="tables to report: 1, 2 or 1,2 (default)")
+    p.add_argument("--jobs", type=int, default=-1, help="parallel workers (default -1: all)")
+    p.add_argument(
+        "--backend", default="loky", help=f"joblib backend: {', '.join(BACKENDS)} (default loky)"
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="ray/dask cluster address (default: RAY_ADDRESS / DASK_SCHEDULER_ADDRESS, or a "
+        "local cluster)",
+    )
+    p.add_argument("--out", default="results", help="output directory (default results)")
+    # advanced: shorter trials for tests and quick looks (the paper's horizon is 100 s)
+    p.add_argument("--horizon", type=float, default=None, help=_HELP_SUPPRESS)
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    p.set_defaults(func=run)
+
+
+def parse_policies(spec: str) -> tuple[str, ...]:
+    """``"all"`` or comma-separated keys -> registry keys in registry order."""
+    from cbf_marl.policies import POLICIES, get_policy_class
+
+    if spec.strip() == "all":
+        return tuple(POLICIES)
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    if not names:
+        raise ValueError("--policies needs 'all' or at least one policy name")
+    for n in names:
+        get_policy_class(n)
+    order = {k: i for i, k in enumerate([*POLICIES, "none"])}
+    return tuple(sorted(dict.fromkeys(names), key=lambda k: order.get(k, len(order))))
+
+
+def parse_tables(spec: str) -> tuple[int, ...]:
+    try:
+        tables = tuple(sorted({int(s) for s in spec.split(",") if s.strip()}))
+    except ValueError:
+        raise ValueError(f"--tables must be 1, 2 or 1,2; got {spec!r}") from None
+    if not tables or any(t not in (1, 2) for t in tables):
+        raise ValueError(f"--tables must be 1, 2 or 1,2; got {spec!r}")
+    return tables
+
+
+def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from cbf_marl.cli import CLIError
+    from cbf_marl.experiment import BackendUnavailableError, TableConfig, run_tables
+    from cbf_marl.params import ArenaParams
+
+    if args.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    if args.n_agents < 1:
+        raise ValueError(f"--n-agents must be >= 1, got {args.n_agents}")
+    if args.jobs == 0:
+        raise ValueError("--jobs must be a positive number of workers or -1 (all cores)")
+    if args.backend not in BACKENDS:
+        raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}; got {args.backend!r}")
+    params = ArenaParams()
+    if args.horizon is not None:
+        if not args.horizon > 0:
+            raise ValueError(f"--horizon must be > 0, got {args.horizon}")
+        params = replace(params, horizon=args.horizon)
+    config = TableConfig(
+        trials=args.trials,
+        seed=args.seed,
+        policies=parse_policies(args.policies),
+        nominal=args.nominal,
+        n_agents=args.n_agents,
+        tables=parse_tables(args.tables),
+        params=params,
+    )
+    try:
+        result = run_tables(
+            config,
+            args.out,
+            n_jobs=args.jobs,
+            backend=args.backend,
+            address=args.address,
+            progress=not args.no_progress,
+        )
+    except BackendUnavailableError as exc:
+        raise CLIError(str(exc)) from None
+    from cbf_marl.experiment import tables_markdown
+
+    sys.stdout.write(tables_markdown(result))
+    n_cached = sum(s.cached for s in result.stats.values())
+    n_new = sum(s.computed for s in result.stats.values())
+    print(f"\n{n_new} trials simulated, {n_cached} reused from {args.out}/cache")
+    print("wrote " + ", ".join(str(f) for f in result.files))
+    return 0
