@@ -295,3 +295,28 @@ def test_mixed_population_errors():
     f = make_policy("pcca:4,none:1")
     with pytest.raises(ValueError, match="assigns 5 agents"):
         f.reset(3)
+
+
+def test_pcca_velocity_difference_is_exact_without_noise():
+    """Under a zero-order hold (v(k) - v(k-1)) / dt is exactly u(k-1): same trial."""
+    sc = sample_trials(1, seed=4)[0]
+    a = run_trial("pcca", sc, max_steps=300)
+    b = run_trial("pcca", sc, max_steps=300, accel_source="velocity_diff")
+    np.testing.assert_allclose(a.p, b.p, atol=1e-8)
+
+
+def test_sensing_noise_is_seeded_and_matters():
+    sc = sample_trials(1, seed=4)[0]
+    kw = dict(max_steps=300, pos_noise=0.05, vel_noise=0.05)
+    a = run_trial("pcca", sc, noise_seed=1, **kw)
+    b = run_trial("pcca", sc, noise_seed=1, **kw)
+    c = run_trial("pcca", sc, noise_seed=2, **kw)
+    exact = run_trial("pcca", sc, max_steps=300)
+    np.testing.assert_array_equal(a.p, b.p)
+    assert not np.allclose(a.p, c.p) and not np.allclose(a.p, exact.p)
+    with pytest.raises(ValueError, match="decentralized"):
+        make_policy("centralized", pos_noise=0.1)
+    with pytest.raises(ValueError, match="vel_noise"):
+        make_policy("pcca", vel_noise=-1.0)
+    with pytest.raises(ValueError, match="accel_source"):
+        make_policy("pcca", accel_source="psychic")

@@ -16,6 +16,7 @@ from cbf_marl.policies.base import (
     LocalObservation,
     PublicState,
     SafetyFilter,
+    Sensing,
 )
 from cbf_marl.policies.ccs2 import CCS2
 from cbf_marl.policies.centralized import Centralized
@@ -54,17 +55,30 @@ def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) 
     """Instantiate a registered filter: ``make_policy("pcca_lpf", params, lowpass_tau=0.1)``.
 
     A spec with counts (``"pcca:4,none:1"``) makes a :class:`~cbf_marl.policies.mixed.Mixed`
-    population: agent i runs the i-th listed policy.
+    population: agent i runs the i-th listed policy. ``pos_noise``, ``vel_noise`` and
+    ``noise_seed`` give a decentralized policy's agents noisy views of the others
+    (:class:`~cbf_marl.policies.base.Sensing`).
     """
+    noise = {k: options.pop(k) for k in ("pos_noise", "vel_noise", "noise_seed") if k in options}
     if ":" in policy or "," in policy:  # a mixed population, e.g. "pcca:4,none:1"
         from cbf_marl.policies.mixed import Mixed
 
-        return Mixed(params, assignment=policy, **options)
-    cls = get_policy_class(policy)
-    try:
-        return cls(params, **options)
-    except TypeError as exc:
-        raise ValueError(f"bad option for policy {policy!r}: {exc}") from None
+        filt: SafetyFilter = Mixed(params, assignment=policy, **options)
+    else:
+        cls = get_policy_class(policy)
+        try:
+            filt = cls(params, **options)
+        except TypeError as exc:
+            raise ValueError(f"bad option for policy {policy!r}: {exc}") from None
+    if noise:
+        if not isinstance(filt, DecentralizedFilter):
+            raise ValueError(
+                f"pos_noise/vel_noise apply to decentralized policies; {policy!r} is not"
+            )
+        filt.sensing = Sensing(
+            noise.get("pos_noise", 0.0), noise.get("vel_noise", 0.0), noise.get("noise_seed", 0)
+        )
+    return filt
 
 
 __all__ = [

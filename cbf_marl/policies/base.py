@@ -170,6 +170,35 @@ class LocalAgent(abc.ABC):
         """(u_i (2,), status, infeasible, violation, wall_slack) from the agent's own view."""
 
 
+class Sensing:
+    """Measurement noise on what each agent sees of the others (not in the paper).
+
+    At every sample, observer i sees p_j + n_p and v_j + n_v for every j != i, with independent
+    zero-mean Gaussian noise of standard deviations ``pos_std``, ``vel_std`` per observer and
+    sample; its own state exactly; the others' applied accelerations exactly (PCCA may instead
+    estimate them from the noisy velocities: ``accel_source="velocity_diff"``). Seeded: the
+    same trial gives the same noise.
+    """
+
+    def __init__(self, pos_std: float = 0.0, vel_std: float = 0.0, seed: int = 0) -> None:
+        for name, val in (("pos_noise", pos_std), ("vel_noise", vel_std)):
+            if not (isinstance(val, (int, float)) and np.isfinite(val) and val >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {val!r}")
+        self.pos_std, self.vel_std, self.seed = float(pos_std), float(vel_std), int(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+
+    def view(self, i: int, state: PublicState) -> PublicState:
+        n = state.n_agents
+        noise = self.rng.normal(size=(2, n, 2))
+        noise[:, i] = 0.0  # an agent knows its own state
+        return state._replace(
+            p=state.p + self.pos_std * noise[0], v=state.v + self.vel_std * noise[1]
+        )
+
+
 class DecentralizedFilter(SafetyFilter):
     """A decentralized policy: one :class:`LocalAgent` per agent, each fed only its own view.
 
@@ -178,11 +207,15 @@ class DecentralizedFilter(SafetyFilter):
     """
 
     decentralized = True
+    #: measurement noise model of the agents' views of the others (None: exact, the paper's)
+    sensing: Sensing | None = None
 
     def reset(self, n_agents: int) -> None:
         super().reset(n_agents)
         self._shared_layout = None
         self.agents: list[LocalAgent] = [self.make_agent(i, n_agents) for i in range(n_agents)]
+        if self.sensing is not None:
+            self.sensing.reset()
 
     @abc.abstractmethod
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
@@ -204,10 +237,17 @@ class DecentralizedFilter(SafetyFilter):
 
     def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
         u_nom = self._check(state, u_nom)
-        pairs, wall = self.terms(state)
+        sensing = self.sensing
+        if sensing is None:
+            pairs, wall = self.terms(state)
         res = FilterResult.empty(state.n_agents)
         for i, agent in enumerate(self.agents):
-            obs = LocalObservation(i, state, pairs, wall, u_nom[i].copy())  # u_0i only
+            if sensing is not None:  # agent i's own noisy measurement of the others
+                view = sensing.view(i, state)
+                pairs, wall = self.terms(view)
+                obs = LocalObservation(i, view, pairs, wall, u_nom[i].copy())
+            else:
+                obs = LocalObservation(i, state, pairs, wall, u_nom[i].copy())  # u_0i only
             u_i, st, inf, viol, slack = agent.act(obs)
             res.u[i] = u_i
             res.status[i] = st

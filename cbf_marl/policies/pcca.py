@@ -25,7 +25,10 @@ initial mismatch of the first samples (agents accelerate hard at t = 0). The REA
 
 Wall rows: as for CCS2, ``others_wall=True`` (default) keeps the other agents' wall rows.
 The others' applied accelerations u_j(k-1) come from the public state (``a_prev``): PCCA
-assumes they are measured (paper Sec. V).
+assumes they are measured (paper Sec. V). ``accel_source="velocity_diff"`` instead estimates
+them from the agent's own velocity measurements, (v_j(k) - v_j(k-1)) / dt, optionally
+low-pass filtered with time constant ``accel_tau`` (the paper's suggestion: "differentiation
+or lead filtering"); with noisy sensing (``make_policy(..., vel_noise=...)``) this degrades.
 """
 
 from __future__ import annotations
@@ -56,8 +59,14 @@ class PCCAAgent(LocalAgent):
         lowpass_tau: float | None,
         lowpass_init: str,
         layout: JointLayout,
+        accel_source: str = "measured",
+        accel_tau: float | None = None,
     ):
         super().__init__(i, n_agents, params, solver)
+        self.accel_source = accel_source
+        self.beta = None if accel_tau is None else 1.0 - math.exp(-params.dt / accel_tau)
+        self.v_prev: FloatArray | None = None
+        self.a_est = np.zeros((n_agents, 2))
         self.qp = JointQP(layout, solver)
         self.alpha = None if lowpass_tau is None else 1.0 - math.exp(-params.dt / lowpass_tau)
         self.lowpass_init = lowpass_init
@@ -69,8 +78,20 @@ class PCCAAgent(LocalAgent):
 
     def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
         i = self.i
+        if self.accel_source == "measured":
+            a_meas = obs.state.a_prev  # the paper assumes the others' accelerations are measured
+        else:  # differentiate the (possibly noisy) velocities: exact under ZOH without noise
+            v = obs.state.v
+            if self.v_prev is not None:
+                a_raw = (v - self.v_prev) / self.params.dt
+                if self.beta is None or self.k == 1:
+                    self.a_est[:] = a_raw
+                else:
+                    self.a_est += self.beta * (a_raw - self.a_est)
+            self.v_prev = v.copy()
+            a_meas = self.a_est
         if self.k > 0:
-            e = obs.state.a_prev - self.u_star  # eq. hatwj, one sample late
+            e = a_meas - self.u_star  # eq. hatwj, one sample late
             if self.alpha is None or (self.k == 1 and self.lowpass_init == "first"):
                 self.w_hat[:] = e
             else:
@@ -109,8 +130,18 @@ class PCCA(DecentralizedFilter):
         lowpass_tau: float | None = "default",  # type: ignore[assignment]
         lowpass_init: str = "first",
         others_wall: bool = True,
+        accel_source: str = "measured",
+        accel_tau: float | None = None,
     ):
         super().__init__(params, solver)
+        if accel_source not in ("measured", "velocity_diff"):
+            raise ValueError(
+                f"accel_source must be 'measured' or 'velocity_diff', got {accel_source!r}"
+            )
+        if accel_tau is not None and not (isinstance(accel_tau, (int, float)) and accel_tau > 0):
+            raise ValueError(f"accel_tau must be None or > 0 seconds, got {accel_tau!r}")
+        self.accel_source = accel_source
+        self.accel_tau = accel_tau
         tau = self.default_tau if lowpass_tau == "default" else lowpass_tau
         if tau is not None and (not isinstance(tau, (int, float)) or not tau > 0):
             raise ValueError(f"lowpass_tau must be None or > 0 seconds, got {tau!r}")
@@ -129,6 +160,8 @@ class PCCA(DecentralizedFilter):
             self.lowpass_tau,
             self.lowpass_init,
             self.layout(i, n_agents),
+            self.accel_source,
+            self.accel_tau,
         )
 
 
