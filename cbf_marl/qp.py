@@ -87,7 +87,7 @@ def _solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> 
 
 #: extra settings per qpsolvers backend: high accuracy, as these are used as references
 _QPSOLVERS_SETTINGS: dict[str, dict[str, float]] = {
-    "clarabel": {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11},
+    "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
 }
 
 

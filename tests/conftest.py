@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import PublicState
+
+
+# CI: derandomized property tests, so a red run is always reproducible
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 
 def state(p, v=None, a_prev=None, step=0) -> PublicState:
