@@ -54,3 +54,16 @@ def test_lone_agent_converges_in_the_env():
     # a critically damped-ish axis with poles near -0.67: about 10 s from 10 units
     assert 5.0 < env.time < 20.0
     assert env.accel_clipped[0] == 0
+
+
+def test_discrete_lqr_gain_close_to_continuous_and_stabilising():
+    from cbf_marl.dynamics import discrete_matrices
+    from cbf_marl.policies.nominal import LQR, make_nominal
+
+    kc, kd = LQR().K, LQR(discrete=True).K
+    assert np.allclose(kd, kc, atol=0.05) and not np.allclose(kd, kc, atol=1e-6)
+    Ad, Bd = discrete_matrices(0.05)
+    assert np.max(np.abs(np.linalg.eigvals(Ad - Bd @ kd))) < 1.0
+    assert make_nominal("lqr:discrete").discrete
+    with pytest.raises(ValueError, match="lqr:discrete"):
+        make_nominal("pid")

@@ -327,3 +327,15 @@ def test_sensing_noise_is_seeded_and_matters():
         make_policy("pcca", vel_noise=-1.0)
     with pytest.raises(ValueError, match="accel_source"):
         make_policy("pcca", accel_source="psychic")
+
+
+@pytest.mark.parametrize("policy", ["df", "dr"])
+def test_brake_fallback_option(policy):
+    s = state(**SQUEEZE)
+    f = make_policy(policy, infeasible_fallback="brake")
+    f.reset(5)
+    res = f(s, np.zeros((5, 2)))
+    if res.infeasible[0]:
+        np.testing.assert_allclose(res.u[0], -PRM.lambda1 * s.v[0])
+    with pytest.raises(ValueError, match="infeasible_fallback"):
+        make_policy(policy, infeasible_fallback="pray")

@@ -8,7 +8,10 @@ Agent i decides only its own control:
 
 with gamma = 1 (DF: full responsibility) or gamma = 1/2 (DR: half responsibility). Neither QP
 is guaranteed feasible; when infeasible the least-infeasible control is applied and flagged
-(paper Sec. V: "the QP solver ... was configured to return the least infeasible solution").
+(paper Sec. V: "the QP solver ... was configured to return the least infeasible solution"),
+see :func:`cbf_marl.qp.solve_least_infeasible`. ``infeasible_fallback="brake"`` applies the
+proportional braking u_i = -lambda1 v_i instead (the remedy of Wang et al. that the paper
+discusses), still flagged.
 """
 
 from __future__ import annotations
@@ -66,9 +69,18 @@ class HostOnlyRows:
 class HostOnlyAgent(LocalAgent):
     """On-board QP of agent i with only its own control as decision variable."""
 
-    def __init__(self, i: int, n_agents: int, params: ArenaParams, solver: str, rows: HostOnlyRows):
+    def __init__(
+        self,
+        i: int,
+        n_agents: int,
+        params: ArenaParams,
+        solver: str,
+        rows: HostOnlyRows,
+        fallback: str = "least_infeasible",
+    ):
         super().__init__(i, n_agents, params, solver)
         self.rows = rows
+        self.fallback = fallback
         m = n_agents - 1
         self.H = np.diag([1.0, 1.0, params.wall_weight])
         self.A = np.zeros((m + 1, 3))
@@ -90,6 +102,11 @@ class HostOnlyAgent(LocalAgent):
         sol = self.backend(self.H, self.f, self.A, lb)
         if sol.found:
             return sol.x[:2].copy(), QP, False, 0.0, max(float(sol.x[2]), 0.0)
+        if self.fallback == "brake":  # Wang et al.'s alternative: brake when infeasible
+            v_i = obs.state.v[i]
+            u = -self.params.lambda1 * v_i
+            viol = float(max((lb - self.A[:, :2] @ u)[:-1].max(), 0.0))
+            return u, BRAKE, True, viol, 0.0
         sol2, viol = solve_least_infeasible(self.H, self.f, self.A, lb, self.solver, self.hard)
         if sol2.found:
             x = sol2.x
@@ -105,12 +122,28 @@ class DecentralizedFollower(DecentralizedFilter):
     equation = "rQPd"
     gamma = 1.0
 
+    def __init__(
+        self,
+        params: ArenaParams | None = None,
+        solver: str = "daqp",
+        infeasible_fallback: str = "least_infeasible",
+    ) -> None:
+        super().__init__(params, solver)
+        if infeasible_fallback not in ("least_infeasible", "brake"):
+            raise ValueError(
+                "infeasible_fallback must be 'least_infeasible' (the paper's) or 'brake' "
+                f"(u_i = -lambda1 v_i), got {infeasible_fallback!r}"
+            )
+        self.infeasible_fallback = infeasible_fallback
+
     def reset(self, n_agents: int) -> None:
         self._rows = HostOnlyRows(n_agents, self.gamma) if n_agents > 0 else None
         super().reset(n_agents)
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
-        return HostOnlyAgent(i, n_agents, self.params, self.solver, self._rows)
+        return HostOnlyAgent(
+            i, n_agents, self.params, self.solver, self._rows, self.infeasible_fallback
+        )
 
 
 class DecentralizedReciprocal(DecentralizedFollower):

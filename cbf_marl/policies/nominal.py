@@ -45,16 +45,32 @@ def lqr_gain(q: float = 0.2, r: float = 1.0) -> FloatArray:
     return np.linalg.solve(R, B.T @ P)
 
 
+def dlqr_gain(q: float, r: float, dt: float) -> FloatArray:
+    """Discrete-time LQR gain (shape (2, 4)) for the exact ZOH model at sample time dt."""
+    from cbf_marl.dynamics import discrete_matrices
+
+    Ad, Bd = discrete_matrices(dt)
+    Q, R = q * np.eye(4), r * np.eye(2)
+    P = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R)
+    return np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
+
+
 class LQR:
     """The paper's nominal controller: u_0i = -K (x_i - x_goal_i), K from the CARE (Sec. V).
 
-    The goal state is (goal position, zero velocity). Continuous-time gain applied at the sample
-    rate, as in the paper (which gives Q, R but not a discrete design).
+    The goal state is (goal position, zero velocity). By default the continuous-time gain is
+    applied at the sample rate (the paper gives Q and R, not a discrete design);
+    ``discrete=True`` uses the discrete-time LQR of the ZOH model with the same Q, R (the
+    per-sample cost weights Q, R, as in MATLAB's dlqr) instead.
     """
 
-    def __init__(self, params: ArenaParams | None = None) -> None:
+    def __init__(self, params: ArenaParams | None = None, discrete: bool = False) -> None:
         self.params = params or ArenaParams()
-        self.K = lqr_gain(self.params.lqr_q, self.params.lqr_r)
+        self.discrete = bool(discrete)
+        if self.discrete:
+            self.K = dlqr_gain(self.params.lqr_q, self.params.lqr_r, self.params.dt)
+        else:
+            self.K = lqr_gain(self.params.lqr_q, self.params.lqr_r)
         self._kp = self.K[:, :2]
         self._kv = self.K[:, 2:]
         # Q = q I, R = r I give K = [k_p I, k_v I]: scalar gains avoid BLAS on tiny arrays
@@ -81,7 +97,8 @@ class LQR:
 def make_nominal(
     spec: str | NominalController, params: ArenaParams | None = None
 ) -> NominalController:
-    """A nominal controller from a spec: ``"lqr"``, ``"rl:PATH"`` (SB3 model zip), or an object.
+    """A nominal controller from a spec: ``"lqr"``, ``"lqr:discrete"``, ``"rl:PATH"`` (an SB3
+    model zip), or an object.
 
     An object is returned as is (it must have ``reset(goals)`` and ``__call__(p, v, a_prev)``).
     """
@@ -95,6 +112,8 @@ def make_nominal(
         return spec
     if spec == "lqr":
         return LQR(params)
+    if spec == "lqr:discrete":
+        return LQR(params, discrete=True)
     if spec.startswith("rl:"):
         path = spec[3:]
         if not path:
@@ -102,4 +121,4 @@ def make_nominal(
         from cbf_marl.policies.rl import RLNominal  # optional dependency (the rl extra)
 
         return RLNominal(path, params)
-    raise ValueError(f"nominal must be 'lqr' or 'rl:PATH', got {spec!r}")
+    raise ValueError(f"nominal must be 'lqr', 'lqr:discrete' or 'rl:PATH', got {spec!r}")

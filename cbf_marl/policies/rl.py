@@ -321,7 +321,9 @@ class RLNominal:
     def reset(self, goals: FloatArray) -> None:
         self.goals = np.array(goals, dtype=float)
 
-    def __call__(self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None) -> FloatArray:
+    def __call__(
+        self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None
+    ) -> FloatArray:
         if self.goals is None:
             raise RuntimeError("RLNominal.reset(goals) must be called before use")
         if self._policy is None:
