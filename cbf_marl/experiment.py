@@ -488,7 +488,8 @@ def _simulate_table(
             if worker_version != version:
                 raise RuntimeError(
                     f"a worker runs cbf_marl {worker_version}, this process {version}: "
-                    "install the same code on every worker"
+                    "install the same code on every worker (or the source changed during the "
+                    "run; rerun to resume)"
                 )
             for tbl, policy, k, res, elapsed in out:
                 cache.store(tbl, policy, k, keys[policy, k], res, float(margins[policy]),
