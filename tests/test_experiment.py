@@ -1,0 +1,323 @@
+"""Monte Carlo tables: CLI end to end, parallel determinism, resume, cache validation, errors.
+
+Every run is tiny (3 trials, 2 policies, a 14 s horizon) so the file takes seconds.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+import cbf_marl.experiment as experiment
+from cbf_marl.cache import TrialCache, atomic_write_text, code_version, trial_key
+from cbf_marl.cli import main
+from cbf_marl.experiment import (
+    TABLE_CSV_COLUMNS,
+    TRIAL_CSV_COLUMNS,
+    TableConfig,
+    make_batches,
+    margin_from_h_min,
+    summarize,
+)
+from cbf_marl.montecarlo import run_trial
+from cbf_marl.paper import PAPER_TABLE_I, PAPER_TABLE_II
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies import POLICIES
+from cbf_marl.scenarios import sample_trials
+
+TRIALS = 3
+POLS = ("centralized", "df")
+N_TRIALS_TOTAL = 2 * len(POLS) * TRIALS  # Tables I and II
+OUTPUTS = ("table1.csv", "table2.csv", "trials.csv", "tables.md", "tables.json")
+BASE = ["--trials", str(TRIALS), "--policies", ",".join(POLS), "--horizon", "14",
+        "--no-progress"]
+
+
+def table_cli(out: Path, *extra: str, jobs: int = 1) -> int:
+    return main(["table", *BASE, "--jobs", str(jobs), "--out", str(out), *extra])
+
+
+def read_outputs(out: Path) -> dict[str, bytes]:
+    return {name: (out / name).read_bytes() for name in OUTPUTS}
+
+
+def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with path.open(newline="") as f:
+        r = csv.DictReader(f)
+        return list(r.fieldnames or []), list(r)
+
+
+class CountingRunTrial:
+    """Wraps run_trial (in-process, --jobs 1); optionally interrupts after ``fail_after`` calls."""
+
+    def __init__(self, fail_after: int | None = None, exc: type[BaseException] = RuntimeError):
+        self.calls = 0
+        self.fail_after = fail_after
+        self.exc = exc
+        self._real = run_trial
+
+    def __call__(self, *args, **kwargs):
+        if self.fail_after is not None and self.calls >= self.fail_after:
+            raise self.exc("simulated crash")
+        self.calls += 1
+        return self._real(*args, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ref")
+    assert table_cli(out) == 0
+    return out
+
+
+@pytest.fixture
+def copy_of(tmp_path):
+    def copy(src: Path) -> Path:
+        dst = tmp_path / "run"
+        shutil.copytree(src, dst)
+        return dst
+
+    return copy
+
+
+# ----- end to end ---------------------------------------------------------------------------
+def test_table_files_and_consistency(reference):
+    for name in OUTPUTS:
+        assert (reference / name).is_file()
+    trials_header, trials = read_csv(reference / "trials.csv")
+    assert trials_header == list(TRIAL_CSV_COLUMNS)
+    assert len(trials) == N_TRIALS_TOTAL
+    meta = json.loads((reference / "tables.json").read_text())
+    assert meta["seed"] == 0 and meta["trials"] == TRIALS and meta["params"]["horizon"] == 14
+    for t in (1, 2):
+        header, rows = read_csv(reference / f"table{t}.csv")
+        assert header == list(TABLE_CSV_COLUMNS)
+        assert [r["policy"] for r in rows] == list(POLS)
+        for row in rows:
+            mine = [r for r in trials if r["table"] == str(t) and r["policy"] == row["policy"]]
+            assert sorted(int(r["trial"]) for r in mine) == list(range(TRIALS))
+            times = [float(r["converge_time"]) for r in mine if r["converge_time"]]
+            assert int(row["n_no_converge"]) == TRIALS - len(times)
+            assert int(row["n_infeasible"]) == sum(r["infeasible"] == "1" for r in mine)
+            assert float(row["h_min"]) == pytest.approx(min(float(r["h_min"]) for r in mine))
+            if times:
+                assert float(row["t_min"]) == pytest.approx(min(times))
+                assert float(row["t_max"]) == pytest.approx(max(times))
+                assert float(row["t_mean"]) == pytest.approx(sum(times) / len(times))
+            else:
+                assert row["t_min"] == row["t_max"] == row["t_mean"] == ""
+            assert meta["results"][str(t)][row["policy"]]["n_no_converge"] == int(
+                row["n_no_converge"]
+            )
+    # at least one trial converged and at least one policy collided, or the test is vacuous
+    assert any(r["converge_time"] for r in trials)
+    # Table II margins come from Table I's h_min; Table I has none
+    _, t1 = read_csv(reference / "table1.csv")
+    for row in t1:
+        m = margin_from_h_min(float(row["h_min"]))
+        assert meta["margins"][row["policy"]] == pytest.approx(m)
+        for r in trials:
+            if r["policy"] == row["policy"]:
+                want = 0.0 if r["table"] == "1" else m
+                assert float(r["margin"]) == pytest.approx(want, rel=1e-9)
+    md = (reference / "tables.md").read_text()
+    assert "| Central |" in md and "| DF |" in md
+    assert "(12.98)" in md and "(17.44)" in md  # the paper's means next to ours
+
+
+def test_jobs_do_not_change_numbers(reference, tmp_path):
+    assert table_cli(tmp_path / "j2", jobs=2) == 0
+    assert read_outputs(tmp_path / "j2") == read_outputs(reference)
+
+
+# ----- resume ---------------------------------------------------------------------------------
+def test_rerun_reuses_everything(reference, copy_of, monkeypatch):
+    run = copy_of(reference)
+    counter = CountingRunTrial()
+    monkeypatch.setattr(experiment, "run_trial", counter)
+    assert table_cli(run) == 0
+    assert counter.calls == 0
+    assert read_outputs(run) == read_outputs(reference)
+
+
+def test_resume_after_deleting_entries(reference, copy_of, monkeypatch):
+    run = copy_of(reference)
+    cache = TrialCache(run / "cache")
+    gone = [(1, "df", 0), (1, "centralized", 2), (2, "df", 1)]
+    for t, p, k in gone:
+        cache.path(t, p, k).unlink()
+    counter = CountingRunTrial()
+    monkeypatch.setattr(experiment, "run_trial", counter)
+    assert table_cli(run) == 0
+    assert counter.calls == len(gone)
+    assert read_outputs(run) == read_outputs(reference)
+
+
+def test_resume_after_crash_mid_run(reference, tmp_path, monkeypatch):
+    run = tmp_path / "crash"
+    crashing = CountingRunTrial(fail_after=5, exc=KeyboardInterrupt)
+    monkeypatch.setattr(experiment, "run_trial", crashing)
+    assert table_cli(run) == 130  # interrupted
+    assert not (run / "tables.json").exists()  # no half result published
+    assert len(list((run / "cache").rglob("*.json"))) == 5  # finished trials kept
+    counter = CountingRunTrial()
+    monkeypatch.setattr(experiment, "run_trial", counter)
+    assert table_cli(run) == 0
+    assert counter.calls == N_TRIALS_TOTAL - 5
+    assert read_outputs(run) == read_outputs(reference)
+
+
+def test_corrupt_entries_are_recomputed(reference, copy_of, monkeypatch):
+    run = copy_of(reference)
+    cache = TrialCache(run / "cache")
+    cache.path(1, "df", 1).write_text("{not json")
+    p = cache.path(2, "centralized", 0)
+    p.write_text(p.read_text()[:40])  # torn write
+    q = cache.path(1, "centralized", 1)
+    entry = json.loads(q.read_text())
+    del entry["result"]["h_min"]
+    q.write_text(json.dumps(entry))
+    counter = CountingRunTrial()
+    monkeypatch.setattr(experiment, "run_trial", counter)
+    with pytest.warns(RuntimeWarning, match="corrupt"):
+        assert table_cli(run) == 0
+    assert counter.calls == 3
+    assert read_outputs(run) == read_outputs(reference)
+
+
+def test_mismatched_entries_are_not_reused(reference, copy_of, monkeypatch):
+    run = copy_of(reference)
+    cache = TrialCache(run / "cache")
+    q = cache.path(1, "df", 2)
+    entry = json.loads(q.read_text())
+    entry["key"] = "0" * 64
+    entry["result"]["h_min"] = 123.0  # a wrong value that must not leak into the tables
+    q.write_text(json.dumps(entry))
+    counter = CountingRunTrial()
+    monkeypatch.setattr(experiment, "run_trial", counter)
+    with pytest.warns(RuntimeWarning, match="do not match"):
+        assert table_cli(run) == 0
+    assert counter.calls == 1
+    assert read_outputs(run) == read_outputs(reference)
+
+
+def test_changed_parameters_recompute_everything(reference, copy_of, monkeypatch):
+    run = copy_of(reference)
+    counter = CountingRunTrial()
+    monkeypatch.setattr(experiment, "run_trial", counter)
+    with pytest.warns(RuntimeWarning, match="do not match"):
+        assert main(["table", *BASE[:-3], "--horizon", "13", "--no-progress", "--jobs", "1",
+                     "--out", str(run)]) == 0
+    assert counter.calls == N_TRIALS_TOTAL
+    assert json.loads((run / "tables.json").read_text())["params"]["horizon"] == 13
+
+
+def test_key_covers_every_ingredient():
+    params = ArenaParams()
+    sc, other = sample_trials(2, 0, params, 5)
+    base = trial_key("pcca", {}, params, sc, "lqr", None, "v1")
+    variants = [
+        trial_key("pcca_lpf", {}, params, sc, "lqr", None, "v1"),
+        trial_key("pcca", {"lowpass_tau": 0.1}, params, sc, "lqr", None, "v1"),
+        trial_key("pcca", {}, replace(params, barrier_margin=0.5), sc, "lqr", None, "v1"),
+        trial_key("pcca", {}, replace(params, dt=0.01), sc, "lqr", None, "v1"),
+        trial_key("pcca", {}, params, other, "lqr", None, "v1"),
+        trial_key("pcca", {}, params, sc, "rl:sha256=ab", None, "v1"),
+        trial_key("pcca", {}, params, sc, "lqr", 10, "v1"),
+        trial_key("pcca", {}, params, sc, "lqr", None, "v2"),
+    ]
+    assert base == trial_key("pcca", {}, params, sc, "lqr", None, "v1")
+    assert len({base, *variants}) == len(variants) + 1
+    assert code_version().startswith("0.") and "+" in code_version()
+
+
+# ----- pieces ---------------------------------------------------------------------------------
+def test_atomic_write_keeps_the_old_file_on_failure(tmp_path, monkeypatch):
+    target = tmp_path / "table1.csv"
+    atomic_write_text(target, "good\n")
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr("cbf_marl.cache.os.replace", boom)
+    with pytest.raises(OSError):
+        atomic_write_text(target, "half")
+    assert target.read_text() == "good\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["table1.csv"]  # no temp file left
+
+
+def test_make_batches_covers_every_task_longest_first():
+    costs = [300, 2000, 50, 300, 1500, 10, 300]
+    batches = make_batches(list(range(len(costs))), costs, n_workers=2, max_cost=600)
+    flat = [t for b in batches for t in b]
+    assert sorted(flat) == list(range(len(costs)))
+    assert batches[0] == [1] and batches[1] == [4]  # the long trials go first, alone
+    for b in batches:
+        assert len(b) == 1 or sum(costs[t] for t in b) <= 600
+
+
+def test_summarize_times_over_converged_only():
+    rs = [
+        {"converge_time": 10.0, "h_min": 0.5, "infeasible": False},
+        {"converge_time": None, "h_min": -1.0, "infeasible": True},
+        {"converge_time": 20.0, "h_min": 0.1, "infeasible": True},
+    ]
+    row = summarize(rs)
+    assert row == {"t_min": 10.0, "t_max": 20.0, "t_mean": 15.0, "h_min": -1.0,
+                   "n_no_converge": 1, "n_infeasible": 2}
+    assert summarize(rs[1:2])["t_mean"] is None
+    assert margin_from_h_min(-0.25) == 0.25 and margin_from_h_min(0.3) == 0.0
+
+
+def test_paper_tables_cover_the_registry():
+    assert set(PAPER_TABLE_I) == set(POLICIES) == set(PAPER_TABLE_II)
+    assert PAPER_TABLE_I["df"]["n_infeasible"] == 27
+    assert math.isclose(PAPER_TABLE_II["dr"]["t_mean"], 19.91)
+
+
+def test_table_two_implies_table_one():
+    cfg = TableConfig(trials=2, policies=("pcca",), tables=(2,))
+    assert cfg.computed_tables == (1, 2)
+    assert "--tables 2" in cfg.command()
+
+
+# ----- errors ---------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--trials", "-3"], "--trials"),
+        (["--policies", "centralized,warp"], "unknown policy 'warp'"),
+        (["--tables", "3"], "--tables"),
+        (["--jobs", "0"], "--jobs"),
+        (["--backend", "spark"], "--backend"),
+        (["--n-agents", "0"], "--n-agents"),
+        (["--nominal", "rl:/nonexistent/model.zip"], "not found"),
+    ],
+)
+def test_bad_arguments_one_line_error(argv, needle, tmp_path, capsys):
+    rc = main(["table", "--out", str(tmp_path / "bad"), "--no-progress", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    assert needle in err
+
+
+def test_missing_dist_extra_names_the_extra(tmp_path, capsys):
+    pytest.importorskip("joblib")
+    try:
+        import ray  # noqa: F401
+
+        pytest.skip("ray is installed")
+    except ImportError:
+        pass
+    rc = table_cli(tmp_path / "ray", "--backend", "ray")
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "pip install -e .[dist]" in err and "ray" in err

@@ -1,0 +1,56 @@
+"""Figures 1-5 and the animate command, from a tiny table run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from cbf_marl.cli import main
+from cbf_marl.plotting import FIGURE_NAMES
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("tiny")
+    rc = main(["table", "--trials", "2", "--horizon", "3", "--policies", "centralized,pcca",
+               "--jobs", "1", "--no-progress", "--out", str(out)])
+    assert rc == 0
+    return out
+
+
+def test_figures_command_writes_every_figure(tiny_run, tmp_path):
+    out = tmp_path / "figs"
+    assert main(["figures", "--from", str(tiny_run), "--out", str(out)]) == 0
+    for name in FIGURE_NAMES:
+        png = out / f"{name}.png"
+        assert png.read_bytes()[:8] == PNG_MAGIC
+        assert (out / f"{name}.pdf").read_bytes()[:4] == b"%PDF"
+    assert not list(out.glob(".*"))  # no temporary files left behind
+
+
+def test_figures_without_a_table_run_is_a_one_line_error(tmp_path, capsys):
+    assert main(["figures", "--from", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "cbf-marl table" in err
+
+
+def test_animate_writes_a_gif(tiny_run, tmp_path, capsys):
+    gif = tmp_path / "a.gif"
+    rc = main(["animate", "--policy", "pcca", "--trial", "1", "--horizon", "1.5",
+               "--stride", "10", "--out", str(gif)])
+    assert rc == 0
+    assert gif.read_bytes()[:3] == b"GIF"
+    # Table II margins are read from the table run
+    gif2 = tmp_path / "b.gif"
+    rc = main(["animate", "--policy", "centralized", "--trial", "0", "--table", "2",
+               "--from", str(tiny_run), "--horizon", "1", "--stride", "10", "--out", str(gif2)])
+    assert rc == 0 and gif2.is_file()
+    assert "margin" in capsys.readouterr().out
+
+
+def test_animate_bad_policy(capsys):
+    assert main(["animate", "--policy", "warp"]) == 2
+    assert "unknown policy" in capsys.readouterr().err
