@@ -11,12 +11,14 @@ An entry is reused only when its stored key equals the key of the trial about to
                  max_steps, code version)
 
 with code version = ``cbf_marl.__version__`` + a hash of the source of the modules that affect
-results (``cbf_marl/*.py`` and ``cbf_marl/policies/*.py``). An unparseable entry ("corrupt") or
+results: every ``cbf_marl/policies/*.py`` and the ``cbf_marl/*.py`` modules that the trial code
+imports at module level (see :func:`result_sources`). An unparseable entry ("corrupt") or
 one whose key or fields do not match ("stale") is reported and recomputed, never reused.
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import functools
 import hashlib
@@ -36,8 +38,11 @@ from cbf_marl.scenarios import Scenario
 #: bump when the layout of a cache entry changes
 CACHE_FORMAT = 1
 
-#: source files (relative to the package) whose content is part of the code version
+#: the candidate source files of the code version (relative to the package directory)
 RESULT_MODULE_GLOBS: tuple[str, ...] = ("*.py", "policies/*.py")
+
+#: modules the trial results are computed by: their module-level imports are followed
+RESULT_ROOTS: tuple[str, ...] = ("cbf_marl.experiment",)
 
 #: fields every cached trial result carries (TrialResult.summary() plus per-agent lists)
 RESULT_FIELDS: tuple[str, ...] = (
@@ -58,15 +63,72 @@ RESULT_FIELDS: tuple[str, ...] = (
 
 
 # ----- code version and keys ------------------------------------------------------------------
+def _module_level_imports(tree: ast.Module) -> set[str]:
+    """Names of the modules imported at module level (not inside functions or classes)."""
+    names: set[str] = set()
+    stack: list[ast.stmt] = list(tree.body)
+    while stack:
+        node = stack.pop()
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
+            names.add(node.module)
+            names.update(f"{node.module}.{a.name}" for a in node.names)
+        elif isinstance(node, (ast.If, ast.Try, ast.With)):
+            for block in ("body", "orelse", "finalbody", "handlers"):
+                for child in getattr(node, block, []):
+                    stack.extend(child.body if isinstance(child, ast.ExceptHandler) else [child])
+    return names
+
+
+def result_sources() -> list[Path]:
+    """The source files whose content makes up the code version.
+
+    Every ``cbf_marl/policies/*.py``, plus the ``cbf_marl/*.py`` modules reachable from
+    ``RESULT_ROOTS`` through module-level imports (montecarlo, params, barriers, dynamics, qp,
+    scenarios, ...). Modules only imported lazily by other commands (training, plotting, the
+    CLI) do not change the numbers and so do not invalidate the cache.
+    """
+    import cbf_marl
+
+    root = Path(cbf_marl.__file__).resolve().parent
+    allowed = {f.resolve() for pattern in RESULT_MODULE_GLOBS for f in root.glob(pattern)}
+
+    def path_of(module: str) -> Path | None:
+        if module != "cbf_marl" and not module.startswith("cbf_marl."):
+            return None
+        parts = module.split(".")[1:]
+        if not parts:
+            cands = [root / "__init__.py"]
+        else:
+            cands = [root.joinpath(*parts[:-1], parts[-1] + ".py"),
+                     root.joinpath(*parts, "__init__.py")]
+        for cand in cands:
+            if cand.resolve() in allowed:
+                return cand.resolve()
+        return None
+
+    seen: set[Path] = {f.resolve() for f in root.glob("policies/*.py")}
+    todo = [p for m in ("cbf_marl", *RESULT_ROOTS) if (p := path_of(m)) is not None]
+    todo += sorted(seen)
+    while todo:
+        f = todo.pop()
+        seen.add(f)
+        for name in _module_level_imports(ast.parse(f.read_bytes(), filename=str(f))):
+            p = path_of(name)
+            if p is not None and p not in seen:
+                todo.append(p)
+    return sorted(seen)
+
+
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """``__version__`` + sha256 (first 16 hex digits) of the result-affecting sources."""
+    """``__version__`` + sha256 (first 16 hex digits) of :func:`result_sources`."""
     import cbf_marl
 
     root = Path(cbf_marl.__file__).resolve().parent
     h = hashlib.sha256()
-    files = sorted({f for pattern in RESULT_MODULE_GLOBS for f in root.glob(pattern)})
-    for f in files:
+    for f in result_sources():
         h.update(f.relative_to(root).as_posix().encode())
         h.update(b"\0")
         h.update(f.read_bytes())

@@ -321,3 +321,15 @@ def test_missing_dist_extra_names_the_extra(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1
     assert "pip install -e .[dist]" in err and "ray" in err
+
+
+def test_code_version_covers_the_trial_code_only():
+    from cbf_marl.cache import result_sources
+
+    names = {p.relative_to(p.parents[1] if p.parent.name == "policies" else p.parent).as_posix()
+             for p in result_sources()}
+    for must in ("montecarlo.py", "params.py", "scenarios.py", "qp.py", "barriers.py",
+                 "experiment.py", "policies/pcca.py", "policies/base.py"):
+        assert must in names
+    for never in ("cli.py", "plotting.py"):
+        assert never not in names
