@@ -20,8 +20,8 @@ centre inside R_w = R0 - r0. We use the same distance-squared form and the same 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,8 +50,7 @@ def difference_matrix(n_agents: int) -> FloatArray:
     return D
 
 
-@dataclass(frozen=True)
-class PairTerms:
+class PairTerms(NamedTuple):
     """Constraint terms for every pair (i, j), i < j (arrays of length P = N(N-1)/2).
 
     ``F_ij = a[k] + b[k] @ (u_i - u_j)`` for pair k = (iu[k], ju[k]).
@@ -64,8 +63,7 @@ class PairTerms:
     b: FloatArray  # (P, 2) b_ij = 2 xi_ij
 
 
-@dataclass(frozen=True)
-class WallTerms:
+class WallTerms(NamedTuple):
     """Wall constraint terms for every agent: ``F_w,i = a[i] + b[i] @ u_i`` (arrays of length N)."""
 
     h: FloatArray  # (N,)
@@ -75,33 +73,29 @@ class WallTerms:
 
 def pair_terms(p: FloatArray, v: FloatArray, r_sq: float, l0: float, l1: float) -> PairTerms:
     """a_ij, b_ij (eq. h_constr) for all pairs i < j; p, v of shape (n_agents, 2)."""
-    iu, ju = pair_index(p.shape[0])
-    # (index differences, not D @ p: BLAS calls on tiny arrays cost more than they compute)
-    xi = p[iu] - p[ju]  # xi_ij = p_i - p_j
-    vij = v[iu] - v[ju]  # v_ij = v_i - v_j
-    xx = (xi * xi).sum(axis=1)
-    xv = (xi * vij).sum(axis=1)
-    vv = (vij * vij).sum(axis=1)
+    n = p.shape[0]
+    iu, ju = pair_index(n)
+    X = difference_matrix(n) @ np.concatenate([p, v], axis=1)  # rows (xi_ij, v_ij)
+    xi, vij = X[:, :2], X[:, 2:]
+    xx = np.add.reduce(xi * xi, axis=1)
     h = xx - r_sq  # eq. h_ij
-    a = 2.0 * vv + 2.0 * l1 * xv + l0 * h  # eq. h_constr
+    # eq. h_constr: a_ij = 2 v_ij.v_ij + 2 l1 xi_ij.v_ij + l0 h_ij
+    a = np.add.reduce(vij * (2.0 * vij + (2.0 * l1) * xi), axis=1) + l0 * h
     return PairTerms(iu, ju, h, a, 2.0 * xi)
 
 
 def wall_terms(p: FloatArray, v: FloatArray, wall_radius: float, l0: float, l1: float) -> WallTerms:
     """Arena-wall constraint terms for every agent (module docstring)."""
-    pp = (p * p).sum(axis=1)
-    pv = (p * v).sum(axis=1)
-    vv = (v * v).sum(axis=1)
-    h = wall_radius * wall_radius - pp
-    a = -2.0 * vv - 2.0 * l1 * pv + l0 * h
+    h = wall_radius * wall_radius - np.add.reduce(p * p, axis=1)
+    # a_w = -2 v.v - 2 l1 p.v + l0 h_w
+    a = l0 * h - np.add.reduce(v * (2.0 * v + (2.0 * l1) * p), axis=1)
     return WallTerms(h, a, -2.0 * p)
 
 
 def pair_h(p: FloatArray, r_sq: float) -> FloatArray:
     """h_ij = |p_i - p_j|^2 - r^2 for all pairs i < j, shape (P,)."""
-    iu, ju = pair_index(p.shape[0])
-    xi = p[iu] - p[ju]
-    return (xi * xi).sum(axis=1) - r_sq
+    xi = difference_matrix(p.shape[0]) @ p
+    return np.add.reduce(xi * xi, axis=1) - r_sq
 
 
 def h_min_per_agent(p: FloatArray, r_sq: float) -> FloatArray:

@@ -16,8 +16,8 @@ def agents_converged(
 ) -> NDArray[np.bool_]:
     """Per agent: within ``goal_pos_tol`` of its goal and slower than ``goal_vel_tol``."""
     dp = p - goals
-    pos_ok = np.einsum("ij,ij->i", dp, dp) < params.goal_pos_tol**2
-    vel_ok = np.einsum("ij,ij->i", v, v) < params.goal_vel_tol**2
+    pos_ok = np.add.reduce(dp * dp, axis=1) < params.goal_pos_tol**2
+    vel_ok = np.add.reduce(v * v, axis=1) < params.goal_vel_tol**2
     return pos_ok & vel_ok
 
 

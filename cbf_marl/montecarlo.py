@@ -180,7 +180,8 @@ def run_trial(
         u, nc = clip_accel(res.u, umax)
         n_clip += nc
         p_next, v = zoh_step(p, v, u, dt)
-        path += np.linalg.norm(p_next - p, axis=1)
+        dp = p_next - p
+        path += np.sqrt(np.add.reduce(dp * dp, axis=1))
         p = p_next
         a_prev = u
         if n > 1:
