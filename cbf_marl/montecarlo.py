@@ -100,6 +100,17 @@ def clip_accel(u: FloatArray, max_accel: float) -> tuple[FloatArray, int]:
     return u, n
 
 
+def _single_threaded_blas():
+    """A context with BLAS limited to one thread.
+
+    The per-sample linear algebra is tiny; idle OpenBLAS threads that spin after a call compete
+    with the simulation for the cores (measured: about 2x slower wall time on 2 cores).
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def run_trial(
     policy: str | SafetyFilter,
     scenario: Scenario,
@@ -140,6 +151,19 @@ def run_trial(
     if horizon < 0:
         raise ValueError(f"max_steps must be >= 0, got {max_steps!r}")
 
+    with _single_threaded_blas():
+        return _simulate(filt, nom, scenario, params, horizon, record)
+
+
+def _simulate(
+    filt: SafetyFilter,
+    nom: NominalController,
+    scenario: Scenario,
+    params: ArenaParams,
+    horizon: int,
+    record: bool,
+) -> TrialResult:
+    n = scenario.n_agents
     goals = scenario.goals
     p = scenario.starts.copy()
     v = scenario.velocities.copy()
