@@ -333,3 +333,19 @@ def test_code_version_covers_the_trial_code_only():
         assert must in names
     for never in ("cli.py", "plotting.py"):
         assert never not in names
+
+
+def _square_all(batch):
+    return [x * x for x in batch]
+
+
+def test_backends_without_result_generators_fall_back_to_rounds():
+    """Ray's joblib backend cannot stream results; multiprocessing has the same limitation."""
+    import joblib
+
+    from cbf_marl.experiment import _parallel_map
+
+    batches = [[k, k + 1] for k in range(0, 20, 2)]
+    with joblib.parallel_config(backend="multiprocessing", n_jobs=2):
+        out = list(_parallel_map(_square_all, batches, 2))
+    assert sorted(x for b in out for x in b) == [k * k for k in range(20)]
