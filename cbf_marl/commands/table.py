@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 
 from cbf_marl.experiment import BACKENDS
 
@@ -42,6 +43,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--horizon", type=float, default=None, help=_HELP_SUPPRESS)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.set_defaults(func=run)
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """Format a warning as ``cbf-marl table: warning: ...`` (no source line)."""
+    return f"cbf-marl table: warning: {message}\n"
 
 
 def parse_policies(spec: str) -> tuple[str, ...]:
@@ -100,6 +106,8 @@ def run(args: argparse.Namespace) -> int:
         tables=parse_tables(args.tables),
         params=params,
     )
+    format_before = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning
     try:
         result = run_tables(
             config,
@@ -111,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
         )
     except BackendUnavailableError as exc:
         raise CLIError(str(exc)) from None
+    finally:
+        warnings.formatwarning = format_before
     from cbf_marl.experiment import tables_markdown
 
     sys.stdout.write(tables_markdown(result))
