@@ -88,8 +88,8 @@ class RLSpec:
     k_neighbors: int = 4
     pos_scale: float = 10.0
     vel_scale: float = 5.0
-    fine_pos: float = 1.0
-    fine_vel: float = 1.0
+    fine_pos: float = 0.1
+    fine_vel: float = 0.1
     accel_scale: float = 5.0
     clip: float = 10.0
 
@@ -150,38 +150,44 @@ def rl_features(
     v = np.asarray(v, dtype=np.float64)
     n = p.shape[0]
     K = spec.k_neighbors
-    ps, vs = spec.pos_scale, spec.vel_scale
-    out = np.empty((n, spec.dim), dtype=np.float64)
-
+    ips, ivs = 1.0 / spec.pos_scale, 1.0 / spec.vel_scale
     e = np.asarray(goals, dtype=np.float64) - p
     e_norm = np.sqrt(np.einsum("ij,ij->i", e, e))[:, None]
     v_norm = np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
-    out[:, 0:2] = e / ps
-    out[:, 2:4] = e / (spec.fine_pos + e_norm)
-    out[:, 4:6] = v / vs
-    out[:, 6:8] = v / (spec.fine_vel + v_norm)
-    out[:, 8:10] = p / ps
-    out[:, 10] = (params.wall_radius - np.sqrt(np.einsum("ij,ij->i", p, p))) / ps
-    out[:, 11:13] = np.asarray(a_prev, dtype=np.float64) / spec.accel_scale
-
-    if K:
-        nb = out[:, OWN_DIM:].reshape(n, K, NEIGHBOR_DIM)
-        contact = 2.0 * params.agent_radius
-        # padding: an absent agent, as far as two agents can be inside the arena
-        nb[:] = 0.0
-        nb[:, :, 5] = (2.0 * params.arena_radius - contact) / ps
-        m = min(K, n - 1)
-        if m > 0:
-            D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
-            dist = np.sqrt(np.einsum("ijk,ijk->ij", D, D))
-            ranked = dist.copy()
-            ranked[np.diag_indices(n)] = np.inf
-            order = np.argsort(ranked, axis=1, kind="stable")[:, :m]  # nearest first
-            rows = np.arange(n)[:, None]
-            nb[:, :m, 0] = 1.0
-            nb[:, :m, 1:3] = D[rows, order] / ps
-            nb[:, :m, 3:5] = (v[order] - v[:, None, :]) / vs
-            nb[:, :m, 5] = (dist[rows, order] - contact) / ps
+    p_norm = np.sqrt(np.einsum("ij,ij->i", p, p))[:, None]
+    parts = [
+        e * ips,
+        e / (spec.fine_pos + e_norm),
+        v * ivs,
+        v / (spec.fine_vel + v_norm),
+        p * ips,
+        (params.wall_radius - p_norm) * ips,
+        np.asarray(a_prev, dtype=np.float64) * (1.0 / spec.accel_scale),
+    ]
+    m = min(K, n - 1)
+    contact = 2.0 * params.agent_radius
+    if m > 0:
+        D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
+        dist = np.sqrt(np.einsum("ijk,ijk->ij", D, D))
+        ranked = dist + np.diag(np.full(n, np.inf))  # never oneself
+        order = np.argsort(ranked, axis=1, kind="stable")[:, :m]  # nearest first
+        rows = np.arange(n)[:, None]
+        # per pair (present, p_j - p_i, v_j - v_i, gap), gathered in distance order
+        pair = np.concatenate(
+            [
+                np.ones((n, m, 1)),
+                D[rows, order] * ips,
+                (v[order] - v[:, None, :]) * ivs,
+                ((dist[rows, order] - contact) * ips)[:, :, None],
+            ],
+            axis=2,
+        )
+        parts.append(pair.reshape(n, m * NEIGHBOR_DIM))
+    if K > m:  # padding: an absent agent, as far as two agents can be inside the arena
+        pad = np.zeros((K - m, NEIGHBOR_DIM))
+        pad[:, 5] = (2.0 * params.arena_radius - contact) * ips
+        parts.append(np.broadcast_to(pad.reshape(1, -1), (n, (K - m) * NEIGHBOR_DIM)))
+    out = np.concatenate(parts, axis=1)
     np.clip(out, -spec.clip, spec.clip, out=out)
     return out.astype(np.float32)
 
@@ -339,8 +345,24 @@ def predict_deterministic(policy: Any, obs: NDArray[np.float32]) -> NDArray[np.f
     import torch
 
     with torch.no_grad():
-        actions = policy._predict(torch.from_numpy(obs), deterministic=True)
+        obs_t = torch.from_numpy(obs)
+        if _is_gaussian_actor_critic(policy):
+            # the mean of the Gaussian: the same as policy._predict(deterministic=True), minus
+            # the distribution object (3x faster on a 5-row batch)
+            features = policy.extract_features(obs_t, policy.pi_features_extractor)
+            actions = policy.action_net(policy.mlp_extractor.forward_actor(features))
+        else:
+            actions = policy._predict(obs_t, deterministic=True)
     return actions.numpy()
+
+
+def _is_gaussian_actor_critic(policy: Any) -> bool:
+    from stable_baselines3.common.distributions import DiagGaussianDistribution
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    return isinstance(policy, ActorCriticPolicy) and isinstance(
+        policy.action_dist, DiagGaussianDistribution
+    )
 
 
 __all__ = [
