@@ -1,0 +1,571 @@
+"""Training a shared nominal policy with stable-baselines3, the CBF shield in the loop.
+
+One policy drives every agent (parameter sharing). The pipeline::
+
+    SharedPolicyEnv (features, normalized actions, SafetyShield -> ArenaEnv)
+      -> supersuit.pettingzoo_env_to_vec_env_v1   (one vector slot per agent)
+      -> supersuit.concat_vec_envs_v1(n_envs)     (n_envs arenas side by side)
+      -> SuperSuitVecEnv                          (SB3 VecEnv; seeds, TimeLimit.truncated)
+      -> VecMonitor                               (episode returns)
+      -> PPO("MlpPolicy")
+
+Timesteps are SB3's: one per agent per arena step (``--timesteps 1e6`` with 5 agents is 2e5
+arena steps). Episodes are ``max_cycles`` = 400 steps (20 s) long unless every agent converges
+first; at the horizon the value is bootstrapped (``TimeLimit.truncated``), at convergence not.
+
+:func:`train` writes into its output directory ``model.zip`` (the SB3 model; its RLSpec is
+stored inside), ``train_config.json`` (every setting, versions, wall time, a final evaluation),
+``training_curve.csv`` and ``training_curve.png`` (mean episode return per agent and success
+rate vs timesteps, one row per rollout).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import math
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import stable_baselines3
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+
+from cbf_marl.envs.shared_policy import DEFAULT_MAX_CYCLES, SharedPolicyEnv
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies import EXTRA_FILTERS, POLICIES
+from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR, RLSpec
+
+logger = logging.getLogger(__name__)
+
+#: the shields one can train under: no filter, or any policy of the registry
+SHIELDS: tuple[str, ...] = (*EXTRA_FILTERS, *POLICIES)
+
+#: reward weights of training (SharedPolicyEnv's docstring). The arena's defaults except the
+#: collision weight: -10 per step of contact made a shielded pair that grazes at h ~ -0.01 for a
+#: few seconds cost -1000, and those rare episodes swamped the return; -2 still outweighs the
+#: whole progress reward (~1 per metre) after a few steps. Plus the team success bonus and the
+#: shield-intervention penalty.
+DEFAULT_REWARDS: dict[str, float] = {
+    "reward_progress": 1.0,
+    "reward_collision": -2.0,
+    "reward_wall": -1.0,
+    "reward_arrival": 5.0,
+    "reward_effort": -0.001,
+    "reward_success": 10.0,
+    "reward_intervention": -0.1,
+    "reward_proximity": -0.1,
+}
+
+CURVE_FILE = "training_curve.csv"
+CURVE_PLOT = "training_curve.png"
+CURVE_COLUMNS = (
+    "timesteps",
+    "episodes",
+    "return_mean",
+    "return_std",
+    "length_mean",
+    "success_rate",
+    "collision_rate",
+    "infeasible_rate",
+    "h_min_mean",
+)
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """An SB3 algorithm and its default hyperparameters (keyword arguments of the class)."""
+
+    cls: type[BaseAlgorithm]
+    hyperparameters: dict[str, Any]
+
+
+#: algorithms of ``cbf-marl train --algo``; adding one is one line
+ALGOS: dict[str, AlgoSpec] = {
+    "ppo": AlgoSpec(
+        PPO,
+        {
+            "n_steps": 128,  # per vector slot: 8 arenas x 5 agents x 128 = 5120 per rollout
+            "batch_size": 512,
+            "n_epochs": 10,
+            "learning_rate": 3e-4,
+            "gamma": 0.99,  # 100 steps = 5 s of look-ahead
+            "gae_lambda": 0.95,
+            "clip_range": 0.2,
+            "ent_coef": 0.0,
+            "vf_coef": 0.5,
+            "max_grad_norm": 0.5,
+            "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -0.5},
+        },
+    ),
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on (written to ``train_config.json``).
+
+    Attributes:
+        algo: key of :data:`ALGOS`.
+        shield: the CBF filter in the loop (:data:`SHIELDS`), ``"none"`` for no filter.
+        timesteps: SB3 timesteps (agent-steps).
+        n_agents: agents per arena.
+        seed: seeds torch, numpy and the arenas (arena k gets ``seed + k``).
+        n_envs: arenas simulated side by side.
+        max_cycles: episode horizon in steps (400 = 20 s).
+        spec: the policy's observation/action interface.
+        rewards: the arena's reward weights.
+        hyperparameters: overrides of the algorithm's defaults.
+        eval_trials: trials of the final deterministic evaluation (0: none).
+        torch_threads: torch CPU threads (1 is fastest for a 64x64 MLP and spares the cores).
+    """
+
+    algo: str = "ppo"
+    shield: str = "centralized"
+    timesteps: int = 1_000_000
+    n_agents: int = 5
+    seed: int = 0
+    n_envs: int = 8
+    max_cycles: int = DEFAULT_MAX_CYCLES
+    spec: RLSpec = field(default_factory=RLSpec)
+    rewards: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_REWARDS))
+    hyperparameters: dict[str, Any] = field(default_factory=dict)
+    eval_trials: int = 20
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algo {self.algo!r}; known: {', '.join(ALGOS)}")
+        if self.shield not in SHIELDS:
+            raise ValueError(f"unknown shield {self.shield!r}; known: {', '.join(SHIELDS)}")
+        for name in ("timesteps", "n_agents", "n_envs", "max_cycles", "torch_threads"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if isinstance(self.eval_trials, bool) or self.eval_trials < 0:
+            raise ValueError(f"eval_trials must be >= 0, got {self.eval_trials!r}")
+        unknown = sorted(set(self.rewards) - set(DEFAULT_REWARDS))
+        if unknown:
+            raise ValueError(f"unknown reward weights {unknown}; known: {list(DEFAULT_REWARDS)}")
+
+    @property
+    def algo_hyperparameters(self) -> dict[str, Any]:
+        return {**ALGOS[self.algo].hyperparameters, **self.hyperparameters}
+
+    @property
+    def reward_weights(self) -> dict[str, float]:
+        return {**DEFAULT_REWARDS, **self.rewards}
+
+    def command(self, out: str | Path) -> str:
+        """The ``cbf-marl train`` command line of this configuration."""
+        parts = [
+            "cbf-marl train",
+            f"--algo {self.algo}",
+            f"--shield {self.shield}",
+            f"--timesteps {self.timesteps}",
+            f"--n-agents {self.n_agents}",
+            f"--seed {self.seed}",
+        ]
+        default = TrainConfig()
+        if self.n_envs != default.n_envs:
+            parts.append(f"--n-envs {self.n_envs}")
+        if self.max_cycles != default.max_cycles:
+            parts.append(f"--max-cycles {self.max_cycles}")
+        if self.eval_trials != default.eval_trials:
+            parts.append(f"--eval-trials {self.eval_trials}")
+        parts.append(f"--out {out}")
+        return " ".join(parts)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["spec"] = self.spec.to_dict()
+        d["rewards"] = self.reward_weights
+        d["hyperparameters"] = self.algo_hyperparameters
+        return d
+
+
+# ----- the vector env --------------------------------------------------------------------------
+class SuperSuitVecEnv(VecEnv):
+    """An SB3 VecEnv over SuperSuit's gymnasium vector env of PettingZoo agents.
+
+    SuperSuit's own SB3 wrapper drops the seed and reports ``done = terminated or truncated``
+    without ``TimeLimit.truncated``, so SB3 would treat the 20 s horizon as a terminal state.
+    Here, for every finished slot, ``infos[i]["TimeLimit.truncated"]`` is True exactly when
+    truncation (not termination) ended the episode, and ``infos[i]["terminal_observation"]``
+    (set by SuperSuit) holds the last observation, which SB3 bootstraps from. ``seed(s)`` takes
+    effect at the next ``reset`` (arena k then gets ``s + k``).
+
+    Args:
+        venv: ``concat_vec_envs_v1(pettingzoo_env_to_vec_env_v1(env), n, base_class="gymnasium")``.
+        n_agents: agents per arena (consecutive slots belong to one arena).
+    """
+
+    def __init__(self, venv: Any, n_agents: int) -> None:
+        self.venv = venv
+        self.n_agents = n_agents
+        self._actions: np.ndarray | None = None
+        super().__init__(venv.num_envs, venv.observation_space, venv.action_space)
+
+    # the PettingZoo env behind each slot
+    def _par_env(self, i: int) -> Any:
+        return self.venv.vec_envs[i // self.n_agents].par_env
+
+    def _indices(self, indices: Any) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, int):
+            return [indices]
+        return list(indices)
+
+    def reset(self) -> np.ndarray:
+        seed, options = self._seeds[0], self._options[0] or None
+        obs, infos = self.venv.reset(seed=seed, options=options)
+        self._reset_seeds()
+        self._reset_options()
+        self.reset_infos = list(infos)
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions
+
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        obs, rewards, terms, truncs, infos = self.venv.step(self._actions)
+        terms = np.asarray(terms, dtype=bool)
+        truncs = np.asarray(truncs, dtype=bool)
+        dones = terms | truncs
+        infos = list(infos)
+        for i in np.flatnonzero(dones):
+            info = dict(infos[i])
+            if "terminal_observation" not in info:  # pragma: no cover - SuperSuit sets it
+                raise RuntimeError("the vector env did not report a terminal_observation")
+            info["TimeLimit.truncated"] = bool(truncs[i] and not terms[i])
+            infos[i] = info
+        return obs, np.asarray(rewards, dtype=np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        if attr_name == "render_mode":
+            return [self.venv.render_mode for _ in self._indices(indices)]
+        return [getattr(self._par_env(i), attr_name) for i in self._indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        for i in self._indices(indices):
+            setattr(self._par_env(i), attr_name, value)
+
+    def env_method(self, method_name: str, *args: Any, indices: Any = None, **kw: Any) -> list:
+        return [getattr(self._par_env(i), method_name)(*args, **kw) for i in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        return [False for _ in self._indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [self._par_env(i).render() for i in range(0, self.num_envs, self.n_agents)]
+
+
+def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPolicyEnv:
+    """One training arena of ``config`` (PettingZoo ParallelEnv)."""
+    return SharedPolicyEnv(
+        shield=config.shield,
+        spec=config.spec,
+        params=params,
+        n_agents=config.n_agents,
+        max_cycles=config.max_cycles,
+        **config.reward_weights,
+    )
+
+
+def make_vec_env(config: TrainConfig, monitor: bool = True) -> VecEnv:
+    """``config.n_envs`` arenas as one SB3 VecEnv with ``n_envs * n_agents`` slots."""
+    import supersuit as ss
+
+    vec = ss.pettingzoo_env_to_vec_env_v1(make_env(config))
+    vec = ss.concat_vec_envs_v1(vec, config.n_envs, num_cpus=0, base_class="gymnasium")
+    venv: VecEnv = SuperSuitVecEnv(vec, config.n_agents)
+    return VecMonitor(venv) if monitor else venv
+
+
+# ----- callbacks -------------------------------------------------------------------------------
+class CurveCallback(BaseCallback):
+    """Records every finished arena episode; one curve row per rollout (:data:`CURVE_COLUMNS`).
+
+    A row summarises the last ``window`` finished episodes (a rollout of 8 arenas x 128 steps
+    ends only 2-3 episodes of 400 steps); ``episodes`` is the number finished so far. An
+    episode's return is the mean over its agents of their undiscounted returns. With
+    ``csv_path``, every row is appended to that CSV as soon as it exists (to watch a long run).
+    """
+
+    def __init__(self, n_agents: int, csv_path: Path | None = None, window: int = 32) -> None:
+        super().__init__()
+        self.n_agents = n_agents
+        self.csv_path = csv_path
+        self.window = window
+        self.rows: list[dict[str, float]] = []
+        self.episodes: list[dict[str, float]] = []
+        self._new = 0
+
+    def _on_training_start(self) -> None:
+        if self.csv_path is not None:
+            with self.csv_path.open("w", newline="") as fh:
+                csv.writer(fh).writerow(CURVE_COLUMNS)
+
+    def _on_step(self) -> bool:
+        infos = self.locals["infos"]
+        dones = self.locals["dones"]
+        n = self.n_agents
+        for k in range(0, len(dones), n):
+            if not dones[k]:
+                continue
+            group = infos[k : k + n]
+            ep = {
+                "timesteps": float(self.num_timesteps),
+                "return": float(np.mean([g["episode"]["r"] for g in group])),
+                "length": float(group[0]["episode"]["l"]),
+                "converged": float(not group[0]["TimeLimit.truncated"]),
+                "collided": float(any(g.get("collided", False) for g in group)),
+                "infeasible": float(
+                    any(g.get("filter", {}).get("n_infeasible", 0) > 0 for g in group)
+                ),
+                "h_min": float(min(g.get("h_min", math.inf) for g in group)),
+            }
+            self.episodes.append(ep)
+            self._new += 1
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if not self._new:
+            return
+        self._new = 0
+        w = self.episodes[-self.window :]
+        ret = np.array([e["return"] for e in w])
+        self.rows.append(
+            {
+                "timesteps": self.num_timesteps,
+                "episodes": len(self.episodes),
+                "return_mean": float(ret.mean()),
+                "return_std": float(ret.std()),
+                "length_mean": float(np.mean([e["length"] for e in w])),
+                "success_rate": float(np.mean([e["converged"] for e in w])),
+                "collision_rate": float(np.mean([e["collided"] for e in w])),
+                "infeasible_rate": float(np.mean([e["infeasible"] for e in w])),
+                "h_min_mean": float(np.mean([e["h_min"] for e in w])),
+            }
+        )
+        r = self.rows[-1]
+        if self.csv_path is not None:
+            with self.csv_path.open("a", newline="") as fh:
+                csv.writer(fh).writerow([r[k] for k in CURVE_COLUMNS])
+        logger.info(
+            "%d timesteps: return %.2f, success %.2f, collisions %.2f",
+            r["timesteps"],
+            r["return_mean"],
+            r["success_rate"],
+            r["collision_rate"],
+        )
+
+
+class TqdmCallback(BaseCallback):
+    """A tqdm progress bar over timesteps (SB3's own needs ``rich``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bar: Any = None
+
+    def _on_training_start(self) -> None:
+        from tqdm.auto import tqdm
+
+        total = self.locals["total_timesteps"] - self.model.num_timesteps
+        self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, disable=None)
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
+def _rich_available() -> bool:
+    try:
+        import rich  # noqa: F401
+        import tqdm.rich  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+# ----- outputs ---------------------------------------------------------------------------------
+def versions() -> dict[str, str]:
+    """Versions of everything a model depends on."""
+    import gymnasium
+    import pettingzoo
+    import supersuit
+
+    import cbf_marl
+
+    return {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cbf_marl": cbf_marl.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "torch": torch.__version__,
+        "supersuit": getattr(supersuit, "__version__", "?"),
+        "pettingzoo": pettingzoo.__version__,
+        "gymnasium": gymnasium.__version__,
+        "numpy": np.__version__,
+    }
+
+
+def write_curve(rows: Sequence[dict[str, float]], out_dir: Path) -> tuple[Path, Path]:
+    """``training_curve.csv`` and ``training_curve.png`` from the curve rows."""
+    csv_path = out_dir / CURVE_FILE
+    with csv_path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=CURVE_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r[k] for k in CURVE_COLUMNS})
+
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    png_path = out_dir / CURVE_PLOT
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    t = np.array([r["timesteps"] for r in rows], dtype=float)
+    if rows:
+        m = np.array([r["return_mean"] for r in rows])
+        s = np.array([r["return_std"] for r in rows])
+        ax1.plot(t, m, color="C0")
+        ax1.fill_between(t, m - s, m + s, color="C0", alpha=0.2)
+        ax2.plot(t, [r["success_rate"] for r in rows], label="all agents converged")
+        ax2.plot(t, [r["collision_rate"] for r in rows], label="collision (h_min < 0)")
+        ax2.legend(loc="best", fontsize=8)
+    ax1.set_ylabel("episode return per agent")
+    ax1.grid(alpha=0.3)
+    ax2.set_ylabel("fraction of episodes")
+    ax2.set_xlabel("timesteps (agent-steps)")
+    ax2.set_ylim(-0.05, 1.05)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+    return csv_path, png_path
+
+
+def evaluate(
+    model_path: str | Path,
+    shield: str,
+    n_trials: int,
+    seed: int = 10_000,
+    n_agents: int = 5,
+) -> dict[str, dict[str, Any]]:
+    """Deterministic RL and LQR nominals under ``shield`` on ``sample_trials(n_trials, seed)``,
+    over the paper's full horizon."""
+    from cbf_marl.montecarlo import run_trial
+    from cbf_marl.policies.rl import RLNominal
+    from cbf_marl.scenarios import sample_trials
+
+    params = ArenaParams(n_agents=n_agents)
+    trials = sample_trials(n_trials, seed, params)
+    out: dict[str, dict[str, Any]] = {}
+    for name, nominal in (("rl", RLNominal(model_path, params)), ("lqr", "lqr")):
+        res = [run_trial(shield, sc, params, nominal=nominal, record=False) for sc in trials]
+        times = [r.converge_time for r in res if r.converged]
+        out[name] = {
+            "trials": n_trials,
+            "seed": seed,
+            "success_rate": len(times) / max(n_trials, 1),
+            "converge_time_mean": float(np.mean(times)) if times else None,
+            "h_min": float(min(r.h_min for r in res)) if res else None,
+            "collisions": sum(r.collided for r in res),
+            "infeasible": sum(r.infeasible for r in res),
+        }
+    return out
+
+
+def fit_batch_size(hp: dict[str, Any], n_slots: int) -> dict[str, Any]:
+    """``hp`` with ``batch_size`` lowered to the largest divisor of the rollout size
+    (``n_steps * n_slots``) not above it, so no minibatch is truncated."""
+    if "n_steps" not in hp or "batch_size" not in hp:
+        return hp
+    rollout = hp["n_steps"] * n_slots
+    b = min(hp["batch_size"], rollout)
+    while rollout % b:
+        b -= 1
+    return {**hp, "batch_size": b}
+
+
+@dataclass
+class TrainResult:
+    model_path: Path
+    config_path: Path
+    curve_csv: Path
+    curve_png: Path
+    rows: list[dict[str, float]]
+    record: dict[str, Any]
+
+
+def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> TrainResult:
+    """Train a shared policy per ``config``; write the outputs (module docstring) to ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(config.torch_threads)
+    venv = make_vec_env(config)
+    hp = fit_batch_size(config.algo_hyperparameters, venv.num_envs)
+    model = ALGOS[config.algo].cls(
+        "MlpPolicy",
+        venv,
+        seed=config.seed,  # seeds torch/numpy, the action space and (at reset) the arenas
+        device="cpu",
+        verbose=0,
+        **hp,
+    )
+    setattr(model, SPEC_ATTR, config.spec.to_dict())  # saved in model.zip's data
+    curve = CurveCallback(config.n_agents, out_dir / CURVE_FILE)
+    callbacks: list[BaseCallback] = [curve]
+    rich = progress and _rich_available()
+    if progress and not rich:
+        callbacks.append(TqdmCallback())
+    t0 = time.perf_counter()
+    model.learn(config.timesteps, callback=CallbackList(callbacks), progress_bar=rich)
+    wall = time.perf_counter() - t0
+    model_path = out_dir / MODEL_FILE
+    model.save(model_path)
+    venv.close()
+    csv_path, png_path = write_curve(curve.rows, out_dir)
+
+    record: dict[str, Any] = {
+        "command": config.command(out_dir),
+        "argv": sys.argv,
+        **config.to_dict(),
+        "hyperparameters": hp,
+        "timesteps_unit": "agent-steps (one per agent per arena step)",
+        "timesteps_done": int(model.num_timesteps),
+        "arena_params": dataclasses.asdict(ArenaParams(n_agents=config.n_agents)),
+        "dt": ArenaParams().dt,
+        "versions": versions(),
+        "wall_seconds": round(wall, 1),
+        "episodes": len(curve.episodes),
+        "final_rollout": curve.rows[-1] if curve.rows else None,
+    }
+    config_path = out_dir / CONFIG_FILE
+    config_path.write_text(json.dumps(record, indent=2) + "\n")
+    if config.eval_trials:
+        record["eval"] = evaluate(
+            model_path, config.shield, config.eval_trials, 10_000, config.n_agents
+        )
+        config_path.write_text(json.dumps(record, indent=2) + "\n")
+    return TrainResult(model_path, config_path, csv_path, png_path, curve.rows, record)
