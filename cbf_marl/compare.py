@@ -1,0 +1,205 @@
+"""Nominal controllers compared on the same trials: unshielded and under every CBF policy.
+
+:func:`compare_nominals` runs every (nominal, policy) pair of the grid on one trial set
+(``sample_trials(trials, seed)``) and summarises each pair (:data:`SUMMARY_COLUMNS`):
+
+* ``success``: trials in which every agent converged within the horizon (paper: 100 s);
+* ``t_mean``: mean convergence time over the converged trials (s);
+* ``h_min``: min over trials of min over pairs and samples of |xi_ij|^2 - (2 r0)^2;
+* ``collisions``: trials with h_min < 0 (the agents' discs overlapped);
+* ``infeasible``: trials with at least one infeasible QP.
+
+:func:`comparison_markdown` renders them as a Markdown table with a plain-language verdict per
+policy. ``scripts/rl_vs_lqr.py`` writes ``docs/rl_vs_lqr.md`` with them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cbf_marl.montecarlo import run_trial
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies import POLICIES, display_name
+from cbf_marl.scenarios import Scenario, sample_trials
+
+SUMMARY_COLUMNS = ("success", "t_mean", "h_min", "collisions", "infeasible")
+
+#: the rows of the comparison: no filter, then every policy of the registry
+DEFAULT_POLICIES: tuple[str, ...] = ("none", *POLICIES)
+
+
+@dataclass
+class PairSummary:
+    """Outcome of one nominal under one policy over the trial set (module docstring)."""
+
+    nominal: str
+    policy: str
+    trials: int
+    success: int
+    t_mean: float | None
+    h_min: float
+    collisions: int
+    infeasible: int
+    converge_times: list[float | None] = field(default_factory=list, repr=False)
+    seconds: float = 0.0
+
+
+def _run_chunk(
+    policy: str, nominal: str, scenarios: Sequence[Scenario], params: ArenaParams
+) -> tuple[list[dict[str, Any]], float]:
+    t0 = time.perf_counter()
+    out = []
+    for sc in scenarios:
+        r = run_trial(policy, sc, params, nominal=nominal, record=False)
+        out.append(
+            {
+                "converge_time": r.converge_time,
+                "h_min": r.h_min,
+                "collided": r.collided,
+                "infeasible": r.infeasible,
+            }
+        )
+    return out, time.perf_counter() - t0
+
+
+def summarize(nominal: str, policy: str, results: Sequence[dict[str, Any]]) -> PairSummary:
+    times = [r["converge_time"] for r in results]
+    conv = [t for t in times if t is not None]
+    return PairSummary(
+        nominal=nominal,
+        policy=policy,
+        trials=len(results),
+        success=len(conv),
+        t_mean=float(np.mean(conv)) if conv else None,
+        h_min=float(min(r["h_min"] for r in results)) if results else math.inf,
+        collisions=sum(bool(r["collided"]) for r in results),
+        infeasible=sum(bool(r["infeasible"]) for r in results),
+        converge_times=times,
+    )
+
+
+def compare_nominals(
+    nominals: Sequence[str],
+    policies: Sequence[str] = DEFAULT_POLICIES,
+    trials: int = 100,
+    seed: int = 0,
+    params: ArenaParams | None = None,
+    n_jobs: int = 1,
+    chunk: int = 10,
+) -> list[PairSummary]:
+    """Run every nominal under every policy on ``sample_trials(trials, seed, params)``.
+
+    Args:
+        nominals: nominal specs (``"lqr"``, ``"rl:PATH"``, ``"rl:shipped"``).
+        policies: filter keys; ``"none"`` is the unshielded nominal.
+        trials, seed: the trial set (the same for every pair).
+        params: arena parameters (paper defaults; full 100 s horizon).
+        n_jobs: joblib workers (1: in process). RL models load once per worker.
+        chunk: trials per joblib task.
+
+    Returns:
+        one :class:`PairSummary` per (nominal, policy), nominals outermost.
+    """
+    from joblib import Parallel, delayed
+
+    from cbf_marl.policies.nominal import make_nominal
+
+    params = params or ArenaParams()
+    for nom in nominals:
+        make_nominal(nom, params)  # fail early: a missing model or the rl extra
+    scenarios = sample_trials(trials, seed, params)
+    chunks = [scenarios[i : i + chunk] for i in range(0, len(scenarios), max(chunk, 1))]
+    grid = [(nom, pol) for nom in nominals for pol in policies]
+    tasks = [(nom, pol, ci) for nom, pol in grid for ci in range(len(chunks))]
+    outs = Parallel(n_jobs=n_jobs)(
+        delayed(_run_chunk)(pol, nom, chunks[ci], params) for nom, pol, ci in tasks
+    )
+    by_pair: dict[tuple[str, str], list[dict[str, Any]]] = {g: [] for g in grid}
+    secs: dict[tuple[str, str], float] = dict.fromkeys(grid, 0.0)
+    for (nom, pol, _), (res, dt) in zip(tasks, outs, strict=True):
+        by_pair[nom, pol].extend(res)  # tasks are in chunk order, so trials stay in order
+        secs[nom, pol] += dt
+    summaries = []
+    for g in grid:
+        s = summarize(g[0], g[1], by_pair[g])
+        s.seconds = secs[g]
+        summaries.append(s)
+    return summaries
+
+
+def _label(policy: str) -> str:
+    return "none (unshielded)" if policy == "none" else display_name(policy)
+
+
+def _fmt_t(t: float | None) -> str:
+    return "-" if t is None else f"{t:.2f}"
+
+
+def comparison_markdown(
+    summaries: Sequence[PairSummary], labels: dict[str, str] | None = None
+) -> str:
+    """The comparison as a Markdown table (rows: policy x nominal)."""
+    labels = labels or {}
+    lines = [
+        "| policy | nominal | success | t_mean (s) | h_min | collisions | infeasible |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for s in sorted(summaries, key=lambda s: (_policy_order(s.policy), s.nominal)):
+        lines.append(
+            f"| {_label(s.policy)} | {labels.get(s.nominal, s.nominal)} | "
+            f"{s.success}/{s.trials} | {_fmt_t(s.t_mean)} | {s.h_min:.3f} | "
+            f"{s.collisions} | {s.infeasible} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _policy_order(policy: str) -> int:
+    return DEFAULT_POLICIES.index(policy) if policy in DEFAULT_POLICIES else len(DEFAULT_POLICIES)
+
+
+def verdicts(summaries: Sequence[PairSummary], a: str, b: str, labels: dict[str, str]) -> list[str]:
+    """One plain sentence per policy comparing nominal ``a`` with nominal ``b``."""
+    la, lb = labels.get(a, a), labels.get(b, b)
+    by = {(s.nominal, s.policy): s for s in summaries}
+    out = []
+    for pol in sorted({s.policy for s in summaries}, key=_policy_order):
+        sa, sb = by.get((a, pol)), by.get((b, pol))
+        if sa is None or sb is None:
+            continue
+        bits = []
+        if sa.success != sb.success:
+            better = la if sa.success > sb.success else lb
+            bits.append(
+                f"{better} converges more often ({sa.success} vs {sb.success} of {sa.trials})"
+            )
+        else:
+            bits.append(f"both converge in {sa.success} of {sa.trials} trials")
+        both = [
+            (ta, tb)
+            for ta, tb in zip(sa.converge_times, sb.converge_times, strict=True)
+            if ta is not None and tb is not None
+        ]
+        if both:
+            da = float(np.mean([t for t, _ in both]))
+            db = float(np.mean([t for _, t in both]))
+            faster = la if da < db else lb
+            bits.append(
+                f"on the {len(both)} trials both converge {faster} is faster "
+                f"({da:.2f} s vs {db:.2f} s)"
+            )
+        if sa.collisions != sb.collisions:
+            safer = la if sa.collisions < sb.collisions else lb
+            bits.append(f"{safer} collides in fewer trials ({sa.collisions} vs {sb.collisions})")
+        else:
+            bits.append(f"equal collision counts ({sa.collisions})")
+        if sa.infeasible != sb.infeasible:
+            fewer = la if sa.infeasible < sb.infeasible else lb
+            bits.append(f"{fewer} has fewer infeasible trials ({sa.infeasible} vs {sb.infeasible})")
+        out.append(f"* **{_label(pol)}**: " + "; ".join(bits) + ".")
+    return out
