@@ -308,7 +308,16 @@ class JointQP:
 
     The three policies differ only in zref (cost centre) and the offsets c, cw (see each).
     When zref (with s = 0) satisfies every row it is the solution and no QP is solved.
+
+    Large problems (more than ``WORKING_SET_MIN_ROWS`` rows, e.g. N = 50: 1275 rows) are solved
+    by constraint generation, which is exact: solve with the rows violated at zref, add every
+    row the answer violates, repeat. An answer of the reduced QP that satisfies all rows is the
+    optimum of the full QP (its feasible set is a superset). Most pairs are far apart, so one
+    or two small QPs replace one with 1275 rows.
     """
+
+    WORKING_SET_MIN_ROWS: ClassVar[int] = 64
+    _ROW_TOL: ClassVar[float] = 1e-9
 
     def __init__(self, layout: JointLayout, solver: str) -> None:
         self.L = layout
@@ -340,11 +349,15 @@ class JointQP:
         zr = zref.ravel()
         slack = np.zeros(n)
         # every row holds at the unconstrained optimum z = zref, s = 0: it is the solution
-        if (Au @ zr - lb).min() >= 0.0:
+        r0 = Au @ zr - lb
+        if r0.min() >= 0.0:
             return zref.copy(), slack, NOMINAL, False, 0.0
         f = self.f
         f[: 2 * n] = -zr
-        sol = self.backend(L.H, f, L.A, lb)
+        if lb.size > self.WORKING_SET_MIN_ROWS:
+            sol = self._solve_working_set(f, lb, r0)
+        else:
+            sol = self.backend(L.H, f, L.A, lb)
         if sol.found:
             z = sol.x
             slack[wa] = np.maximum(z[2 * n :], 0.0)
@@ -359,3 +372,40 @@ class JointQP:
             slack[wa] = np.maximum(z[2 * n :], 0.0)
             return z[: 2 * n].reshape(n, 2), slack, LEAST_INFEASIBLE, infeasible, viol
         return -lambda1 * v, slack, BRAKE, True, float("inf")
+
+    def _solve_working_set(self, f: FloatArray, lb: FloatArray, r0: FloatArray):  # noqa: ANN202
+        """Exact constraint generation (class docstring); falls back to the full QP.
+
+        The reduced QP keeps only the variables its rows touch: an agent in no working row has
+        its unconstrained optimum z_j = zref_j (H is diagonal), a wall slack with no row is 0.
+        """
+        from cbf_marl.qp import Solution
+
+        L = self.L
+        A, Hd = L.A, np.diag(L.H)
+        n2 = 2 * L.n
+        # per row, the columns it touches: both agents' (pair) or the agent's and its slack (wall)
+        if not hasattr(L, "row_cols"):
+            wa = L.wall_agents
+            pair_cols = np.stack([2 * L.iu, 2 * L.iu + 1, 2 * L.ju, 2 * L.ju + 1], axis=1)
+            wall_cols = np.stack(
+                [2 * wa, 2 * wa + 1, n2 + np.arange(L.W), n2 + np.arange(L.W)], axis=1
+            )
+            L.row_cols = np.concatenate([pair_cols, wall_cols])
+        x_full = np.zeros(A.shape[1])
+        x_full[:n2] = -f[:n2]  # zref; slacks 0
+        tol = self._ROW_TOL * (1.0 + np.abs(lb))
+        work = r0 < 0.0
+        for _ in range(20):
+            rows = np.flatnonzero(work)
+            cols = np.unique(L.row_cols[rows])
+            sub = self.backend(np.diag(Hd[cols]), f[cols], A[np.ix_(rows, cols)], lb[rows])
+            if not sub.found:
+                break  # infeasible (or failed) on a subset: decide on the full problem
+            x = x_full.copy()
+            x[cols] = sub.x
+            viol = (A @ x - lb) < -tol
+            if not viol.any():
+                return Solution(x, "optimal", sub.iterations)
+            work |= viol
+        return self.backend(L.H, f, A, lb)
