@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import ast
 import dataclasses
-import functools
 import hashlib
 import json
 import math
@@ -121,9 +120,12 @@ def result_sources() -> list[Path]:
     return sorted(seen)
 
 
-@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """``__version__`` + sha256 (first 16 hex digits) of :func:`result_sources`."""
+    """``__version__`` + sha256 (first 16 hex digits) of :func:`result_sources`, as on disk now.
+
+    Not cached: a long-lived process (a notebook, a reused worker) may have loaded older code
+    than what is on disk; :mod:`cbf_marl.experiment` compares the two.
+    """
     import cbf_marl
 
     root = Path(cbf_marl.__file__).resolve().parent

@@ -88,6 +88,14 @@ class BackendUnavailableError(RuntimeError):
     """A parallel backend whose optional packages are not installed."""
 
 
+class CodeVersionMismatchError(RuntimeError):
+    """A worker computed with other code than the source the cache keys were made from."""
+
+
+#: the code version of the modules this process has loaded (``code_version()`` reads the disk)
+LOADED_CODE_VERSION = code_version()
+
+
 @dataclass(frozen=True)
 class TableConfig:
     """What a table run computes; everything here (and only this) determines the numbers.
@@ -206,6 +214,7 @@ class TablesRun:
         stats: per (table, policy), cache and timing bookkeeping.
         wall_seconds: per table, the wall time of its simulation phase.
         n_workers: parallel workers used.
+        code_version: the code version the trials' cache keys were made with.
         files: the output files written.
     """
 
@@ -217,6 +226,7 @@ class TablesRun:
     stats: dict[tuple[int, str], PolicyStats]
     wall_seconds: dict[int, float]
     n_workers: int
+    code_version: str = ""
     files: list[Path] = field(default_factory=list)
 
 
@@ -273,7 +283,7 @@ def _run_batch(batch: list[_Task]) -> tuple[str, list[tuple[int, str, int, dict,
             **dict(t.options),
         )
         out.append((t.table, t.policy, t.trial, result_dict(res), time.perf_counter() - t0))
-    return code_version(), out
+    return LOADED_CODE_VERSION, out
 
 
 def make_batches(
@@ -446,9 +456,9 @@ def _simulate_table(
     n_workers: int,
     cost_hint: Mapping[str, Sequence[int]] | None,
     progress: bool,
+    version: str,
 ) -> tuple[dict[str, list[dict]], dict[str, PolicyStats], float]:
     t_start = time.perf_counter()
-    version = code_version()
     n = len(scenarios)
     results: dict[str, list[dict | None]] = {p: [None] * n for p in config.policies}
     stats = {p: PolicyStats() for p in config.policies}
@@ -486,10 +496,11 @@ def _simulate_table(
     try:
         for worker_version, out in _parallel_map(_run_batch, batches, n_jobs):
             if worker_version != version:
-                raise RuntimeError(
-                    f"a worker runs cbf_marl {worker_version}, this process {version}: "
-                    "install the same code on every worker (or the source changed during the "
-                    "run; rerun to resume)"
+                raise CodeVersionMismatchError(
+                    f"a worker computed with cbf_marl {worker_version}, but the source on disk "
+                    f"is {version}: install the same code on every worker, restart a Python "
+                    "session that imported cbf_marl before the source changed, or rerun if the "
+                    "source changed during the run (finished trials are kept)"
                 )
             for tbl, policy, k, res, elapsed in out:
                 cache.store(tbl, policy, k, keys[policy, k], res, float(margins[policy]),
@@ -554,20 +565,32 @@ def run_tables(
     wall: dict[int, float] = {}
     margins0 = {p: 0.0 for p in config.policies}
     margins = dict(margins0)
+    version = code_version()
+
+    def simulate(table, margins, hint):
+        args = (table, config, scenarios, margins, nominal_fp, cache, n_jobs, n_workers, hint,
+                progress, version)
+        try:
+            return _simulate_table(*args)
+        except CodeVersionMismatchError:
+            if backend != "loky" or _effective_n_jobs(n_jobs) == 1:
+                raise
+            # loky reuses worker processes across runs: ones started before the source
+            # changed still run the old code. Start fresh workers once and resume.
+            from joblib.externals.loky import get_reusable_executor
+
+            get_reusable_executor().shutdown(wait=True)
+            return _simulate_table(*args)
+
     with backend_context(backend, n_jobs, address):
         n_workers = _effective_n_jobs(n_jobs)
-        res1, st1, wall[1] = _simulate_table(
-            1, config, scenarios, margins0, nominal_fp, cache, n_jobs, n_workers, None, progress
-        )
+        res1, st1, wall[1] = simulate(1, margins0, None)
         for p in config.policies:
             all_results[1, p], all_stats[1, p] = res1[p], st1[p]
         if 2 in config.computed_tables:
             margins = {p: margin_from_h_min(summarize(res1[p])["h_min"]) for p in res1}
             hint = {p: [r["steps"] for r in res1[p]] for p in res1}
-            res2, st2, wall[2] = _simulate_table(
-                2, config, scenarios, margins, nominal_fp, cache, n_jobs, n_workers, hint,
-                progress,
-            )
+            res2, st2, wall[2] = simulate(2, margins, hint)
             for p in config.policies:
                 all_results[2, p], all_stats[2, p] = res2[p], st2[p]
 
@@ -583,7 +606,8 @@ def run_tables(
                 rec = {"table": t, "policy": p, "trial": k, "margin": m[p]}
                 rec.update({c: r[c] for c in TRIAL_CSV_COLUMNS if c in r})
                 records.append({c: rec[c] for c in TRIAL_CSV_COLUMNS})
-    run = TablesRun(config, rows, margins, records, all_results, all_stats, wall, n_workers)
+    run = TablesRun(config, rows, margins, records, all_results, all_stats, wall, n_workers,
+                    version)
     if write:
         run.files = write_outputs(run, out_dir)
     return run
@@ -674,7 +698,7 @@ def tables_json(run: TablesRun) -> dict[str, Any]:
         {
             "format": TABLES_JSON_FORMAT,
             "package_version": cbf_marl.__version__,
-            "code_version": code_version(),
+            "code_version": run.code_version,
             "command": cfg.command(),
             "trials": cfg.trials,
             "seed": cfg.seed,

@@ -349,3 +349,12 @@ def test_backends_without_result_generators_fall_back_to_rounds():
     with joblib.parallel_config(backend="multiprocessing", n_jobs=2):
         out = list(_parallel_map(_square_all, batches, 2))
     assert sorted(x for b in out for x in b) == [k * k for k in range(20)]
+
+
+def test_stale_loaded_code_is_refused(tmp_path, monkeypatch, capsys):
+    """A process whose loaded code differs from the source on disk must not fill the cache."""
+    monkeypatch.setattr(experiment, "LOADED_CODE_VERSION", "0.0.0+stale")
+    assert table_cli(tmp_path / "stale") == 2
+    err = capsys.readouterr().err
+    assert "source on disk" in err and len(err.strip().splitlines()) == 1
+    assert not list((tmp_path / "stale" / "cache").rglob("*.json"))

@@ -79,7 +79,12 @@ def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from cbf_marl.cli import CLIError
-    from cbf_marl.experiment import BackendUnavailableError, TableConfig, run_tables
+    from cbf_marl.experiment import (
+        BackendUnavailableError,
+        CodeVersionMismatchError,
+        TableConfig,
+        run_tables,
+    )
     from cbf_marl.params import ArenaParams
 
     if args.trials < 1:
@@ -117,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
             address=args.address,
             progress=not args.no_progress,
         )
-    except BackendUnavailableError as exc:
+    except (BackendUnavailableError, CodeVersionMismatchError) as exc:
         raise CLIError(str(exc)) from None
     finally:
         warnings.formatwarning = format_before
