@@ -139,21 +139,25 @@ def code_version() -> str:
 
 
 def nominal_fingerprint(nominal: str) -> str:
-    """The nominal spec as it enters the key: ``"lqr"``, or ``"rl:sha256=<hash of the model>"``.
+    """The nominal spec as it enters the key: ``"lqr"`` (any non-RL spec as is), or
+    ``"rl:sha256=<hash>"`` of the model file (and of its sibling ``train_config.json``).
 
     A model is identified by its content, so retraining into the same path is never reused.
-    Raises FileNotFoundError when an ``rl:PATH`` model does not exist.
+    Raises FileNotFoundError when an ``rl:...`` model does not exist.
     """
     if not isinstance(nominal, str):
         raise ValueError(f"nominal must be a spec string ('lqr' or 'rl:PATH'), got {nominal!r}")
-    if nominal.startswith("rl:"):
-        path = Path(nominal[3:])
-        if not path.is_file() and path.with_suffix(".zip").is_file():
-            path = path.with_suffix(".zip")
-        if not path.is_file():
-            raise FileNotFoundError(f"RL model {nominal[3:]!r} not found")
-        return "rl:sha256=" + hashlib.sha256(path.read_bytes()).hexdigest()
-    return nominal
+    if not nominal.startswith("rl:"):
+        return nominal
+    from cbf_marl.policies.rl import resolve_model_path  # "shipped", a zip or a train dir
+
+    path = resolve_model_path(nominal[3:])
+    h = hashlib.sha256(path.read_bytes())
+    config = path.with_name("train_config.json")
+    if config.is_file():
+        h.update(b"\0")
+        h.update(config.read_bytes())
+    return "rl:sha256=" + h.hexdigest()
 
 
 def _array_digest(a: np.ndarray) -> str:
