@@ -23,7 +23,7 @@ from cbf_marl.dynamics import step as zoh_step
 from cbf_marl.metrics import agents_converged
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import SafetyFilter, make_policy
-from cbf_marl.policies.base import LEAST_INFEASIBLE, PublicState
+from cbf_marl.policies.base import LEAST_INFEASIBLE, NOMINAL, PublicState
 from cbf_marl.policies.nominal import NominalController, make_nominal
 from cbf_marl.scenarios import Scenario
 
@@ -194,15 +194,22 @@ def _simulate(
             break
         u0 = nom(p, v, a_prev)
         res = filt(PublicState(p, v, a_prev, k), u0)
-        if res.infeasible.any():
-            any_inf = True
-            n_inf_steps += 1
-            inf_agent += res.infeasible
-        n_li += int(np.count_nonzero(res.status >= LEAST_INFEASIBLE))
-        u_max_used = max(u_max_used, float(np.abs(res.u).max()))
-        slack_max = max(slack_max, float(res.wall_slack.max()))
-        u, nc = clip_accel(res.u, umax)
-        n_clip += nc
+        st = res.status.max()
+        if st >= LEAST_INFEASIBLE:
+            n_li += int(np.count_nonzero(res.status >= LEAST_INFEASIBLE))
+            if res.infeasible.any():
+                any_inf = True
+                n_inf_steps += 1
+                inf_agent += res.infeasible
+        if st > NOMINAL:  # a QP was solved: the wall slack may be non-zero
+            slack_max = max(slack_max, float(res.wall_slack.max()))
+        u = res.u
+        u_abs = float(np.abs(u).max())
+        if u_abs > u_max_used:
+            u_max_used = u_abs
+        if u_abs > umax:  # the env's action box (same clipping as ArenaEnv)
+            u, nc = clip_accel(u, umax)
+            n_clip += nc
         p_next, v = zoh_step(p, v, u, dt)
         dp = p_next - p
         path += np.sqrt(np.add.reduce(dp * dp, axis=1))

@@ -341,17 +341,17 @@ class JointQP:
         n, P, wa = L.n, L.P, L.wall_agents
         L.fill(pairs, wall)  # once per sample for all hosts sharing the layout
         Au = L.Au
-        # lb = -a - (rows' b) . offsets; pair rows use c, wall rows cw
-        if cw is c:
-            lb = L.neg_a - Au @ c.ravel()
-        else:
-            lb = L.neg_a - np.concatenate([Au[:P] @ c.ravel(), Au[P:] @ cw.ravel()])
         zr = zref.ravel()
         slack = np.zeros(n)
-        # every row holds at the unconstrained optimum z = zref, s = 0: it is the solution
-        r0 = Au @ zr - lb
-        if r0.min() >= 0.0:
+        # row values at the unconstrained optimum z = zref, s = 0 (pair rows use the offsets c,
+        # wall rows cw): F = a + b.(zref + offset) = Au (zref + c) - neg_a
+        r0 = Au @ (zr + c.ravel()) - L.neg_a
+        if cw is not c and L.W:
+            r0[P:] += Au[P:] @ (cw - c).ravel()
+        if r0.min() >= 0.0:  # every row holds there: it is the solution, no QP needed
             return zref.copy(), slack, NOMINAL, False, 0.0
+        # lb = -a - (rows' b) . offsets, so that the rows read Au z (+ s) >= lb
+        lb = Au @ zr - r0
         f = self.f
         f[: 2 * n] = -zr
         if lb.size > self.WORKING_SET_MIN_ROWS:
