@@ -43,6 +43,7 @@ class TrialResult:
         n_infeasible_steps: samples at which at least one agent's QP was infeasible.
         n_least_infeasible: agent-samples that applied a least-infeasible or braking control.
         infeasible_per_agent: per agent, the number of samples its QP was infeasible.
+        h_min_after_start: h_min over the samples after the initial instant (t > 0).
         collided: h_min < 0.
         n_clipped: agent-samples whose control exceeded ``max_accel`` and was clipped.
         max_accel_used: largest |u| component the filter asked for.
@@ -60,6 +61,7 @@ class TrialResult:
     n_infeasible_steps: int = 0
     n_least_infeasible: int = 0
     infeasible_per_agent: list[int] = field(default_factory=list)
+    h_min_after_start: float = float("inf")
     collided: bool = False
     n_clipped: int = 0
     max_accel_used: float = 0.0
@@ -173,6 +175,7 @@ def _simulate(
     dt, umax, true_r_sq = params.dt, params.max_accel, params.true_r_sq
 
     h_min = float(np.min(pair_h(p, true_r_sq))) if n > 1 else float("inf")
+    h_after = float("inf")
     ps, vs, us = ([p], [v], []) if record else (None, None, None)
     t_goal = np.full(n, np.nan)
     path = np.zeros(n)
@@ -216,7 +219,11 @@ def _simulate(
         p = p_next
         a_prev = u
         if n > 1:
-            h_min = min(h_min, float(pair_h(p, true_r_sq).min()))
+            h = float(pair_h(p, true_r_sq).min())
+            if h < h_after:
+                h_after = h
+                if h < h_min:
+                    h_min = h
         k += 1
         if record:
             ps.append(p)
@@ -232,6 +239,7 @@ def _simulate(
         n_infeasible_steps=n_inf_steps,
         n_least_infeasible=n_li,
         infeasible_per_agent=inf_agent.tolist(),
+        h_min_after_start=h_after,
         collided=h_min < 0.0,
         n_clipped=n_clip,
         max_accel_used=u_max_used,
