@@ -29,7 +29,9 @@ class ArenaParams:
         barrier_margin: m >= 0 added to r^2: r^2 = (2 r0)^2 + m (Table II uses |h_min| of Table I).
         wall_weight: rho, the quadratic penalty on the arena-wall slack (our choice, see barriers).
         max_accel: per-component bound on the applied acceleration (the env's action box).
-            The paper has no limit; 30 binds on no step of the paper's Monte Carlo (README).
+            The paper has no limit, so the default 1e6 never binds on its Monte Carlo: the
+            least-infeasible controls of DF/DR reach about 2.3e4 there (a bound of 30 would
+            clip 4-104 agent-samples and change DF's Table I h_min from -0.31 to -1.88; README).
     """
 
     n_agents: int = 5
@@ -45,7 +47,7 @@ class ArenaParams:
     goal_vel_tol: float = 0.1
     barrier_margin: float = 0.0
     wall_weight: float = 1000.0
-    max_accel: float = 30.0
+    max_accel: float = 1e6
 
     def __post_init__(self) -> None:
         for f in fields(self):

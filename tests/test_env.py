@@ -426,7 +426,8 @@ def test_spaces_are_the_same_object():
         assert env.observation_space(a) is env.observation_space(a)
     sp = env.action_space("agent_0")
     assert sp.dtype == np.float32 and sp.shape == (2,)
-    assert sp.high.tolist() == [30.0, 30.0] and sp.low.tolist() == [-30.0, -30.0]
+    m = float(np.float32(ArenaParams().max_accel))
+    assert sp.high.tolist() == [m, m] and sp.low.tolist() == [-m, -m]
 
 
 # ----- scenarios and construction -------------------------------------------------------------
