@@ -1,6 +1,7 @@
 """Per-trial result cache of the Monte Carlo tables: keys, atomic files, validation.
 
-One small JSON file per (table, policy, trial) under ``DIR/cache/table<t>/<policy>/``, written
+One small JSON file per (table, policy, trial) under ``DIR/cache/table<t>/<policy>/`` (a mixed
+population ``pcca:4,none:1`` is stored under ``pcca-4+none-1``), written
 atomically (temporary file in the same directory, then :func:`os.replace`), so a crash leaves
 either the previous file or the new one, never half of one.
 
@@ -34,8 +35,8 @@ import numpy as np
 from cbf_marl.params import ArenaParams
 from cbf_marl.scenarios import Scenario
 
-#: bump when the layout of a cache entry changes
-CACHE_FORMAT = 1
+#: bump when the layout of a cache entry changes (2: per-pair minima and final speeds)
+CACHE_FORMAT = 2
 
 #: the candidate source files of the code version (relative to the package directory)
 RESULT_MODULE_GLOBS: tuple[str, ...] = ("*.py", "policies/*.py")
@@ -58,6 +59,9 @@ RESULT_FIELDS: tuple[str, ...] = (
     "infeasible_per_agent",
     "time_to_goal",
     "path_length",
+    "pair_h_min",
+    "final_speed",
+    "final_dist",
 )
 
 
@@ -238,6 +242,12 @@ def _valid_result(r: Any) -> bool:
     return isinstance(r["steps"], int) and r["steps"] >= 0
 
 
+def policy_dirname(policy: str) -> str:
+    """The cache directory of a table row: a registry key as is, a mix spec portable
+    (``"pcca:4,none:1"`` -> ``"pcca-4+none-1"``; registry keys have no ``-`` or ``+``)."""
+    return policy.replace(":", "-").replace(",", "+")
+
+
 class TrialCache:
     """The per-trial entries of one output directory (``DIR/cache``)."""
 
@@ -245,7 +255,7 @@ class TrialCache:
         self.root = Path(root)
 
     def path(self, table: int, policy: str, trial: int) -> Path:
-        return self.root / f"table{table}" / policy / f"trial_{trial:05d}.json"
+        return self.root / f"table{table}" / policy_dirname(policy) / f"trial_{trial:05d}.json"
 
     def load(self, table: int, policy: str, trial: int, key: str) -> tuple[str, dict | None]:
         """Look an entry up: ``("hit", result)``, ``("missing"|"corrupt"|"stale", None)``."""
@@ -260,6 +270,8 @@ class TrialCache:
             entry = json.loads(text)
         except ValueError:
             return "corrupt", None
+        if isinstance(entry, dict) and entry.get("format") != CACHE_FORMAT:
+            return "stale", None  # another layout (e.g. written by an older cbf_marl)
         if not isinstance(entry, dict) or not _valid_result(entry.get("result")):
             return "corrupt", None
         if (

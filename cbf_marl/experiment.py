@@ -6,17 +6,25 @@ trials are run for every policy.
 * Table I: no radius margin.
 * Table II: each policy rerun with the barrier margin m = |h_min| of its own Table I row
   (m = 0 when h_min >= 0), r^2 = (2 r0)^2 + m; h_min is still reported against the agents' true
-  size (``run_trial`` does that). Table II therefore needs Table I of the same policies, which is
+  size (``run_trial`` does that). A mix row's margin ignores pairs of two non-cooperating
+  agents (:func:`row_margin`). Table II therefore needs Table I of the same policies, which is
   computed (or read from the cache) whenever Table II is asked for.
 
 A table row (``TABLE_COLUMNS``): t_min, t_max, t_mean over the converged trials only, h_min over
 all trials, n_no_converge, n_infeasible (trials with at least one infeasible QP).
 
+Rows are registry keys or mixed populations (``"pcca:4,none:1"``: agents 0-3 run PCCA, agent 4
+no filter; :func:`canonical_row`). Beyond the paper's columns every trial also gets the
+:mod:`cbf_marl.outcomes` columns in trials.csv (gridlock/moving, per-agent times to goal and path
+ratios, h_min by pair type), aggregated per row in liveness.csv and safety.csv; table1.csv and
+table2.csv keep exactly the paper's columns.
+
 Execution: trials are shipped to joblib workers in batches (cost-balanced, longest first), each
-returns only the scalar summaries (``record=False``), and the main process stores every finished
-trial in the :class:`cbf_marl.cache.TrialCache` at once, so an interrupted run loses at most the
-batches in flight. Each trial is a pure function of (scenario, policy, options, params, nominal),
-so the numbers do not depend on ``n_jobs``, the backend or the completion order.
+returns only scalar summaries (the trajectory is reduced in the worker to per-pair minima and
+final speeds, :func:`cbf_marl.outcomes.trajectory_extras`), and the main process stores every
+finished trial in the :class:`cbf_marl.cache.TrialCache` at once, so an interrupted run loses at
+most the batches in flight. Each trial is a pure function of (scenario, policy, options, params,
+nominal), so the numbers do not depend on ``n_jobs``, the backend or the completion order.
 """
 
 from __future__ import annotations
@@ -45,9 +53,20 @@ from cbf_marl.cache import (
     trial_key,
 )
 from cbf_marl.montecarlo import run_trial
+from cbf_marl.outcomes import (
+    LIVENESS_COLUMNS,
+    OUTCOME_COLUMNS,
+    SAFETY_COLUMNS,
+    SERIOUS_H_MIN,
+    liveness_row,
+    safety_row,
+    trajectory_extras,
+    trial_outcome,
+)
 from cbf_marl.paper import PAPER_TABLES, PAPER_TRIALS, TABLE_COLUMNS
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import POLICIES, display_name, get_policy_class, make_policy
+from cbf_marl.policies.base import DecentralizedFilter
 from cbf_marl.scenarios import Scenario, sample_trials
 
 #: joblib backends accepted by ``run_tables``; ray and dask come from the ``dist`` extra
@@ -72,7 +91,15 @@ TRIAL_CSV_COLUMNS: tuple[str, ...] = (
     "n_clipped",
     "max_accel_used",
     "max_wall_slack",
+    *OUTCOME_COLUMNS,
 )
+
+#: the CSV headers of liveness.csv and safety.csv (one row per table and policy)
+LIVENESS_CSV_COLUMNS: tuple[str, ...] = ("table", "policy", *LIVENESS_COLUMNS)
+SAFETY_CSV_COLUMNS: tuple[str, ...] = ("table", "policy", *SAFETY_COLUMNS)
+
+#: options that make_policy takes for every decentralized filter (measurement noise)
+SENSING_OPTIONS: tuple[str, ...] = ("pos_noise", "vel_noise", "noise_seed")
 
 #: format of tables.json
 TABLES_JSON_FORMAT = 1
@@ -92,6 +119,56 @@ class CodeVersionMismatchError(RuntimeError):
     """A worker computed with other code than the source the cache keys were made from."""
 
 
+def is_mix(row: str) -> bool:
+    """A mixed-population row (``"pcca:4,none:1"``) rather than a registry key."""
+    return ":" in row or "," in row
+
+
+def canonical_row(row: str) -> str:
+    """A registry key as is; a mix spec with counts, runs merged: ``"pcca,pcca:3,none"`` ->
+    ``"pcca:4,none:1"`` (order kept: agent i runs the i-th listed policy)."""
+    from cbf_marl.policies.mixed import parse_mix
+
+    row = row.strip()
+    if not is_mix(row):
+        return row
+    runs: list[list[Any]] = []
+    for name in parse_mix(row):
+        if runs and runs[-1][0] == name:
+            runs[-1][1] += 1
+        else:
+            runs.append([name, 1])
+    return ",".join(f"{name}:{k}" for name, k in runs)
+
+
+def row_label(row: str) -> str:
+    """Table label: the registry's display name, or per run of a mix (``"PCCA:4,none:1"``)."""
+    if not is_mix(row):
+        return display_name(row)
+    runs = (r.partition(":") for r in canonical_row(row).split(","))
+    return ",".join(f"{display_name(name)}:{k}" for name, _, k in runs)
+
+
+def option_accepted(row: str, key: str) -> bool:
+    """Whether the filter of ``row`` takes option ``key`` (``--policy-option`` goes only there).
+
+    Measurement noise (``pos_noise``, ``vel_noise``, ``noise_seed``) applies to every
+    decentralized filter and every mix; other options to a policy whose constructor has that
+    parameter, or to a mix with at least one such policy (the mix passes it to those only).
+    """
+    import inspect
+
+    from cbf_marl.policies.mixed import parse_mix
+
+    names = parse_mix(row) if is_mix(row) else [row]
+    classes = [get_policy_class(name) for name in dict.fromkeys(names)]
+    if key in SENSING_OPTIONS:
+        return is_mix(row) or issubclass(classes[0], DecentralizedFilter)
+    if key in ("self", "params"):
+        return False
+    return any(key in inspect.signature(cls.__init__).parameters for cls in classes)
+
+
 #: the code version of the modules this process has loaded (``code_version()`` reads the disk)
 LOADED_CODE_VERSION = code_version()
 
@@ -103,7 +180,8 @@ class TableConfig:
     Attributes:
         trials: number of Monte Carlo trials (paper: 100).
         seed: seed of :func:`cbf_marl.scenarios.sample_trials`.
-        policies: registry keys, run in this order (default: every registered policy).
+        policies: the rows, run in this order: registry keys (default: every registered policy)
+            and mixed populations (``"pcca:4,none:1"``, counts summing to ``n_agents``).
         nominal: nominal controller spec, ``"lqr"`` or ``"rl:PATH"``.
         n_agents: agents per trial (paper: 5).
         tables: which tables to report, a subset of (1, 2); Table II implies Table I.
@@ -133,11 +211,21 @@ class TableConfig:
             raise ValueError(f"n_agents must be an integer, got {self.n_agents!r}")
         if self.n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {self.n_agents!r}")
-        policies = tuple(self.policies)
+        policies = tuple(canonical_row(p) for p in self.policies)
         if not policies:
             raise ValueError("policies must name at least one policy")
         for p in policies:
-            get_policy_class(p)  # ValueError listing the known policies
+            if is_mix(p):
+                from cbf_marl.policies.mixed import Mixed, parse_mix
+
+                Mixed(assignment=p)  # unknown or centralized policies: ValueError
+                if len(parse_mix(p)) != self.n_agents:
+                    raise ValueError(
+                        f"mix {p!r} assigns {len(parse_mix(p))} agents, but n_agents is "
+                        f"{self.n_agents}"
+                    )
+            else:
+                get_policy_class(p)  # ValueError listing the known policies
         if len(set(policies)) != len(policies):
             raise ValueError(f"policies must not repeat, got {', '.join(policies)}")
         object.__setattr__(self, "policies", policies)
@@ -145,9 +233,11 @@ class TableConfig:
         if not tables or any(t not in (1, 2) for t in tables):
             raise ValueError(f"tables must be a non-empty subset of 1, 2; got {self.tables!r}")
         object.__setattr__(self, "tables", tables)
-        for p in self.policy_options:
+        opts = {canonical_row(p): dict(o) for p, o in self.policy_options.items()}
+        for p in opts:
             if p not in policies:
                 raise ValueError(f"policy_options given for {p!r}, which is not run")
+        object.__setattr__(self, "policy_options", opts)
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0, got {self.max_steps!r}")
         if not isinstance(self.nominal, str):
@@ -168,20 +258,38 @@ class TableConfig:
 
     def command(self) -> str:
         """A ``cbf-marl table`` command line that reproduces these numbers."""
-        default = TableConfig()
+        from cbf_marl.bench import bench_params
+
         parts = ["cbf-marl table", f"--trials {self.trials}", f"--seed {self.seed}"]
-        pols = "all" if self.policies == tuple(POLICIES) else ",".join(self.policies)
-        parts.append(f"--policies {pols}")
-        if self.nominal != default.nominal:
+        plain = tuple(p for p in self.policies if not is_mix(p))
+        if plain:
+            parts.append("--policies " + ("all" if plain == tuple(POLICIES) else ",".join(plain)))
+        parts += [f"--mix {p}" for p in self.policies if is_mix(p)]
+        if self.nominal != "lqr":
             parts.append(f"--nominal {self.nominal}")
         parts.append(f"--n-agents {self.n_agents}")
         parts.append("--tables " + ",".join(str(t) for t in self.tables))
-        if self.params.horizon != default.params.horizon:
-            parts.append(f"--horizon {self.params.horizon:g}")
+        # the CLI scales the arena with n_agents (bench_params): name it only when it differs
+        base = bench_params(self.n_agents)
+        prm = replace(self.params, n_agents=self.n_agents, barrier_margin=0.0)
+        if prm.arena_radius != base.arena_radius:
+            parts.append(f"--arena-radius {prm.arena_radius:g}")
+        if prm.horizon != base.horizon:
+            parts.append(f"--horizon {prm.horizon:g}")
         extra = []
-        if replace(self.params, horizon=default.params.horizon) != default.params:
+        if replace(prm, horizon=base.horizon, arena_radius=base.arena_radius) != base:
             extra.append("non-default ArenaParams (see tables.json)")
-        if self.policy_options:
+        # options given alike to every row that takes them are --policy-option flags
+        flat: dict[str, Any] = {}
+        for o in self.policy_options.values():
+            flat.update(o)
+        uniform = all(
+            self.options(p) == {k: v for k, v in flat.items() if option_accepted(p, k)}
+            for p in self.policies
+        )
+        if flat and uniform:
+            parts += [f"--policy-option {k}={v!r}" for k, v in sorted(flat.items())]
+        elif flat:
             extra.append("policy options (see tables.json)")
         if self.max_steps is not None:
             extra.append(f"max_steps={self.max_steps}")
@@ -216,6 +324,7 @@ class TablesRun:
         n_workers: parallel workers used.
         code_version: the code version the trials' cache keys were made with.
         files: the output files written.
+        liveness, safety: per table, per row, the liveness.csv / safety.csv row.
     """
 
     config: TableConfig
@@ -228,6 +337,8 @@ class TablesRun:
     n_workers: int
     code_version: str = ""
     files: list[Path] = field(default_factory=list)
+    liveness: dict[int, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    safety: dict[int, dict[str, dict[str, Any]]] = field(default_factory=dict)
 
 
 # ----- per-trial work (runs in the workers) ---------------------------------------------------
@@ -245,8 +356,12 @@ class _Task:
     max_steps: int | None
 
 
-def result_dict(res: Any) -> dict[str, Any]:
-    """The cached fields of a :class:`cbf_marl.montecarlo.TrialResult`, as plain Python."""
+def result_dict(res: Any, true_r_sq: float | None = None) -> dict[str, Any]:
+    """The cached fields of a :class:`cbf_marl.montecarlo.TrialResult`, as plain Python.
+
+    The trajectory (``record=True``) is reduced to per-pair minima of the barrier against
+    ``true_r_sq`` = (2 r0)^2 (default: the paper's r0) and final speeds and distances.
+    """
     s = res.summary()
     out = {
         "converge_time": None if s["converge_time"] is None else float(s["converge_time"]),
@@ -263,6 +378,10 @@ def result_dict(res: Any) -> dict[str, Any]:
         "time_to_goal": [None if t is None else float(t) for t in res.time_to_goal],
         "path_length": [float(x) for x in res.path_length],
     }
+    if res.p is None:
+        raise ValueError("result_dict needs a recorded trial (run_trial(..., record=True))")
+    r_sq = ArenaParams().true_r_sq if true_r_sq is None else true_r_sq
+    out.update(trajectory_extras(res.p, res.v, res.scenario.goals, r_sq))
     assert tuple(out) == RESULT_FIELDS
     return out
 
@@ -278,11 +397,12 @@ def _run_batch(batch: list[_Task]) -> tuple[str, list[tuple[int, str, int, dict,
             Scenario(t.starts, t.goals, t.velocities),
             t.params,
             nominal=t.nominal,
-            record=False,
+            record=True,
             max_steps=t.max_steps,
             **dict(t.options),
         )
-        out.append((t.table, t.policy, t.trial, result_dict(res), time.perf_counter() - t0))
+        rd = result_dict(res, t.params.true_r_sq)
+        out.append((t.table, t.policy, t.trial, rd, time.perf_counter() - t0))
     return LOADED_CODE_VERSION, out
 
 
@@ -394,6 +514,26 @@ def margin_from_h_min(h_min: float) -> float:
     return float(-h_min) if h_min < 0 else 0.0
 
 
+def row_margin(row: str, results: Sequence[Mapping[str, Any]], n_agents: int) -> float:
+    """Table II margin of a row from its Table I results.
+
+    A policy: :func:`margin_from_h_min` of its h_min. A mix: the same, over the pairs the
+    cooperating agents can act on (at least one of the two cooperates): a collision of two
+    non-cooperating agents is nobody's to avoid, and a margin from it would only inflate
+    everyone's barrier.
+    """
+    if not is_mix(row):
+        return margin_from_h_min(summarize(results)["h_min"])
+    from cbf_marl.outcomes import assignment_of, pair_split
+
+    assignment = assignment_of(row, n_agents)
+    hs = []
+    for r in results:
+        split = pair_split(r["pair_h_min"], assignment)
+        hs += [h for k, h in split.items() if k != "h_min_none_none" and h is not None]
+    return margin_from_h_min(min(hs)) if hs else 0.0
+
+
 def summarize(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """A table row from per-trial results (times over converged trials only; None if none)."""
     times = [r["converge_time"] for r in results if r["converge_time"] is not None]
@@ -429,12 +569,12 @@ def _progress_bars(table: int, policies: Sequence[str], total: int, initial: Map
                    enabled: bool):
     from tqdm.auto import tqdm
 
-    width = max(len(display_name(p)) for p in policies)
+    width = max(len(row_label(p)) for p in policies)
     return {
         p: tqdm(
             total=total,
             initial=initial[p],
-            desc=f"{_TABLE_NAMES[table]:<8} {display_name(p):<{width}}",
+            desc=f"{_TABLE_NAMES[table]:<8} {row_label(p):<{width}}",
             unit="trial",
             position=k,
             leave=True,
@@ -555,7 +695,7 @@ def run_tables(
 
     make_nominal(config.nominal, params)  # fail early (missing model, missing rl extra)
     for policy in config.policies:  # fail early on bad policy options
-        if config.options(policy):
+        if config.options(policy) or is_mix(policy):
             make_policy(policy, params, **config.options(policy))
     scenarios = sample_trials(config.trials, config.seed, params, config.n_agents)
     cache = TrialCache(out_dir / "cache")
@@ -588,7 +728,7 @@ def run_tables(
         for p in config.policies:
             all_results[1, p], all_stats[1, p] = res1[p], st1[p]
         if 2 in config.computed_tables:
-            margins = {p: margin_from_h_min(summarize(res1[p])["h_min"]) for p in res1}
+            margins = {p: row_margin(p, res1[p], config.n_agents) for p in res1}
             hint = {p: [r["steps"] for r in res1[p]] for p in res1}
             res2, st2, wall[2] = simulate(2, margins, hint)
             for p in config.policies:
@@ -599,15 +739,23 @@ def run_tables(
         for t in config.computed_tables
     }
     records = []
+    liveness: dict[int, dict[str, dict[str, Any]]] = {}
+    safety: dict[int, dict[str, dict[str, Any]]] = {}
     for t in config.computed_tables:
         m = margins if t == 2 else margins0
+        liveness[t], safety[t] = {}, {}
         for p in config.policies:
+            recs = []
             for k, r in enumerate(all_results[t, p]):
                 rec = {"table": t, "policy": p, "trial": k, "margin": m[p]}
                 rec.update({c: r[c] for c in TRIAL_CSV_COLUMNS if c in r})
-                records.append({c: rec[c] for c in TRIAL_CSV_COLUMNS})
+                rec.update(trial_outcome(r, scenarios[k], p, params))
+                recs.append({c: rec[c] for c in TRIAL_CSV_COLUMNS})
+            liveness[t][p] = liveness_row(recs, config.n_agents)
+            safety[t][p] = safety_row(recs)
+            records += recs
     run = TablesRun(config, rows, margins, records, all_results, all_stats, wall, n_workers,
-                    version)
+                    version, liveness=liveness, safety=safety)
     if write:
         run.files = write_outputs(run, out_dir)
     return run
@@ -681,12 +829,57 @@ def tables_markdown(run: TablesRun) -> str:
         for p in cfg.policies:
             row = run.rows[t][p]
             cells = [_md_cell(row[c], paper.get(p, {}).get(c), c) for c in TABLE_COLUMNS]
-            lines.append(f"| {display_name(p)} | " + " | ".join(cells) + " |")
+            lines.append(f"| {row_label(p)} | " + " | ".join(cells) + " |")
         if t == 2:
             lines += ["", "Margins m (r^2 = (2 r0)^2 + m): " + ", ".join(
-                f"{display_name(p)} {run.margins[p]:.4g}" for p in cfg.policies
+                f"{row_label(p)} {run.margins[p]:.4g}" for p in cfg.policies
             )]
+    if run.liveness:
+        lines += ["", "## Liveness (liveness.csv)", "", _LIVENESS_MD_NOTE, ""]
+        lines += markdown_table(
+            ["Table", "Policy", "converged", "gridlock", "moving", "t_mean", "agent t_mean",
+             "agent t_max", "agents unreached", "path ratio mean", "path ratio max"],
+            [[t, row_label(p), *(_md_num(run.liveness[t][p][c]) for c in LIVENESS_COLUMNS[1:])]
+             for t in cfg.computed_tables for p in cfg.policies],
+        )
+    if run.safety:
+        lines += ["", "## Collisions by pair type (safety.csv)", "", _SAFETY_MD_NOTE, ""]
+        lines += markdown_table(
+            ["Table", "Policy", "h_min", "# h<0", f"# h<{SERIOUS_H_MIN:g}", "h_min coop",
+             "# coop h<0", "h_min vs none", "# vs none h<0", f"# vs none h<{SERIOUS_H_MIN:g}",
+             "h_min none-none"],
+            [[t, row_label(p), *(_md_num(run.safety[t][p][c]) for c in SAFETY_COLUMNS)]
+             for t in cfg.computed_tables for p in cfg.policies],
+        )
     return "\n".join(lines) + "\n"
+
+
+_LIVENESS_MD_NOTE = (
+    "Outcome of each trial: converged, gridlock (not converged and at the end every agent "
+    "slower than 0.05) or moving. t_mean over converged trials; agent t_mean / t_max: time "
+    "each agent first reached its goal (agents that did); path ratio: path length / "
+    "straight-line distance, agents with a goal >= 1 away."
+)
+_SAFETY_MD_NOTE = (
+    f"Trials with h_min < 0 and < {SERIOUS_H_MIN:g} (\"serious\"); h_min split by pair type: "
+    "both agents cooperating (coop), a cooperating agent and a non-cooperating one (policy "
+    "none, \"vs none\"), two non-cooperating agents."
+)
+
+
+def _md_num(x: Any) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        return str(int(x))
+    return f"{x:.3f}" if abs(x) >= 5e-4 or x == 0 else f"{x:.1e}"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
+    """Lines of a Markdown table (cells formatted by the caller or with ``str``)."""
+    out = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return out
 
 
 def tables_json(run: TablesRun) -> dict[str, Any]:
@@ -712,13 +905,16 @@ def tables_json(run: TablesRun) -> dict[str, Any]:
             "margins": run.margins,
             "results": {str(t): run.rows[t] for t in cfg.computed_tables},
             "paper": {str(t): PAPER_TABLES[t] for t in (1, 2)},
-            "display_names": {p: display_name(p) for p in cfg.policies},
+            "display_names": {p: row_label(p) for p in cfg.policies},
+            "liveness": {str(t): run.liveness.get(t, {}) for t in cfg.computed_tables},
+            "safety": {str(t): run.safety.get(t, {}) for t in cfg.computed_tables},
         }
     )
 
 
 def write_outputs(run: TablesRun, out_dir: str | Path) -> list[Path]:
-    """Write table<t>.csv, trials.csv, tables.md and tables.json atomically (tables.json last)."""
+    """Write table<t>.csv, trials.csv, liveness.csv, safety.csv, tables.md and tables.json
+    atomically (tables.json last)."""
     out_dir = Path(out_dir)
     files = []
     for t in run.config.computed_tables:
@@ -726,6 +922,12 @@ def write_outputs(run: TablesRun, out_dir: str | Path) -> list[Path]:
         files.append(atomic_write_text(out_dir / f"table{t}.csv", _csv(TABLE_CSV_COLUMNS, rows)))
     trows = [[r[c] for c in TRIAL_CSV_COLUMNS] for r in run.records]
     files.append(atomic_write_text(out_dir / "trials.csv", _csv(TRIAL_CSV_COLUMNS, trows)))
+    for name, table, cols in (("liveness", run.liveness, LIVENESS_COLUMNS),
+                              ("safety", run.safety, SAFETY_COLUMNS)):
+        rows = [[t, p, *(table[t][p][c] for c in cols)]
+                for t in run.config.computed_tables for p in run.config.policies]
+        files.append(atomic_write_text(out_dir / f"{name}.csv", _csv(("table", "policy", *cols),
+                                                                      rows)))
     files.append(atomic_write_text(out_dir / "tables.md", tables_markdown(run)))
     text = json.dumps(tables_json(run), indent=2, sort_keys=False) + "\n"
     files.append(atomic_write_text(out_dir / "tables.json", text))
@@ -758,14 +960,15 @@ def load_trials_csv(out_dir: str | Path) -> list[dict[str, Any]]:
     path = Path(out_dir) / "trials.csv"
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: run `cbf-marl table --out {out_dir}` first")
-    ints = {"table", "trial", "steps", "n_infeasible_steps", "n_least_infeasible", "n_clipped"}
+    ints = {"table", "trial", "steps", "n_infeasible_steps", "n_least_infeasible", "n_clipped",
+            "n_reached"}
     bools = {"infeasible", "collided"}
     out = []
     with path.open(newline="", encoding="utf-8") as f:
         for row in csv.DictReader(f):
             rec: dict[str, Any] = {}
             for k, v in row.items():
-                if k == "policy":
+                if k in ("policy", "outcome"):
                     rec[k] = v
                 elif v == "":
                     rec[k] = None

@@ -23,10 +23,40 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trials", type=int, default=100, help="Monte Carlo trials (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trial set (default 0)")
     p.add_argument(
-        "--policies", default="all", help="'all' or comma-separated registry keys (default all)"
+        "--policies",
+        default=None,
+        help="'all' or comma-separated registry keys (default all; with --mix, none unless given)",
+    )
+    p.add_argument(
+        "--mix",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="a mixed population as a row, e.g. pcca:4,none:1 (agents 0-3 PCCA, agent 4 no "
+        "filter; counts sum to --n-agents); repeat the flag or separate mixes with ';'",
+    )
+    p.add_argument(
+        "--policy-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a filter option for every row that accepts it, e.g. accel_source=velocity_diff, "
+        "vel_noise=0.01, lowpass_tau=0.1 (VALUE: a Python literal, else a string; repeatable)",
     )
     p.add_argument("--nominal", default="lqr", help="nominal controller: lqr or rl:PATH")
-    p.add_argument("--n-agents", type=int, default=5, help="agents per trial (default 5)")
+    p.add_argument(
+        "--n-agents",
+        type=int,
+        default=5,
+        help="agents per trial (default 5); the arena is scaled to keep the paper's density "
+        "(cbf_marl.bench.bench_params: R0 = 11 for N <= 5, (R0 - r0) ~ sqrt(N) beyond)",
+    )
+    p.add_argument(
+        "--arena-radius",
+        type=float,
+        default=None,
+        help="arena radius R0 instead of the density-preserving one (paper: 11)",
+    )
     p.add_argument("--tables", default="1,2", help="tables to report: 1, 2 or 1,2 (default)")
     p.add_argument("--jobs", type=int, default=-1, help="parallel workers (default -1: all)")
     p.add_argument(
@@ -65,6 +95,64 @@ def parse_policies(spec: str) -> tuple[str, ...]:
     return tuple(sorted(dict.fromkeys(names), key=lambda k: order.get(k, len(order))))
 
 
+def parse_mixes(values: list[str]) -> tuple[str, ...]:
+    """``--mix`` values (each possibly ``;``-separated) -> canonical mix specs, in order."""
+    from cbf_marl.experiment import canonical_row, is_mix
+
+    out: list[str] = []
+    for value in values:
+        for spec in value.split(";"):
+            if not spec.strip():
+                continue
+            if not is_mix(spec):
+                raise ValueError(
+                    f"--mix {spec!r}: expected policy:count pairs, e.g. pcca:4,none:1"
+                )
+            out.append(canonical_row(spec))
+    return tuple(dict.fromkeys(out))
+
+
+def parse_option_value(text: str):  # noqa: ANN201
+    """A Python literal (``0.1``, ``None``, ``True``, ``'x'``), else the text as a string."""
+    import ast
+
+    low = text.strip()
+    if low.lower() in ("none", "null"):
+        return None
+    if low.lower() in ("true", "false"):
+        return low.lower() == "true"
+    try:
+        return ast.literal_eval(low)
+    except (ValueError, SyntaxError):
+        return low
+
+
+def parse_policy_options(values: list[str], rows: tuple[str, ...]) -> dict[str, dict]:
+    """``--policy-option KEY=VALUE`` flags -> per row the options it accepts.
+
+    An option that no row accepts is an error (a typo would otherwise be silently ignored).
+    """
+    from cbf_marl.experiment import option_accepted
+
+    opts: dict[str, object] = {}
+    for item in values:
+        key, eq, val = item.partition("=")
+        key = key.strip()
+        if not eq or not key.isidentifier():
+            raise ValueError(f"--policy-option needs KEY=VALUE, got {item!r}")
+        opts[key] = parse_option_value(val)
+    per_row: dict[str, dict] = {}
+    for key, val in opts.items():
+        takers = [r for r in rows if option_accepted(r, key)]
+        if not takers:
+            raise ValueError(
+                f"--policy-option {key}: no row of this run accepts it ({', '.join(rows)})"
+            )
+        for r in takers:
+            per_row.setdefault(r, {})[key] = val
+    return per_row
+
+
 def parse_tables(spec: str) -> tuple[int, ...]:
     try:
         tables = tuple(sorted({int(s) for s in spec.split(",") if s.strip()}))
@@ -78,6 +166,7 @@ def parse_tables(spec: str) -> tuple[int, ...]:
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from cbf_marl.bench import bench_params
     from cbf_marl.cli import CLIError
     from cbf_marl.experiment import (
         BackendUnavailableError,
@@ -85,7 +174,6 @@ def run(args: argparse.Namespace) -> int:
         TableConfig,
         run_tables,
     )
-    from cbf_marl.params import ArenaParams
 
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
@@ -97,15 +185,21 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--jobs must be a positive number of workers or -1 (all cores)")
     if args.backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}; got {args.backend!r}")
-    params = ArenaParams()
+    params = bench_params(args.n_agents)
+    if args.arena_radius is not None:
+        params = replace(params, arena_radius=args.arena_radius)
     if args.horizon is not None:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
+    mixes = parse_mixes(args.mix)
+    policies = () if args.policies is None and mixes else parse_policies(args.policies or "all")
+    rows = (*policies, *mixes)
     config = TableConfig(
         trials=args.trials,
         seed=args.seed,
-        policies=parse_policies(args.policies),
+        policies=rows,
+        policy_options=parse_policy_options(args.policy_option, rows),
         nominal=args.nominal,
         n_agents=args.n_agents,
         tables=parse_tables(args.tables),
