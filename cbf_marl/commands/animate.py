@@ -1,8 +1,9 @@
-"""``cbf-marl animate``: a GIF of any Monte Carlo trial under any policy."""
+"""``cbf-marl animate``: a GIF of any Monte Carlo trial (or scenario file) under any policy."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -11,9 +12,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="animate one Monte Carlo trial of a policy (GIF)",
         description="Re-simulate trial TRIAL of the seeded trial set (the same trials as "
         "`cbf-marl table`) under POLICY and save it as an animation with past and future paths. "
-        "--table 2 uses the policy's Table II margin, read from the tables.json in --from.",
+        "--table 2 uses the policy's Table II margin, read from the tables.json in --from. "
+        "--scenario FILE.json animates a saved scenario instead (e.g. one found by "
+        "`cbf-marl falsify`). The arena is scaled with the number of agents as in "
+        "`cbf-marl table`.",
     )
-    p.add_argument("--policy", default="pcca", help="registry key (default pcca)")
+    p.add_argument("--policy", default="pcca",
+                   help="registry key or mix spec, e.g. pcca:4,none:1 (default pcca)")
+    p.add_argument("--scenario", default=None, metavar="FILE.json",
+                   help="a scenario file (Scenario(**json)) instead of a trial of the seed")
     p.add_argument("--trial", type=int, default=0, help="trial index (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trial set (default 0)")
     p.add_argument("--n-agents", type=int, default=5, help="agents per trial (default 5)")
@@ -28,13 +35,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def _table2_margin(from_dir: str, policy: str, seed: int, n_agents: int, nominal: str) -> float:
-    from cbf_marl.experiment import load_tables_json
+def _table2_margin(from_dir: str, policy: str, seed: int | None, n_agents: int, nominal: str
+                   ) -> float:
+    from cbf_marl.experiment import canonical_row, load_tables_json
 
     meta = load_tables_json(from_dir)
+    policy = canonical_row(policy)
     if 2 not in meta["tables"] or policy not in meta["margins"]:
         raise ValueError(f"{from_dir}/tables.json has no Table II margin for {policy!r}")
-    for name, ours in (("seed", seed), ("n_agents", n_agents), ("nominal", nominal)):
+    checks = (("seed", seed), ("n_agents", n_agents), ("nominal", nominal))
+    for name, ours in (c for c in checks if c[1] is not None):
         if meta[name] != ours:
             raise ValueError(
                 f"{from_dir}/tables.json was run with {name}={meta[name]!r}, not {ours!r}; "
@@ -49,13 +59,19 @@ def run(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
+    from cbf_marl.bench import bench_params
     from cbf_marl.envs.rendering import save_animation
     from cbf_marl.montecarlo import run_trial
-    from cbf_marl.params import ArenaParams
-    from cbf_marl.policies import get_policy_class
+    from cbf_marl.policies import make_policy
     from cbf_marl.scenarios import sample_trials
 
-    get_policy_class(args.policy)
+    make_policy(args.policy)  # unknown names, centralized in a mix: ValueError
+    sc = None
+    if args.scenario is not None:
+        from cbf_marl.falsify import load_scenario
+
+        sc = load_scenario(args.scenario)
+        args.n_agents = sc.n_agents
     if args.trial < 0:
         raise ValueError(f"--trial must be >= 0, got {args.trial}")
     if args.seed < 0:
@@ -66,24 +82,29 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--table must be 1 or 2, got {args.table}")
     if args.stride < 1:
         raise ValueError(f"--stride must be >= 1, got {args.stride}")
-    params = replace(ArenaParams(), n_agents=args.n_agents)
+    params = bench_params(args.n_agents)
     if args.horizon is not None:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
     margin = 0.0
     if args.table == 2:
-        margin = _table2_margin(args.from_dir, args.policy, args.seed, args.n_agents,
-                                args.nominal)
-    sc = sample_trials(args.trial + 1, args.seed, params, args.n_agents)[args.trial]
+        seed = None if sc is not None else args.seed  # a scenario file is not of the seed
+        margin = _table2_margin(args.from_dir, args.policy, seed, args.n_agents, args.nominal)
+    if sc is None:
+        sc = sample_trials(args.trial + 1, args.seed, params, args.n_agents)[args.trial]
+        what = f"trial {args.trial} (seed {args.seed}, table {args.table}, margin {margin:.4g})"
+        default_out = f"{args.policy}_trial{args.trial}.gif"
+    else:
+        what = f"scenario {args.scenario} (table {args.table}, margin {margin:.4g})"
+        default_out = f"{args.policy}_{Path(args.scenario).stem}.gif"
     res = run_trial(args.policy, sc, replace(params, barrier_margin=margin),
                     nominal=args.nominal, record=True)
-    out = args.out or f"{args.policy}_trial{args.trial}.gif"
+    out = args.out or default_out.replace(":", "-").replace(",", "+")
     path = save_animation(res.p, sc.goals, sc.starts, params, out, fps=args.fps,
                           stride=args.stride)
     conv = (f"converged at t = {res.converge_time:.2f} s" if res.converged
             else f"not converged within {params.horizon:g} s")
-    print(f"wrote {path}: {args.policy}, trial {args.trial} (seed {args.seed}, table "
-          f"{args.table}, margin {margin:.4g}); {conv}; h_min = {res.h_min:.3f}, "
+    print(f"wrote {path}: {args.policy}, {what}; {conv}; h_min = {res.h_min:.3f}, "
           f"infeasible = {res.infeasible}")
     return 0
