@@ -163,43 +163,68 @@ def _policy_order(policy: str) -> int:
     return DEFAULT_POLICIES.index(policy) if policy in DEFAULT_POLICIES else len(DEFAULT_POLICIES)
 
 
+def _cmp(x: float, y: float, la: str, lb: str, lower_better: bool, what: str) -> str:
+    if x == y:
+        return "equal"
+    better = la if (x < y) == lower_better else lb
+    return f"{better} {what}"
+
+
 def verdicts(summaries: Sequence[PairSummary], a: str, b: str, labels: dict[str, str]) -> list[str]:
-    """One plain sentence per policy comparing nominal ``a`` with nominal ``b``."""
+    """Plain sentences comparing nominal ``a`` with nominal ``b``: one per policy, then a
+    tally over the policies (the unshielded row excluded)."""
     la, lb = labels.get(a, a), labels.get(b, b)
     by = {(s.nominal, s.policy): s for s in summaries}
     out = []
+    tally = {"success": 0, "faster": 0, "collisions": 0, "h_min": 0, "n": 0}
     for pol in sorted({s.policy for s in summaries}, key=_policy_order):
         sa, sb = by.get((a, pol)), by.get((b, pol))
         if sa is None or sb is None:
             continue
-        bits = []
-        if sa.success != sb.success:
-            better = la if sa.success > sb.success else lb
-            bits.append(
-                f"{better} converges more often ({sa.success} vs {sb.success} of {sa.trials})"
-            )
-        else:
-            bits.append(f"both converge in {sa.success} of {sa.trials} trials")
+        bits = [
+            f"success {la} {sa.success} vs {lb} {sb.success} of {sa.trials} "
+            f"({_cmp(sa.success, sb.success, la, lb, False, 'better')})"
+        ]
         both = [
             (ta, tb)
             for ta, tb in zip(sa.converge_times, sb.converge_times, strict=True)
             if ta is not None and tb is not None
         ]
+        da = db = math.nan
         if both:
             da = float(np.mean([t for t, _ in both]))
             db = float(np.mean([t for _, t in both]))
-            faster = la if da < db else lb
             bits.append(
-                f"on the {len(both)} trials both converge {faster} is faster "
-                f"({da:.2f} s vs {db:.2f} s)"
+                f"on the {len(both)} trials both converge, mean time {la} {da:.2f} s vs "
+                f"{lb} {db:.2f} s ({_cmp(da, db, la, lb, True, 'faster')})"
             )
-        if sa.collisions != sb.collisions:
-            safer = la if sa.collisions < sb.collisions else lb
-            bits.append(f"{safer} collides in fewer trials ({sa.collisions} vs {sb.collisions})")
-        else:
-            bits.append(f"equal collision counts ({sa.collisions})")
-        if sa.infeasible != sb.infeasible:
-            fewer = la if sa.infeasible < sb.infeasible else lb
-            bits.append(f"{fewer} has fewer infeasible trials ({sa.infeasible} vs {sb.infeasible})")
+        bits.append(
+            f"collision trials {la} {sa.collisions} vs {lb} {sb.collisions} "
+            f"({_cmp(sa.collisions, sb.collisions, la, lb, True, 'fewer')})"
+        )
+        bits.append(
+            f"h_min {la} {sa.h_min:.3f} vs {lb} {sb.h_min:.3f} "
+            f"({_cmp(sa.h_min, sb.h_min, la, lb, False, 'shallower')})"
+        )
+        if sa.infeasible or sb.infeasible:
+            bits.append(
+                f"infeasible trials {la} {sa.infeasible} vs {lb} {sb.infeasible} "
+                f"({_cmp(sa.infeasible, sb.infeasible, la, lb, True, 'fewer')})"
+            )
         out.append(f"* **{_label(pol)}**: " + "; ".join(bits) + ".")
+        if pol != "none":
+            tally["n"] += 1
+            tally["success"] += sa.success > sb.success
+            tally["faster"] += bool(both) and da < db
+            tally["collisions"] += sa.collisions < sb.collisions
+            tally["h_min"] += sa.h_min > sb.h_min
+    n = tally["n"]
+    if n:
+        out.append("")
+        out.append(
+            f"Over the {n} policies, {la} converges more often than {lb} under "
+            f"{tally['success']}, is faster on the trials both converge under "
+            f"{tally['faster']}, has fewer collision trials under {tally['collisions']} and a "
+            f"shallower worst overlap (h_min) under {tally['h_min']}."
+        )
     return out
