@@ -63,6 +63,12 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *verdicts(summaries, rl, "lqr", labels),
         "",
+        "`t_mean` in the table averages each nominal over its own converged trials; the "
+        "sentences above compare the times on the trials both converged. A collision trial "
+        "may be a graze (h_min a few hundredths below 0, which the discrete-time filters "
+        "allow) or a real overlap: see the h_min column. Why the RL nominal fails where it "
+        "does, and how it was trained: docs/rl.md.",
+        "",
         "## Reproduce",
         "",
         "```",
