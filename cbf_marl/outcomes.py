@@ -228,3 +228,26 @@ def safety_row(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "n_serious_noncoop": sum(x < SERIOUS_H_MIN for x in hn),
         "h_min_none_none": _min_or_none(col("h_min_none_none")),
     }
+
+
+def worst_pair(
+    p: FloatArray, assignment: Sequence[str], true_r_sq: float, kind: str = "noncoop"
+) -> tuple[float, int, int, int]:
+    """(h, sample k, agent i, agent j) of the smallest barrier value over the pairs of ``kind``
+    (``"coop"``, ``"noncoop"``, ``"none_none"``, ``"all"``) of a trajectory p (T, N, 2); for
+    ``"noncoop"``, i is the cooperating agent. (inf, -1, -1, -1) when the kind has no pair."""
+    p = np.asarray(p, dtype=float)
+    iu, ju = pair_index(p.shape[1])
+    coop = np.array([a != NONCOOP for a in assignment])
+    n_coop = coop[iu].astype(int) + coop[ju].astype(int)
+    want = {"none_none": n_coop == 0, "noncoop": n_coop == 1, "coop": n_coop == 2}
+    mask = np.ones(len(iu), bool) if kind == "all" else want[kind]
+    if not mask.any():
+        return float("inf"), -1, -1, -1
+    xi = p[:, iu[mask], :] - p[:, ju[mask], :]
+    h = np.einsum("tpk,tpk->tp", xi, xi) - true_r_sq
+    k, m = np.unravel_index(int(np.argmin(h)), h.shape)
+    i, j = int(iu[mask][m]), int(ju[mask][m])
+    if kind == "noncoop" and not coop[i]:
+        i, j = j, i
+    return float(h[k, m]), int(k), i, j

@@ -292,3 +292,38 @@ def make_figures(
     for name in FIGURE_NAMES:
         paths += _save(figs[name](), out, name, formats)
     return paths
+
+
+# ----- beyond the paper: a scenario at its worst instant --------------------------------------
+def worst_instant(
+    policy: str,
+    scenario: Any,
+    params: ArenaParams,
+    nominal: str = "lqr",
+    title: str | None = None,
+    max_steps: int | None = None,
+) -> Any:
+    """A trial of ``policy`` on ``scenario`` drawn at the sample of its smallest h (e.g. a
+    scenario found by ``cbf-marl falsify``): paths so far solid, the rest dashed, the pair that
+    comes closest ringed in red."""
+    from matplotlib.patches import Circle
+
+    from cbf_marl.barriers import pair_index
+    from cbf_marl.envs.rendering import draw_arena
+    from cbf_marl.montecarlo import run_trial
+
+    params = replace(params, n_agents=scenario.n_agents)
+    res = run_trial(policy, scenario, params, nominal=nominal, record=True, max_steps=max_steps)
+    h = _pair_h_traj(res.p, params.true_r_sq)  # (T, P)
+    k, pair = np.unravel_index(int(np.argmin(h)), h.shape)
+    fig = _new_figure((5.0, 5.0))
+    ax = fig.add_subplot(111)
+    if title is None:
+        title = f"{policy}: h_min = {h[k, pair]:.3f} at t = {k * params.dt:.2f} s"
+    draw_arena(ax, params, res.p[k], scenario.goals, scenario.starts, trails=res.p[: k + 1],
+               future=res.p[k:], title=title)
+    iu, ju = pair_index(scenario.n_agents)
+    for a in (iu[pair], ju[pair]):
+        ax.add_patch(Circle(tuple(res.p[k, a]), params.agent_radius, fill=False, ec="red",
+                            lw=2.0, zorder=6))
+    return fig

@@ -182,6 +182,7 @@ def plot_noise_sweep(rows: Sequence[dict[str, Any]], path: str | Path, title: st
         ax.grid(alpha=0.3)
     ax1.set_ylabel("h_min over trials (symlog)")
     ax2.set_ylabel("mean convergence time (s)")
+    ax2.margins(y=0.15)
     ax2.set_title("numbers: # trials not converged", fontsize=9)
     ax1.legend(fontsize=8)
     if title:

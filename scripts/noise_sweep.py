@@ -34,14 +34,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--doc", default="docs/beyond.md")
     ap.add_argument("--png", default="docs/figures/noise_sweep.png")
     ap.add_argument("--json", default="results/noise_sweep.json")
+    ap.add_argument(
+        "--from-json", action="store_true", help="no simulation: redraw from --json's record"
+    )
     args = ap.parse_args(argv)
     levels = [float(x) for x in args.levels.split(",") if x.strip()]
 
-    t0 = time.perf_counter()
-    rows, records = noise_sweep(
-        args.trials, args.seed, levels, ACCEL_VARIANTS, args.policy, n_jobs=args.jobs
-    )
-    wall = time.perf_counter() - t0
+    if args.from_json:  # redraw and rewrite from a previous run's record
+        saved = json.loads(Path(args.json).read_text())
+        rows, records, wall = saved["rows"], saved["trials"], saved["wall_seconds"]
+    else:
+        t0 = time.perf_counter()
+        rows, records = noise_sweep(
+            args.trials, args.seed, levels, ACCEL_VARIANTS, args.policy, n_jobs=args.jobs
+        )
+        wall = time.perf_counter() - t0
     cmd = (
         f"python scripts/noise_sweep.py --trials {args.trials} --seed {args.seed} "
         f"--policy {args.policy} --levels {args.levels}"
@@ -68,11 +75,12 @@ def main(argv: list[str] | None = None) -> int:
     replace_section(args.doc, "noise", "\n".join(lines))
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {"command": cmd, "wall_seconds": wall, "rows": rows, "trials": records}, indent=1
+    if not args.from_json:
+        out.write_text(
+            json.dumps(
+                {"command": cmd, "wall_seconds": wall, "rows": rows, "trials": records}, indent=1
+            )
         )
-    )
     print("\n".join(lines))
     print(f"wrote {png}, {args.doc}, {out}")
     return 0

@@ -441,3 +441,14 @@ def test_replace_section_is_idempotent(tmp_path):
     text = doc.read_text()
     assert text.count("<!-- x:begin -->") == 1 and "two" in text and "one" not in text
     assert text.startswith("# Title\n\nintro\n")
+
+
+def test_worst_pair_names_the_cooperating_agent_first():
+    from cbf_marl.outcomes import worst_pair
+
+    # agent 0 (none) closes in on agent 1 (pcca); agent 2 (pcca) far away
+    p = np.array([[[0.0, 0.0], [5.0, 0.0], [0.0, 8.0]], [[1.5, 0.0], [5.0, 0.0], [0.0, 8.0]]])
+    h, k, i, j = worst_pair(p, ["none", "pcca", "pcca"], 16.0)
+    assert (k, i, j) == (1, 1, 0) and h == pytest.approx(3.5**2 - 16.0)
+    assert worst_pair(p, ["none", "pcca", "pcca"], 16.0, "none_none")[1] == -1
+    assert worst_pair(p, ["none", "pcca", "pcca"], 16.0, "coop")[2:] == (1, 2)

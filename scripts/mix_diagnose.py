@@ -1,0 +1,78 @@
+"""Why PCCA hosts still collide with a non-cooperating agent: the worst instants of the serious
+cooperating/non-cooperating violations of a mix table run, and the same trials at smaller dt.
+
+Reads trials.csv of a ``cbf-marl table --mix ...`` run (``--from``), re-simulates every Table I
+trial of ``--mix`` whose h_min between a cooperating and a non-cooperating agent is below
+``--below``, and writes the table between the ``mixdiag`` markers of docs/beyond.md::
+
+    python scripts/mix_diagnose.py --from results/beyond/mix --mix pcca:4,none:1
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+
+import numpy as np
+
+from cbf_marl.experiment import canonical_row, load_tables_json, load_trials_csv, params_from_json
+from cbf_marl.montecarlo import run_trial
+from cbf_marl.outcomes import assignment_of, worst_pair
+from cbf_marl.scenarios import sample_trials
+from cbf_marl.studies import fmt, replace_section
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--from", dest="src", default="results/beyond/mix")
+    ap.add_argument("--mix", default="pcca:4,none:1")
+    ap.add_argument("--below", type=float, default=-1.0)
+    ap.add_argument("--dts", default="0.05,0.025,0.0125")
+    ap.add_argument("--doc", default="docs/beyond.md")
+    args = ap.parse_args(argv)
+    mix = canonical_row(args.mix)
+    meta = load_tables_json(args.src)
+    params = params_from_json(meta)
+    n = meta["n_agents"]
+    asg = assignment_of(mix, n)
+    recs = [
+        r
+        for r in load_trials_csv(args.src)
+        if r["table"] == 1 and r["policy"] == mix and (r["h_min_noncoop"] or 0.0) < args.below
+    ]
+    scs = sample_trials(meta["trials"], meta["seed"], params, n)
+    dts = [float(x) for x in args.dts.split(",")]
+    head = "| trial | h_min vs none | t (s) | host | host's gap to the wall | " + " | ".join(
+        f"h_min vs none, dt = {dt:g}" for dt in dts
+    )
+    lines = [
+        f"Command: `python scripts/mix_diagnose.py --from {args.src} --mix {mix} --below "
+        f"{args.below:g} --dts {args.dts}` (Table I trials of {mix} with h_min between a "
+        f"cooperating and a non-cooperating agent < {args.below:g}; dt < 0.05 over the first "
+        "10 s, which hold every worst instant).",
+        "",
+        head + " |",
+        "|---" * (5 + len(dts)) + "|",
+    ]
+    for r in recs:
+        sc = scs[r["trial"]]
+        res = run_trial(mix, sc, params, record=True)
+        h, k, i, _ = worst_pair(res.p, asg, params.true_r_sq)
+        gap = params.wall_radius - float(np.linalg.norm(res.p[k, i]))
+        cells = []
+        for dt in dts:
+            prm = replace(params, dt=dt, horizon=10.0)
+            rr = run_trial(mix, sc, prm, record=True)
+            cells.append(fmt(worst_pair(rr.p, asg, prm.true_r_sq)[0]))
+        lines.append(
+            f"| {r['trial']} | {fmt(h)} | {k * params.dt:.2f} | {i} | {gap:.2f} | "
+            + " | ".join(cells)
+            + " |"
+        )
+    replace_section(args.doc, "mixdiag", "\n".join(lines))
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
