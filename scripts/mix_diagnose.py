@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mix", default="pcca:4,none:1")
     ap.add_argument("--below", type=float, default=-1.0)
     ap.add_argument("--dts", default="0.05,0.025,0.0125")
+    ap.add_argument("--wall-weight", type=float, default=1.0, help="a weaker wall penalty rho")
     ap.add_argument("--doc", default="docs/beyond.md")
     args = ap.parse_args(argv)
     mix = canonical_row(args.mix)
@@ -43,16 +44,18 @@ def main(argv: list[str] | None = None) -> int:
     scs = sample_trials(meta["trials"], meta["seed"], params, n)
     dts = [float(x) for x in args.dts.split(",")]
     head = "| trial | h_min vs none | t (s) | host | host's gap to the wall | " + " | ".join(
-        f"h_min vs none, dt = {dt:g}" for dt in dts
+        [f"h_min vs none, dt = {dt:g}" for dt in dts] + [f"rho = {args.wall_weight:g}"]
     )
     lines = [
         f"Command: `python scripts/mix_diagnose.py --from {args.src} --mix {mix} --below "
-        f"{args.below:g} --dts {args.dts}` (Table I trials of {mix} with h_min between a "
+        f"{args.below:g} --dts {args.dts} --wall-weight {args.wall_weight:g}` (Table I "
+        f"trials of {mix} with h_min between a "
         f"cooperating and a non-cooperating agent < {args.below:g}; dt < 0.05 over the first "
-        "10 s, which hold every worst instant).",
+        "10 s, which hold every worst instant; the last column: dt = 0.05 with the wall "
+        f"penalty rho = {args.wall_weight:g} instead of {params.wall_weight:g}).",
         "",
         head + " |",
-        "|---" * (5 + len(dts)) + "|",
+        "|---" * (6 + len(dts)) + "|",
     ]
     for r in recs:
         sc = scs[r["trial"]]
@@ -64,6 +67,9 @@ def main(argv: list[str] | None = None) -> int:
             prm = replace(params, dt=dt, horizon=10.0)
             rr = run_trial(mix, sc, prm, record=True)
             cells.append(fmt(worst_pair(rr.p, asg, prm.true_r_sq)[0]))
+        prm = replace(params, wall_weight=args.wall_weight)
+        rr = run_trial(mix, sc, prm, record=True)
+        cells.append(fmt(worst_pair(rr.p, asg, prm.true_r_sq)[0]))
         lines.append(
             f"| {r['trial']} | {fmt(h)} | {k * params.dt:.2f} | {i} | {gap:.2f} | "
             + " | ".join(cells)
