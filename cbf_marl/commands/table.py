@@ -17,7 +17,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="Monte Carlo Tables I and II of the paper (resumable, parallel)",
         description="Run every policy on the same random trials and write Table I (no radius "
         "margin) and Table II (margin m = |h_min| of Table I per policy) as CSV, Markdown and "
-        "JSON, with per-trial records. Finished trials are cached in OUT/cache, so a rerun "
+        "JSON, with per-trial records (trials.csv, with gridlock/moving outcomes and per-agent "
+        "liveness) and per-row liveness.csv and safety.csv (collisions by pair type). Rows: "
+        "--policies and --mix populations. Finished trials are cached in OUT/cache, so a rerun "
         "resumes and only recomputes what is missing or changed.",
     )
     p.add_argument("--trials", type=int, default=100, help="Monte Carlo trials (default 100)")
