@@ -30,8 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=float, default=30.0)
     ap.add_argument("--out", default="results/falsify")
     ap.add_argument("--doc", default="docs/beyond.md")
-    ap.add_argument("--scenarios", default="docs/falsify")
-    ap.add_argument("--figure", default="docs/figures/falsify_pcca.png")
+    ap.add_argument("--section", default="falsify", help="marker name in --doc")
+    ap.add_argument("--scenarios", default="docs/falsify", help="'' for no copies")
+    ap.add_argument("--figure", default="docs/figures/falsify_pcca.png", help="'' for none")
     args = ap.parse_args(argv)
     run = {"all": list(POLICIES), "none": []}.get(args.policies, args.policies.split(","))
 
@@ -50,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|---|---|---|---|",
     ]
     scen_dir = Path(args.scenarios)
+    seeds: set[int] = set()
+    budgets: set[int] = set()
     for p in POLICIES:
         path = Path(args.out) / p / "falsify.json"
         if not path.is_file():
@@ -63,17 +66,21 @@ def main(argv: list[str] | None = None) -> int:
             f"{'no' if conv is None else f'{conv:.2f} s'} | {fmt(w[-1]['h_min'])} | "
             f"{s['wall_seconds']:.0f} |"
         )
-        scen_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(Path(args.out) / p / w[0]["file"], scen_dir / f"{p}_worst.json")
-        seeds = {s["seed"]}
+        if args.scenarios:
+            scen_dir.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(Path(args.out) / p / w[0]["file"], scen_dir / f"{p}_worst.json")
+        seeds.add(s["seed"])
+        budgets.add(s["budget"])
     if len(lines) > 2:
+        budget = ",".join(map(str, sorted(budgets)))
+        seed = ",".join(map(str, sorted(seeds)))
         cmd = (
-            f"python scripts/falsify_all.py --budget {args.budget} --seed "
-            f"{sorted(seeds)[0]} --n-agents {args.n_agents} --horizon {args.horizon:g}"
+            f"python scripts/falsify_all.py --budget {budget} --seed {seed} --n-agents "
+            f"{args.n_agents} --horizon {args.horizon:g} --out {args.out}"
         )
-        replace_section(args.doc, "falsify", f"Command: `{cmd}`\n\n" + "\n".join(lines))
+        replace_section(args.doc, args.section, f"Command: `{cmd}`\n\n" + "\n".join(lines))
     pcca = Path(args.scenarios) / "pcca_worst.json"
-    if pcca.is_file():
+    if args.scenarios and pcca.is_file() and args.figure:
         from cbf_marl.bench import bench_params
         from cbf_marl.falsify import load_scenario
         from cbf_marl.plotting import _save, worst_instant
