@@ -130,7 +130,7 @@ def fig2_convergence(
     table: int = 1,
 ) -> Any:
     """Fig. 2: convergence time per trial, sorted by the average over converged policies."""
-    from cbf_marl.policies import display_name
+    from cbf_marl.experiment import row_label as display_name  # policies and mixes
 
     t = _per_trial(records, table, policies, "converge_time")
     with np.errstate(invalid="ignore"), _quiet_nanmean():
@@ -162,7 +162,7 @@ def fig3_hmin(
     records: Sequence[Mapping[str, Any]], policies: Sequence[str], table: int = 1
 ) -> Any:
     """Fig. 3: per-trial h_min for every policy, sorted by the average over policies."""
-    from cbf_marl.policies import display_name
+    from cbf_marl.experiment import row_label as display_name  # policies and mixes
 
     h = _per_trial(records, table, policies, "h_min")
     order = np.argsort(np.mean(h, axis=0), kind="stable")
@@ -326,4 +326,38 @@ def worst_instant(
     for a in (iu[pair], ju[pair]):
         ax.add_patch(Circle(tuple(res.p[k, a]), params.agent_radius, fill=False, ec="red",
                             lw=2.0, zorder=6))
+    return fig
+
+
+def sorted_per_trial(
+    records: Sequence[Mapping[str, Any]],
+    panels: Sequence[tuple[str, Sequence[str]]],
+    field: str,
+    table: int = 1,
+    ylabel: str | None = None,
+) -> Any:
+    """One panel per (title, rows): each row's per-trial ``field`` of trials.csv sorted from
+    min to max (trials without a value left out), e.g. ``h_min_noncoop`` of the mixes."""
+    from cbf_marl.experiment import row_label
+
+    fig = _new_figure((4.6 * len(panels), 3.6))
+    for m, (title, rows) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), m + 1)
+        for k, row in enumerate(rows):
+            vals = sorted(
+                float(r[field])
+                for r in records
+                if r["table"] == table and r["policy"] == row and r[field] is not None
+            )
+            ax.plot(range(1, len(vals) + 1), vals, marker=_MARKERS[k % len(_MARKERS)], ms=3,
+                    lw=1.0, label=row_label(row))
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.axhline(-1.0, color="r", lw=0.8, ls="--")
+        ax.set_yscale("symlog", linthresh=0.1)
+        ax.set_xlabel("trial (sorted)")
+        ax.set_ylabel(ylabel or field)
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
     return fig

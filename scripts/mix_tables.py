@@ -35,6 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--from", dest="src", default="results/beyond/mix")
     ap.add_argument("--doc", default="docs/beyond.md")
+    ap.add_argument("--figure", default="docs/figures/mix_hmin_vs_none.png", help="'' for none")
     args = ap.parse_args(argv)
     src = Path(args.src)
     meta = load_tables_json(src)
@@ -71,6 +72,29 @@ def main(argv: list[str] | None = None) -> int:
             if t == 2:
                 cells.append(f"{meta['margins'][p]:.3g}")
             lines.append("| " + " | ".join(cells) + " |")
+    if args.figure:
+        from cbf_marl.experiment import load_trials_csv
+        from cbf_marl.plotting import _save, sorted_per_trial
+
+        mixes = [p for p in meta["policies"] if ":" in p]
+        panels = [
+            (
+                f"{k} non-cooperating agent{'s' * (k > 1)}, Table I",
+                [p for p in mixes if p.endswith(f"none:{k}")],
+            )
+            for k in (1, 2)
+        ]
+        fig = sorted_per_trial(
+            load_trials_csv(src), panels, "h_min_noncoop", ylabel="h_min vs none (symlog)"
+        )
+        figure = Path(args.figure)
+        _save(fig, figure.parent, figure.stem, ["png"])
+        lines += [
+            "",
+            f"![h_min against the non-cooperating agents]({figure.relative_to('docs')})"
+            if figure.parts[0] == "docs"
+            else "",
+        ]
     replace_section(args.doc, "mix", "\n".join(lines))
     print("\n".join(lines))
     return 0

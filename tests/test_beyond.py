@@ -452,3 +452,16 @@ def test_worst_pair_names_the_cooperating_agent_first():
     assert (k, i, j) == (1, 1, 0) and h == pytest.approx(3.5**2 - 16.0)
     assert worst_pair(p, ["none", "pcca", "pcca"], 16.0, "none_none")[1] == -1
     assert worst_pair(p, ["none", "pcca", "pcca"], 16.0, "coop")[2:] == (1, 2)
+
+
+def test_figures_of_a_mix_run(mix_run, tmp_path):
+    from cbf_marl.experiment import load_trials_csv
+    from cbf_marl.plotting import _save, make_figures, sorted_per_trial
+
+    recs = load_trials_csv(mix_run)
+    fig = sorted_per_trial(
+        recs, [("one", ["pcca:4,none:1"]), ("two", ["dr:3,none:2"])], "h_min_noncoop"
+    )
+    assert _save(fig, tmp_path, "mix", ["png"])[0].is_file()
+    names = [p.name for p in make_figures(mix_run, tmp_path / "figs", formats=["png"])]
+    assert "fig3_hmin.png" in names  # Figs. 2 and 3 label mix rows
