@@ -27,7 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     with (src / "liveness.csv").open(newline="") as f:
         live = {(r["table"], r["policy"]): r for r in csv.DictReader(f)}
     lines = [
-        f"Command: `{meta['command']}`, then `python scripts/liveness_table.py --from {src}`.",
+        f"Command: `{meta['command']} --out {src}`, then "
+        f"`python scripts/liveness_table.py --from {src}`.",
         "",
         "| table | policy | converged | gridlock | moving | t_mean (s) | agent t_mean (s) | "
         "agent t_max (s) | agents never at goal | path ratio mean | path ratio max |",

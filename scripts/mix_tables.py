@@ -40,7 +40,10 @@ def main(argv: list[str] | None = None) -> int:
     src = Path(args.src)
     meta = load_tables_json(src)
     safety, live = _read(src / "safety.csv"), _read(src / "liveness.csv")
-    lines = [f"Command: `{meta['command']}`, then `python scripts/mix_tables.py --from {src}`."]
+    lines = [
+        f"Command: `{meta['command']} --out {src}`, then "
+        f"`python scripts/mix_tables.py --from {src}`."
+    ]
     for t in meta["tables"]:
         title = {1: "Table I (no margin)", 2: "Table II (margin per row, see text)"}[t]
         lines += [
