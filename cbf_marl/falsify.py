@@ -20,9 +20,13 @@ paper's 100 s (default 30 s): h_min is a minimum over time, so the full-horizon 
 scenario is at most the searched one; the top-k are replayed at the full horizon too.
 
 CMA-ES runs with restarts from fresh random scenarios (``sample_trials``) until ``budget``
-trial evaluations are spent; each generation's population is evaluated in parallel with joblib
-(ordered results). Everything derives from ``seed``: the same seed, budget and policy give the
-same evaluations and the same worst scenarios for any ``n_jobs``.
+trial evaluations are spent: a run ends on CMA-ES's own stopping rules or when its best h_min
+has not improved by more than ``PATIENCE_TOL`` for ``patience`` generations (the objective is
+rugged and CMA-ES otherwise keeps polishing one local minimum). Each generation's population is
+evaluated in parallel with joblib (ordered results). The top-k are the worst scenario of each
+run, worst first (distinct basins rather than k copies of one), filled up with the next worst
+evaluations when there are fewer runs than k. Everything derives from ``seed``: the same seed,
+budget and policy give the same evaluations and the same worst scenarios for any ``n_jobs``.
 """
 
 from __future__ import annotations
@@ -53,6 +57,9 @@ _GAP = 1e-6
 _MAX_FRACTION = 0.995
 #: the search horizon (s) unless given: h_min over a shorter horizon bounds the full one
 DEFAULT_HORIZON = 30.0
+#: generations without an improvement of a run's best h_min by more than PATIENCE_TOL: restart
+DEFAULT_PATIENCE = 30
+PATIENCE_TOL = 1e-3
 
 
 def squash(z: FloatArray, radius: float) -> FloatArray:
@@ -200,7 +207,7 @@ class FalsifyResult:
     """Outcome of :func:`falsify`.
 
     Attributes:
-        policy, n_agents, budget, seed, horizon: the search's setting.
+        policy, n_agents, budget, seed, horizon, patience: the search's setting.
         evaluations: trial evaluations spent (== budget).
         history: per evaluation (index, restart, generation, fitness).
         worst: the top-k lowest-h_min scenarios, worst first.
@@ -215,6 +222,7 @@ class FalsifyResult:
     seed: int
     horizon: float
     params: ArenaParams
+    patience: int | None = None
     evaluations: int = 0
     restarts: int = 0
     history: list[tuple[int, int, int, float]] = field(default_factory=list)
@@ -237,6 +245,7 @@ def falsify(
     replay: bool = True,
     options: dict[str, Any] | None = None,
     progress: Any = None,
+    patience: int | None = DEFAULT_PATIENCE,
 ) -> FalsifyResult:
     """Minimise h_min of ``policy`` over starts and goals with CMA-ES (module docstring).
 
@@ -254,6 +263,7 @@ def falsify(
         replay: rerun the top-k at the full horizon of ``params``.
         options: policy options (e.g. ``{"vel_noise": 0.01}``).
         progress: a callable ``(evaluations, best h_min)`` called after each generation.
+        patience: restart after this many generations without improvement (None: never).
     """
     import cma
     from joblib import Parallel, delayed
@@ -271,10 +281,12 @@ def falsify(
         raise ValueError(f"horizon must be > 0 seconds, got {horizon!r}")
     if top_k < 1:
         raise ValueError(f"top_k must be >= 1, got {top_k!r}")
+    if patience is not None and patience < 1:
+        raise ValueError(f"patience must be None or >= 1, got {patience!r}")
     params = replace(params or bench_params(n_agents), n_agents=n_agents)
     make_policy(policy, params, **(options or {})).reset(n_agents)  # fail early: bad names/mix
     max_steps = int(round(horizon / params.dt))
-    out = FalsifyResult(policy, n_agents, budget, seed, float(horizon), params)
+    out = FalsifyResult(policy, n_agents, budget, seed, float(horizon), params, patience)
     found: list[Found] = []
     t0 = time.perf_counter()
     n_workers = max(1, int(__import__("joblib").effective_n_jobs(n_jobs)))
@@ -298,6 +310,7 @@ def falsify(
                 opts["popsize"] = popsize
             es = cma.CMAEvolutionStrategy(encode(sc0, params), sigma0, opts)
             gen = 0
+            run_best, stale = math.inf, 0
             while not es.stop() and out.evaluations < budget:
                 xs = es.ask()
                 xs = xs[: budget - out.evaluations]
@@ -327,12 +340,24 @@ def falsify(
                 if len(xs) == es.popsize:
                     es.tell(xs, fit)
                 gen += 1
+                if min(fit) < run_best - PATIENCE_TOL:
+                    run_best, stale = min(fit), 0
+                else:
+                    stale += 1
+                    if patience is not None and stale >= patience:
+                        break
                 if progress is not None:
                     progress(out.evaluations, best)
             restart += 1
         out.restarts = restart
     found.sort(key=lambda f: (f.h_min, f.index))
-    out.worst = found[:top_k]
+    best_of_run: dict[int, Found] = {}
+    for f in found:
+        best_of_run.setdefault(f.restart, f)
+    picked = sorted(best_of_run.values(), key=lambda f: (f.h_min, f.index))[:top_k]
+    chosen = {f.index for f in picked}
+    picked += [f for f in found if f.index not in chosen][: top_k - len(picked)]
+    out.worst = sorted(picked, key=lambda f: (f.h_min, f.index))
     if replay:
         for f in out.worst:
             res = run_trial(
@@ -404,6 +429,7 @@ def write_result(result: FalsifyResult, out_dir: str | Path) -> list[Path]:
         "budget": result.budget,
         "seed": result.seed,
         "horizon": result.horizon,
+        "patience": result.patience,
         "evaluations": result.evaluations,
         "restarts": result.restarts,
         "n_penalised": result.n_penalised,

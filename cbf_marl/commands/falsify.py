@@ -34,6 +34,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--top-k", type=int, default=5, help="worst scenarios saved (default 5)")
     p.add_argument("--sigma", type=float, default=0.5, help="CMA-ES initial step (default 0.5)")
+    p.add_argument(
+        "--patience",
+        type=int,
+        default=30,
+        help="restart after this many generations without improvement (default 30; "
+        "0: only on CMA-ES's own stopping rules)",
+    )
     p.add_argument("--out", default=None, help="output directory (default falsify/POLICY)")
     p.add_argument("--no-progress", action="store_true", help="no per-generation line")
     p.set_defaults(func=run)
@@ -54,6 +61,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--jobs must be a positive number of workers or -1 (all cores)")
     if args.top_k < 1:
         raise ValueError(f"--top-k must be >= 1, got {args.top_k}")
+    if args.patience < 0:
+        raise ValueError(f"--patience must be >= 0, got {args.patience}")
     if not args.sigma > 0:
         raise ValueError(f"--sigma must be > 0, got {args.sigma}")
     horizon = DEFAULT_HORIZON if args.horizon is None else args.horizon
@@ -75,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         horizon=horizon,
         top_k=args.top_k,
         sigma0=args.sigma,
+        patience=args.patience or None,
         progress=None if args.no_progress else progress,
     )
     if not args.no_progress:
