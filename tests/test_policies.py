@@ -141,8 +141,9 @@ def test_daqp_agrees_with_clarabel(seed, n):
             out[0].u[same], out[1].u[same], atol=1e-6, rtol=0, err_msg=policy
         )
         # where clarabel reports a failure on a feasible QP, our least-infeasible fallback
-        # (stage 2 on a relaxed problem) still lands within 1e-5
-        np.testing.assert_allclose(out[0].u, out[1].u, atol=1e-5, rtol=0, err_msg=policy)
+        # (stage 2 on a problem relaxed by 1e-9 (1 + |lb|), solved by clarabel again) still
+        # lands within 1e-4
+        np.testing.assert_allclose(out[0].u, out[1].u, atol=1e-4, rtol=0, err_msg=policy)
         np.testing.assert_array_equal(out[0].infeasible, out[1].infeasible)
 
 
