@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n-agents", type=int, default=5)
     ap.add_argument("--jobs", type=int, default=-1)
     ap.add_argument("--horizon", type=float, default=30.0)
+    ap.add_argument("--patience", type=int, default=30, help="0: no stagnation restarts")
     ap.add_argument("--out", default="results/falsify")
     ap.add_argument("--doc", default="docs/beyond.md")
     ap.add_argument("--section", default="falsify", help="marker name in --doc")
@@ -40,7 +41,13 @@ def main(argv: list[str] | None = None) -> int:
 
     for p in run:
         res = falsify(
-            p, args.n_agents, args.budget, args.seed, n_jobs=args.jobs, horizon=args.horizon
+            p,
+            args.n_agents,
+            args.budget,
+            args.seed,
+            n_jobs=args.jobs,
+            horizon=args.horizon,
+            patience=args.patience or None,
         )
         write_result(res, Path(args.out) / p)
         print(f"{p}: worst h_min {res.worst[0].h_min:.4f} ({res.wall_seconds:.0f} s)", flush=True)
@@ -76,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
         seed = ",".join(map(str, sorted(seeds)))
         cmd = (
             f"python scripts/falsify_all.py --budget {budget} --seed {seed} --n-agents "
-            f"{args.n_agents} --horizon {args.horizon:g} --out {args.out}"
+            f"{args.n_agents} --horizon {args.horizon:g} --patience {args.patience} --out "
+            f"{args.out}"
         )
         replace_section(args.doc, args.section, f"Command: `{cmd}`\n\n" + "\n".join(lines))
     pcca = Path(args.scenarios) / "pcca_worst.json"
