@@ -6,6 +6,11 @@ trial of ``--mix`` whose h_min between a cooperating and a non-cooperating agent
 ``--below``, and writes the table between the ``mixdiag`` markers of docs/beyond.md::
 
     python scripts/mix_diagnose.py --from results/beyond/mix --mix pcca:4,none:1
+    python scripts/mix_diagnose.py --trace 61 --host 3 --intruder 4   # print one trial's loop
+
+``--trace`` prints, every other sample before the worst instant, what PCCA host ``--host``
+believes of ``--intruder``: its copy u*_ij, the correction w_hat_j, their sum (the predicted
+acceleration) and what the intruder really applied (no file is written).
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--below", type=float, default=-1.0)
     ap.add_argument("--dts", default="0.05,0.025,0.0125")
     ap.add_argument("--wall-weight", type=float, default=1.0, help="a weaker wall penalty rho")
+    ap.add_argument("--trace", type=int, default=None, help="trial to trace (see docstring)")
+    ap.add_argument("--host", type=int, default=3)
+    ap.add_argument("--intruder", type=int, default=4)
     ap.add_argument("--doc", default="docs/beyond.md")
     args = ap.parse_args(argv)
     mix = canonical_row(args.mix)
@@ -42,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
         if r["table"] == 1 and r["policy"] == mix and (r["h_min_noncoop"] or 0.0) < args.below
     ]
     scs = sample_trials(meta["trials"], meta["seed"], params, n)
+    if args.trace is not None:
+        return trace(mix, scs[args.trace], params, args.host, args.intruder)
     dts = [float(x) for x in args.dts.split(",")]
     head = "| trial | h_min vs none | t (s) | host | host's gap to the wall | " + " | ".join(
         [f"h_min vs none, dt = {dt:g}" for dt in dts] + [f"rho = {args.wall_weight:g}"]
@@ -77,6 +87,49 @@ def main(argv: list[str] | None = None) -> int:
         )
     replace_section(args.doc, "mixdiag", "\n".join(lines))
     print("\n".join(lines))
+    return 0
+
+
+def trace(mix: str, sc, params, host: int, intruder: int) -> int:  # noqa: ANN001
+    """Print host's copy of the intruder's control against the intruder's real one."""
+    from cbf_marl.policies import make_policy
+    from cbf_marl.policies.base import SafetyFilter
+
+    inner = make_policy(mix, params)
+    log = []
+
+    class Spy(SafetyFilter):
+        name = "spy"
+
+        def __init__(self) -> None:
+            self.params = params
+
+        def reset(self, n_agents: int) -> None:
+            inner.reset(n_agents)
+
+        def __call__(self, state, u_nom):  # noqa: ANN001, ANN204
+            res = inner(state, u_nom)
+            ag = inner.agents[host]  # a PCCA agent: u_star, w_hat of the previous solve
+            log.append(
+                (
+                    state.step,
+                    ag.u_star[intruder].copy(),
+                    ag.w_hat[intruder].copy(),
+                    res.u[intruder].copy(),
+                    res.u[host].copy(),
+                )
+            )
+            return res
+
+    res = run_trial(Spy(), sc, params, record=True)
+    h, k_worst, _, _ = worst_pair(res.p, assignment_of(mix, sc.n_agents), params.true_r_sq)
+    print(f"worst h vs none {h:.3f} at t = {k_worst * params.dt:.2f} s")
+    print("t | copy u*_ij | w_hat_j | predicted u_j | real u_j | host u_i")
+    for k, us, w, uj, ui in log[max(0, k_worst - 30) : k_worst + 1 : 2]:
+        print(
+            f"{k * params.dt:.2f} | {us.round(2)} | {w.round(2)} | {(us + w).round(2)} | "
+            f"{uj.round(2)} | {ui.round(2)}"
+        )
     return 0
 
 
