@@ -29,9 +29,9 @@ class ArenaParams:
         barrier_margin: m >= 0 added to r^2: r^2 = (2 r0)^2 + m (Table II uses |h_min| of Table I).
         wall_weight: rho, the quadratic penalty on the arena-wall slack (our choice, see barriers).
         max_accel: per-component bound on the applied acceleration (the env's action box).
-            The paper has no limit, so the default 1e6 never binds on its Monte Carlo: the
-            least-infeasible controls of DF/DR reach about 2.3e4 there (a bound of 30 would
-            clip 4-104 agent-samples and change DF's Table I h_min from -0.31 to -1.88; README).
+            The paper has no limit, so the default 1e6 changes none of its Monte Carlo rows (a
+            bound of 30 changed DF's Table I h_min; it binds only where a DR least-infeasible
+            point runs away; README, "Acceleration bound").
     """
 
     n_agents: int = 5
