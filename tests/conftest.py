@@ -11,7 +11,6 @@ from hypothesis import settings
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import PublicState
 
-
 # CI: derandomized property tests, so a red run is always reproducible
 settings.register_profile("ci", derandomize=True, print_blob=True)
 if os.environ.get("CI"):

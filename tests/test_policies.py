@@ -130,12 +130,17 @@ def test_daqp_agrees_with_clarabel(seed, n):
     assume(s is not None)
     u0 = np.random.default_rng(seed).normal(0, 6, (n, 2))
     for policy in POLICIES:
-        out = []
+        filters = []
         for solver in ("daqp", "clarabel"):
             f = make_policy(policy, solver=solver)
             f.reset(n)
-            f(s._replace(step=0), u0 * 0.5)
-            out.append(f(s, u0))
+            f(s._replace(step=0), u0 * 0.5)  # PCCA: a first sample, so w_hat is arbitrary next
+            filters.append(f)
+        if policy.startswith("pcca"):  # compare one QP on identical inputs: same PCCA memory
+            for a_d, a_c in zip(filters[0].agents, filters[1].agents, strict=True):
+                a_c.u_star[:] = a_d.u_star
+                a_c.w_hat[:] = a_d.w_hat
+        out = [f(s, u0) for f in filters]
         same = out[0].status == out[1].status
         np.testing.assert_allclose(
             out[0].u[same], out[1].u[same], atol=1e-6, rtol=0, err_msg=policy

@@ -24,7 +24,9 @@ def drive(env, scenario, steps):
         if not env.agents:
             break
         u0 = lqr(env.arena.p, env.arena.v, env.arena.a_prev)
-        obs, rew, term, trunc, last_infos = env.step(dict(zip(env.possible_agents, u0)))
+        obs, rew, term, trunc, last_infos = env.step(
+            dict(zip(env.possible_agents, u0, strict=True))
+        )
         ps.append(env.arena.p.copy())
     return np.array(ps), last_infos
 

@@ -15,7 +15,9 @@ def _csv(kind):
         try:
             return [kind(x) for x in text.split(",") if x]
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+            raise argparse.ArgumentTypeError(
+                f"expected a comma-separated list, got {text!r}"
+            ) from None
 
     return parse
 

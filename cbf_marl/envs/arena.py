@@ -52,8 +52,9 @@ class ArenaEnv(ParallelEnv):
 
     Each agent's action is its acceleration ``u_i = (u_x, u_y)``,
     ``Box(-max_accel, max_accel, (2,), float32)`` with ``params.max_accel`` (default 1e6, so
-    that it never binds on the paper's Monte Carlo: the paper has no bound; RL adapters
-    rescale). Out-of-box components are clipped (counted in ``infos[agent]["accel_clipped"]``); NaN/inf, a wrong shape, an unknown agent name or a
+    that it changes none of the paper's Monte Carlo rows: the paper has no bound; RL adapters
+    rescale). Out-of-box components are clipped (counted in
+    ``infos[agent]["accel_clipped"]``); NaN/inf, a wrong shape, an unknown agent name or a
     missing live agent raise ``ValueError``.
 
     ## Observation Space
