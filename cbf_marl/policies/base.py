@@ -286,6 +286,15 @@ class JointLayout:
         self._filled_for: object = None
         self.Au = self.A[:, : 2 * n]  # the rows' control columns (a view)
         self.neg_a = np.zeros(self.P + W)
+        # per row, the columns it touches: both agents' (pair) or the agent's and its slack
+        # (wall); used by the constraint generation of large problems
+        slack_cols = 2 * n + np.arange(W)
+        self.row_cols = np.concatenate(
+            [
+                np.stack([2 * self.iu, 2 * self.iu + 1, 2 * self.ju, 2 * self.ju + 1], axis=1),
+                np.stack([2 * wa, 2 * wa + 1, slack_cols, slack_cols], axis=1),
+            ]
+        )
 
     def fill(self, pairs: PairTerms, wall: WallTerms) -> None:
         if self._filled_for is pairs:
@@ -324,7 +333,6 @@ class JointQP:
         self.solver = solver
         self.backend = get_backend(solver)
         self.f = np.zeros(layout.nz)
-        self.lb = np.zeros(layout.P + layout.W)
 
     def solve(
         self,
@@ -333,10 +341,11 @@ class JointQP:
         zref: FloatArray,
         c: FloatArray,
         cw: FloatArray,
-        lambda1: float,
-        v: FloatArray,
     ) -> tuple[FloatArray, FloatArray, int, bool, float]:
-        """Returns (z (n,2), slack (n,) per agent, status, infeasible, violation)."""
+        """Returns (z (n,2), slack (n,) per agent, status, infeasible, violation).
+
+        With status BRAKE (the solver failed twice) z is meaningless: the caller brakes.
+        """
         L = self.L
         n, P, wa = L.n, L.P, L.wall_agents
         L.fill(pairs, wall)  # once per sample for all hosts sharing the layout
@@ -371,7 +380,7 @@ class JointQP:
             z = sol2.x
             slack[wa] = np.maximum(z[2 * n :], 0.0)
             return z[: 2 * n].reshape(n, 2), slack, LEAST_INFEASIBLE, infeasible, viol
-        return -lambda1 * v, slack, BRAKE, True, float("inf")
+        return np.zeros((n, 2)), slack, BRAKE, True, float("inf")
 
     def _solve_working_set(self, f: FloatArray, lb: FloatArray, r0: FloatArray):  # noqa: ANN202
         """Exact constraint generation (class docstring); falls back to the full QP.
@@ -384,14 +393,6 @@ class JointQP:
         L = self.L
         A, Hd = L.A, np.diag(L.H)
         n2 = 2 * L.n
-        # per row, the columns it touches: both agents' (pair) or the agent's and its slack (wall)
-        if not hasattr(L, "row_cols"):
-            wa = L.wall_agents
-            pair_cols = np.stack([2 * L.iu, 2 * L.iu + 1, 2 * L.ju, 2 * L.ju + 1], axis=1)
-            wall_cols = np.stack(
-                [2 * wa, 2 * wa + 1, n2 + np.arange(L.W), n2 + np.arange(L.W)], axis=1
-            )
-            L.row_cols = np.concatenate([pair_cols, wall_cols])
         x_full = np.zeros(A.shape[1])
         x_full[:n2] = -f[:n2]  # zref; slacks 0
         tol = self._ROW_TOL * (1.0 + np.abs(lb))

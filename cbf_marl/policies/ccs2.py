@@ -44,7 +44,7 @@ class CCS2Agent(LocalAgent):
         self.c[i] = 2.0 * u0  # the "x 2" multiplier of eq. rQPccs
         self.cw[i] = u0  # the host's wall row acts on its applied u_ii + u_0i
         z, slack, status, infeasible, viol = self.qp.solve(
-            obs.pairs, obs.wall, self.zref, self.c, self.cw, self.params.lambda1, obs.state.v
+            obs.pairs, obs.wall, self.zref, self.c, self.cw
         )
         if status == BRAKE:
             return -self.params.lambda1 * obs.state.v[i], status, True, viol, 0.0

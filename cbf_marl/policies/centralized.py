@@ -38,7 +38,7 @@ class Centralized(SafetyFilter):
         u_nom = self._check(state, u_nom)
         pairs, wall = self.terms(state)
         z, slack, status, infeasible, viol = self.qp.solve(
-            pairs, wall, u_nom, self._zero, self._zero, self.params.lambda1, state.v
+            pairs, wall, u_nom, self._zero, self._zero
         )
         n = state.n_agents
         u = -self.params.lambda1 * state.v if status == BRAKE else z

@@ -100,16 +100,10 @@ class PCCAAgent(LocalAgent):
         self.k += 1
         self.zref[i] = obs.u0_i
         z, slack, status, infeasible, viol = self.qp.solve(
-            obs.pairs,
-            obs.wall,
-            self.zref,
-            self.w_hat,
-            self.w_hat,
-            self.params.lambda1,
-            obs.state.v,
+            obs.pairs, obs.wall, self.zref, self.w_hat, self.w_hat
         )
         if status == BRAKE:
-            self.u_star[:] = -self.params.lambda1 * obs.state.v
+            self.u_star[:] = -self.lambda1 * obs.state.v
             return self.u_star[i].copy(), status, True, viol, 0.0
         self.u_star[:] = z
         return z[i].copy(), status, infeasible, viol, float(slack[i])
