@@ -277,8 +277,11 @@ class TableConfig:
         if prm.horizon != base.horizon:
             parts.append(f"--horizon {prm.horizon:g}")
         extra = []
-        if replace(prm, horizon=base.horizon, arena_radius=base.arena_radius) != base:
-            extra.append("non-default ArenaParams (see tables.json)")
+        for f in dataclasses.fields(prm):  # every other ArenaParams field is a --param flag
+            if f.name not in ("horizon", "arena_radius", "n_agents", "barrier_margin"):
+                value = getattr(prm, f.name)
+                if value != getattr(base, f.name):
+                    parts.append(f"--param {f.name}={value!r}")
         # options given alike to every row that takes them are --policy-option flags
         flat: dict[str, Any] = {}
         for o in self.policy_options.values():

@@ -141,3 +141,32 @@ def scaled_arena_radius(n_agents: int, base: ArenaParams | None = None) -> float
         raise ValueError(f"n_agents must be >= 1, got {n_agents!r}")
     inner = base.wall_radius * math.sqrt(n_agents / 5.0)
     return max(inner + base.agent_radius, base.arena_radius if n_agents <= 5 else 0.0)
+
+
+def parse_param_overrides(
+    items: list[str] | tuple[str, ...], forbidden: tuple[str, ...] = (), flag: str = "--param"
+) -> dict[str, int | float]:
+    """``KEY=VALUE`` strings -> ArenaParams field overrides, each VALUE converted to the field's
+    type (``int`` or ``float``). Later items win. Raises ValueError (one line, naming the flag and
+    the field) for a malformed item, an unknown or ``forbidden`` field, or a non-numeric value;
+    range checks are ``ArenaParams``'s own, made when the overrides are applied."""
+    types = {f.name: f.type for f in fields(ArenaParams)}
+    out: dict[str, int | float] = {}
+    for item in items:
+        key, eq, text = item.partition("=")
+        key, text = key.strip(), text.strip()
+        if not eq or not key or not text:
+            raise ValueError(f"{flag} needs KEY=VALUE, got {item!r}")
+        if key not in types:
+            raise ValueError(
+                f"{flag} {key}: unknown ArenaParams field; known: {', '.join(types)}"
+            )
+        if key in forbidden:
+            raise ValueError(f"{flag} {key}: not settable here; allowed: "
+                             + ", ".join(k for k in types if k not in forbidden))
+        try:
+            out[key] = int(text) if types[key] in ("int", int) else float(text)
+        except ValueError:
+            kind = "an integer" if types[key] in ("int", int) else "a real number"
+            raise ValueError(f"{flag} {key}={text}: {key} must be {kind}") from None
+    return out

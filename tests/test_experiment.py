@@ -27,7 +27,7 @@ from cbf_marl.experiment import (
 )
 from cbf_marl.montecarlo import run_trial
 from cbf_marl.paper import PAPER_TABLE_I, PAPER_TABLE_II
-from cbf_marl.params import ArenaParams
+from cbf_marl.params import ArenaParams, parse_param_overrides
 from cbf_marl.policies import POLICIES
 from cbf_marl.scenarios import sample_trials
 
@@ -218,6 +218,27 @@ def test_changed_parameters_recompute_everything(reference, copy_of, monkeypatch
     assert json.loads((run / "tables.json").read_text())["params"]["horizon"] == 13
 
 
+def test_param_flag_changes_the_gain_and_recomputes(reference, copy_of, monkeypatch):
+    run = copy_of(reference)
+    counter = CountingRunTrial()
+    monkeypatch.setattr(experiment, "run_trial", counter)
+    with pytest.warns(RuntimeWarning, match="do not match"):
+        assert table_cli(run, "--param", "lqr_q=5", "--param", "max_accel=30") == 0
+    assert counter.calls == N_TRIALS_TOTAL  # in the cache key: nothing reused
+    meta = json.loads((run / "tables.json").read_text())
+    assert meta["params"]["lqr_q"] == 5.0 and meta["params"]["max_accel"] == 30.0
+    assert "--param lqr_q=5.0 --param max_accel=30.0" in meta["command"]
+    assert read_outputs(run)["trials.csv"] != read_outputs(reference)["trials.csv"]
+
+
+def test_parse_param_overrides_types_and_order():
+    got = parse_param_overrides(["n_agents=3", "lqr_q=1", "lqr_q=2.5", "dt= 0.01"])
+    assert got == {"n_agents": 3, "lqr_q": 2.5, "dt": 0.01}
+    assert type(got["n_agents"]) is int and type(got["lqr_q"]) is float
+    with pytest.raises(ValueError, match="n_agents must be an integer"):
+        parse_param_overrides(["n_agents=2.5"])
+
+
 def test_key_covers_every_ingredient():
     params = ArenaParams()
     sc, other = sample_trials(2, 0, params, 5)
@@ -298,6 +319,11 @@ def test_table_two_implies_table_one():
         (["--backend", "spark"], "--backend"),
         (["--n-agents", "0"], "--n-agents"),
         (["--nominal", "rl:/nonexistent/model.zip"], "not found"),
+        (["--param", "warp=1"], "--param warp: unknown ArenaParams field; known: n_agents"),
+        (["--param", "lqr_q=fast"], "--param lqr_q=fast: lqr_q must be a real number"),
+        (["--param", "lqr_q=-1"], "--param: lqr_q must be > 0"),
+        (["--param", "lqr_q"], "--param needs KEY=VALUE"),
+        (["--param", "barrier_margin=1"], "--param barrier_margin: not settable here"),
     ],
 )
 def test_bad_arguments_one_line_error(argv, needle, tmp_path, capsys):

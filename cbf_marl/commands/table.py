@@ -59,6 +59,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="arena radius R0 instead of the density-preserving one (paper: 11)",
     )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an ArenaParams field for every row, e.g. lqr_q=1 (the LQR gain front), "
+        "max_accel=30; VALUE is converted to the field's type; repeatable; part of the cache "
+        "key (n_agents: use --n-agents; barrier_margin is set by Table II)",
+    )
     p.add_argument("--tables", default="1,2", help="tables to report: 1, 2 or 1,2 (default)")
     p.add_argument("--jobs", type=int, default=-1, help="parallel workers (default -1: all)")
     p.add_argument(
@@ -176,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
         TableConfig,
         run_tables,
     )
+    from cbf_marl.params import parse_param_overrides
 
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
@@ -194,6 +204,11 @@ def run(args: argparse.Namespace) -> int:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
+    overrides = parse_param_overrides(args.param, forbidden=("n_agents", "barrier_margin"))
+    try:
+        params = replace(params, **overrides)
+    except ValueError as exc:
+        raise ValueError(f"--param: {exc}") from None
     mixes = parse_mixes(args.mix)
     policies = () if args.policies is None and mixes else parse_policies(args.policies or "all")
     rows = (*policies, *mixes)
