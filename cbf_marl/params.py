@@ -158,12 +158,12 @@ def parse_param_overrides(
         if not eq or not key or not text:
             raise ValueError(f"{flag} needs KEY=VALUE, got {item!r}")
         if key not in types:
-            raise ValueError(
-                f"{flag} {key}: unknown ArenaParams field; known: {', '.join(types)}"
-            )
+            raise ValueError(f"{flag} {key}: unknown ArenaParams field; known: {', '.join(types)}")
         if key in forbidden:
-            raise ValueError(f"{flag} {key}: not settable here; allowed: "
-                             + ", ".join(k for k in types if k not in forbidden))
+            raise ValueError(
+                f"{flag} {key}: not settable here; allowed: "
+                + ", ".join(k for k in types if k not in forbidden)
+            )
         try:
             out[key] = int(text) if types[key] in ("int", int) else float(text)
         except ValueError:
