@@ -16,6 +16,15 @@ centre inside R_w = R0 - r0. We use the same distance-squared form and the same 
     F_w,i = a_w,i + b_w,i u_i + s_i >= 0,   s_i >= 0 penalised by rho s_i^2 in the QP cost
     a_w,i = -2 v_i^T v_i - 2 l1 p_i^T v_i + l0 (R_w^2 - p_i^T p_i)
     b_w,i = -2 p_i^T
+
+Static circular obstacle k with centre c_k and radius rho_k (not in the paper; same
+relative-degree-2 form as h_ij, issue 13). The obstacle takes no responsibility, so the row acts
+on agent i's own control only and is a hard row of every filter:
+
+    h_ik  = |p_i - c_k|^2 - (r0 + rho_k)^2
+    F_ik  = a_ik + b_ik u_i >= 0
+    a_ik  = 2 v_i^T v_i + 2 l1 (p_i - c_k)^T v_i + l0 h_ik
+    b_ik  = 2 (p_i - c_k)^T
 """
 
 from __future__ import annotations
@@ -69,6 +78,37 @@ class WallTerms(NamedTuple):
     h: FloatArray  # (N,)
     a: FloatArray  # (N,)
     b: FloatArray  # (N, 2)
+
+
+class ObstacleTerms(NamedTuple):
+    """Obstacle constraint terms ``F_ik = a[i, k] + b[i, k] @ u_i`` for agent i, obstacle k."""
+
+    h: FloatArray  # (N, M) h_ik
+    a: FloatArray  # (N, M) a_ik
+    b: FloatArray  # (N, M, 2) b_ik = 2 (p_i - c_k)
+
+
+#: no obstacles: an (0, 3) array of [x, y, radius] rows
+NO_OBSTACLES: FloatArray = np.zeros((0, 3))
+NO_OBSTACLES.setflags(write=False)
+
+
+def obstacle_h(p: FloatArray, obstacles: FloatArray, r0: float) -> FloatArray:
+    """h_ik = |p_i - c_k|^2 - (r0 + rho_k)^2 for every agent and obstacle, shape (N, M)."""
+    d = p[:, None, :] - obstacles[None, :, :2]
+    return np.add.reduce(d * d, axis=2) - (r0 + obstacles[:, 2]) ** 2
+
+
+def obstacle_terms(
+    p: FloatArray, v: FloatArray, obstacles: FloatArray, r0: float, l0: float, l1: float
+) -> ObstacleTerms:
+    """a_ik, b_ik of the obstacle barrier (module docstring); obstacles (M, 3) [x, y, radius]."""
+    d = p[:, None, :] - obstacles[None, :, :2]  # p_i - c_k, (N, M, 2)
+    h = np.add.reduce(d * d, axis=2) - (r0 + obstacles[:, 2]) ** 2
+    vv = np.add.reduce(v * v, axis=1)[:, None]  # (N, 1)
+    dv = np.einsum("nmk,nk->nm", d, v)
+    a = 2.0 * vv + (2.0 * l1) * dv + l0 * h
+    return ObstacleTerms(h, a, 2.0 * d)
 
 
 def pair_terms(p: FloatArray, v: FloatArray, r_sq: float, l0: float, l1: float) -> PairTerms:

@@ -384,6 +384,8 @@ def save_scenario(path: str | Path, scenario: Scenario) -> Path:
 
     d = scenario_dict(scenario.starts, scenario.goals, scenario.name)
     d["velocities"] = np.asarray(scenario.velocities).tolist()
+    if scenario.n_obstacles:  # [x, y, radius] rows; absent for the paper's open arena
+        d["obstacles"] = np.asarray(scenario.obstacles).tolist()
     return atomic_write_text(path, json.dumps(d, indent=1) + "\n")
 
 
@@ -398,7 +400,7 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ValueError(f"{path} is not valid JSON: {exc}") from None
     if not isinstance(d, dict) or "starts" not in d or "goals" not in d:
         raise ValueError(f"{path}: expected a JSON object with 'starts' and 'goals'")
-    keys = ("starts", "goals", "velocities", "name")
+    keys = ("starts", "goals", "velocities", "name", "obstacles")
     return Scenario(**{k: d[k] for k in keys if k in d and d[k] is not None})
 
 

@@ -7,7 +7,9 @@ the same trajectory as stepping the env through the shield.
 
 Trial semantics: up to ``params.horizon`` seconds; converged when every agent is within
 ``goal_pos_tol`` of its goal with speed below ``goal_vel_tol``, and the trial stops there.
-``h_min`` is min over pairs and samples of |xi_ij|^2 - (2 r0)^2, the initial instant included.
+``h_min`` is min over pairs and samples of |xi_ij|^2 - (2 r0)^2, the initial instant included;
+``h_obs_min`` the same over agents and static obstacles of |p_i - c_k|^2 - (r0 + rho_k)^2 (+inf
+without obstacles).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cbf_marl.barriers import pair_h
+from cbf_marl.barriers import obstacle_h, pair_h
 from cbf_marl.dynamics import step as zoh_step
 from cbf_marl.metrics import agents_converged
 from cbf_marl.params import ArenaParams
@@ -48,6 +50,8 @@ class TrialResult:
         n_clipped: agent-samples whose control exceeded ``max_accel`` and was clipped.
         max_accel_used: largest |u| component the filter asked for.
         max_wall_slack: largest wall slack s_i over the trial.
+        h_obs_min: min over time, agents and obstacles k of |p_i - c_k|^2 - (r0 + rho_k)^2
+            (+inf when the scenario has no obstacles).
         time_to_goal: per agent, first time it was converged (None if never), shape (n_agents,).
         path_length: per agent distance travelled, shape (n_agents,).
         p, v, u: trajectory (steps+1, N, 2), (steps+1, N, 2), (steps, N, 2) when recorded.
@@ -66,6 +70,7 @@ class TrialResult:
     n_clipped: int = 0
     max_accel_used: float = 0.0
     max_wall_slack: float = 0.0
+    h_obs_min: float = float("inf")
     time_to_goal: list[float | None] = field(default_factory=list)
     path_length: list[float] = field(default_factory=list)
     scenario: Scenario | None = None
@@ -175,6 +180,9 @@ def _simulate(
     dt, umax, true_r_sq = params.dt, params.max_accel, params.true_r_sq
 
     h_min = float(np.min(pair_h(p, true_r_sq))) if n > 1 else float("inf")
+    obstacles = scenario.obstacles
+    r0 = params.agent_radius
+    h_obs = float(obstacle_h(p, obstacles, r0).min()) if len(obstacles) else float("inf")
     h_after = float("inf")
     ps, vs, us = ([p], [v], []) if record else (None, None, None)
     t_goal = np.full(n, np.nan)
@@ -196,7 +204,7 @@ def _simulate(
         if k >= horizon:
             break
         u0 = nom(p, v, a_prev)
-        res = filt(PublicState(p, v, a_prev, k), u0)
+        res = filt(PublicState(p, v, a_prev, k, obstacles), u0)
         st = res.status.max()
         if st >= LEAST_INFEASIBLE:
             n_li += int(np.count_nonzero(res.status >= LEAST_INFEASIBLE))
@@ -224,6 +232,8 @@ def _simulate(
                 h_after = h
                 if h < h_min:
                     h_min = h
+        if len(obstacles):
+            h_obs = min(h_obs, float(obstacle_h(p, obstacles, r0).min()))
         k += 1
         if record:
             ps.append(p)
@@ -244,6 +254,7 @@ def _simulate(
         n_clipped=n_clip,
         max_accel_used=u_max_used,
         max_wall_slack=slack_max,
+        h_obs_min=h_obs,
         time_to_goal=[None if np.isnan(t) else float(t) for t in t_goal],
         path_length=path.tolist(),
         scenario=scenario,

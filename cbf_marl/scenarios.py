@@ -33,12 +33,15 @@ class Scenario:
         goals: goal positions, shape (n_agents, 2).
         velocities: initial velocities, shape (n_agents, 2); zero by default.
         name: optional label (named scenarios).
+        obstacles: static circular obstacles, shape (M, 3), rows [x, y, radius] with
+            radius > 0; none by default (shape (0, 3)).
     """
 
     starts: FloatArray
     goals: FloatArray
     velocities: FloatArray | None = None
     name: str = ""
+    obstacles: FloatArray | None = None
     _checked: bool = field(default=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -53,10 +56,23 @@ class Scenario:
         vel = np.zeros_like(starts) if self.velocities is None else np.array(self.velocities, float)
         if vel.shape != starts.shape:
             raise ValueError(f"velocities must have shape {starts.shape}, got {vel.shape}")
-        for name, arr in (("starts", starts), ("goals", goals), ("velocities", vel)):
+        obst = np.zeros((0, 3)) if self.obstacles is None else np.array(self.obstacles, float)
+        if obst.size == 0:
+            obst = np.zeros((0, 3))
+        if obst.ndim != 2 or obst.shape[1] != 3:
+            raise ValueError(
+                f"obstacles must have shape (M, 3) with rows [x, y, radius], got {obst.shape}"
+            )
+        arrays = (("starts", starts), ("goals", goals), ("velocities", vel), ("obstacles", obst))
+        for name, arr in arrays:
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{name} must be finite (no NaN or inf)")
             arr.setflags(write=False)
+        bad = np.flatnonzero(obst[:, 2] <= 0.0)
+        if bad.size:
+            k = int(bad[0])
+            raise ValueError(f"obstacles: radius must be > 0, got {obst[k, 2]:g} in row {k}")
+        object.__setattr__(self, "obstacles", obst)
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "goals", goals)
         object.__setattr__(self, "velocities", vel)
@@ -65,8 +81,13 @@ class Scenario:
     def n_agents(self) -> int:
         return int(self.starts.shape[0])
 
+    @property
+    def n_obstacles(self) -> int:
+        return int(self.obstacles.shape[0])  # type: ignore[union-attr]
+
     def validate(self, params: ArenaParams) -> Scenario:
-        """Check the scenario fits ``params``: every agent inside the arena, no overlaps.
+        """Check the scenario fits ``params``: every agent inside the arena, no overlaps, no
+        agent starting or ending inside an obstacle (centre distance < r0 + rho_k).
 
         Raises ValueError naming the offending agents. Returns self for chaining.
         """
@@ -86,6 +107,18 @@ class Scenario:
                     f"{name}: agents {i} and {j} overlap "
                     f"(centre distance {dist:.3g} < 2 r0 = {d:g})"
                 )
+            if self.n_obstacles:
+                from cbf_marl.barriers import obstacle_h
+
+                h = obstacle_h(pts, self.obstacles, params.agent_radius)  # type: ignore[arg-type]
+                if h.min() < 0.0:
+                    a, k = np.unravel_index(int(np.argmin(h)), h.shape)
+                    c = self.obstacles[k]  # type: ignore[index]
+                    dist = float(np.linalg.norm(pts[a] - c[:2]))
+                    raise ValueError(
+                        f"{name}: agent {a} is inside obstacle {k} (centre distance {dist:.3g} "
+                        f"< r0 + radius = {params.agent_radius + c[2]:g})"
+                    )
         return self
 
 

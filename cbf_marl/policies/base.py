@@ -7,6 +7,12 @@ keep their own memory. No code path gives agent i another agent's nominal contro
 
 Every filter enforces the agent-to-agent constraints F_ij >= 0 (eq. h_constr) as hard rows and
 the arena wall as a soft row with slack s_i penalised by rho s_i^2 (see :mod:`cbf_marl.barriers`).
+
+Static obstacles (issue 13) are public: they come with the :class:`PublicState`
+(``obstacles``, an (M, 3) array of [x, y, radius], empty by default, and then every filter is
+exactly the paper's). Each filter adds the hard rows F_ik = a_ik + b_ik u_i >= 0 on every agent's
+own control (the obstacle takes no responsibility: DR uses the full a_ik); CCS2 and PCCA hosts
+put them on their copies' controls too, with the same offsets as the wall rows.
 """
 
 from __future__ import annotations
@@ -18,7 +24,15 @@ from typing import Any, ClassVar, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from cbf_marl.barriers import PairTerms, WallTerms, pair_terms, wall_terms
+from cbf_marl.barriers import (
+    NO_OBSTACLES,
+    ObstacleTerms,
+    PairTerms,
+    WallTerms,
+    obstacle_terms,
+    pair_terms,
+    wall_terms,
+)
 from cbf_marl.params import ArenaParams
 from cbf_marl.qp import get_backend
 
@@ -41,12 +55,14 @@ class PublicState(NamedTuple):
         a_prev: accelerations every agent applied at the previous sample, shape (n_agents, 2)
             (zeros at the first sample). PCCA measures these (paper Sec. V, last paragraph).
         step: sample index k (0 at reset).
+        obstacles: static circular obstacles, shape (M, 3) rows [x, y, radius] (none: (0, 3)).
     """
 
     p: FloatArray
     v: FloatArray
     a_prev: FloatArray
     step: int = 0
+    obstacles: FloatArray = NO_OBSTACLES
 
     @property
     def n_agents(self) -> int:
@@ -62,6 +78,7 @@ class LocalObservation(NamedTuple):
         pairs: a_ij, b_ij for every pair (computed from public positions/velocities).
         wall: the wall terms of every agent (public too).
         u0_i: the host's own nominal control, shape (2,). Nobody else's.
+        obstacles: the obstacle terms of every agent (public), None without obstacles.
     """
 
     i: int
@@ -69,6 +86,7 @@ class LocalObservation(NamedTuple):
     pairs: PairTerms
     wall: WallTerms
     u0_i: FloatArray
+    obstacles: ObstacleTerms | None = None
 
 
 @dataclass
@@ -131,6 +149,13 @@ class SafetyFilter(abc.ABC):
             pair_terms(state.p, state.v, prm.r_sq, prm.l0, prm.l1),
             wall_terms(state.p, state.v, prm.wall_radius, prm.l0, prm.l1),
         )
+
+    def obstacle_terms(self, state: PublicState) -> ObstacleTerms | None:
+        """a_ik, b_ik of the static obstacles (None when there are none): radius r0 + rho_k."""
+        if len(state.obstacles) == 0:
+            return None
+        prm = self.params
+        return obstacle_terms(state.p, state.v, state.obstacles, prm.agent_radius, prm.l0, prm.l1)
 
     def reset(self, n_agents: int) -> None:
         if n_agents < 1:
@@ -240,14 +265,16 @@ class DecentralizedFilter(SafetyFilter):
         sensing = self.sensing
         if sensing is None:
             pairs, wall = self.terms(state)
+            obst = self.obstacle_terms(state)
         res = FilterResult.empty(state.n_agents)
         for i, agent in enumerate(self.agents):
             if sensing is not None:  # agent i's own noisy measurement of the others
                 view = sensing.view(i, state)
                 pairs, wall = self.terms(view)
-                obs = LocalObservation(i, view, pairs, wall, u_nom[i].copy())
-            else:
-                obs = LocalObservation(i, state, pairs, wall, u_nom[i].copy())  # u_0i only
+                obst = self.obstacle_terms(view)
+                obs = LocalObservation(i, view, pairs, wall, u_nom[i].copy(), obst)
+            else:  # u_0i only
+                obs = LocalObservation(i, state, pairs, wall, u_nom[i].copy(), obst)
             u_i, st, inf, viol, slack = agent.act(obs)
             res.u[i] = u_i
             res.status[i] = st
@@ -263,7 +290,8 @@ class JointLayout:
     The constraint matrix depends only on public information (positions, velocities), so the
     agents of a decentralized policy may share one layout: :meth:`fill` rebuilds ``A`` only when
     it is handed a new :class:`PairTerms` object (once per sample). Row order: the P pair rows
-    (i < j), then the W wall rows.
+    (i < j), then the W wall rows, then (with M static obstacles) the n M hard obstacle rows
+    b_jk z_j >= -a_jk, agent-major (row P + W + j M + k).
     """
 
     def __init__(self, n: int, wall_agents: NDArray[np.intp], rho: float) -> None:
@@ -277,35 +305,63 @@ class JointLayout:
         self.P = self.D.shape[0]
         self.nz = 2 * n + W
         self.H = np.diag(np.concatenate([np.ones(2 * n), np.full(W, float(rho))]))
-        self.A = np.zeros((self.P + W, self.nz))
-        if W:
-            self.A[self.P + np.arange(W), 2 * n + np.arange(W)] = 1.0
         self.Sw = np.eye(n)[wa]  # (W, n) selects the wall agents
-        self.hard = np.zeros(self.P + W, dtype=bool)
-        self.hard[: self.P] = True
         self._filled_for: object = None
+        self._obstacles_for: object = None
+        self._allocate(0)
+
+    def _allocate(self, M: int) -> None:
+        """(Re)build the row arrays for M obstacles per agent (obstacles are fixed per trial)."""
+        n, P, W, wa = self.n, self.P, self.W, self.wall_agents
+        self.M = M
+        rows = P + W + n * M
+        self.A = np.zeros((rows, self.nz))
+        if W:
+            self.A[P + np.arange(W), 2 * n + np.arange(W)] = 1.0
+        self.hard = np.ones(rows, dtype=bool)
+        self.hard[P : P + W] = False
         self.Au = self.A[:, : 2 * n]  # the rows' control columns (a view)
-        self.neg_a = np.zeros(self.P + W)
-        # per row, the columns it touches: both agents' (pair) or the agent's and its slack
-        # (wall); used by the constraint generation of large problems
+        self.neg_a = np.zeros(rows)
+        # per row, the columns it touches: both agents' (pair), the agent's and its slack
+        # (wall), the agent's (obstacle); used by the constraint generation of large problems
         slack_cols = 2 * n + np.arange(W)
+        oj = np.repeat(np.arange(n), M)  # agent of each obstacle row
+        self._obstacle_rows = P + W + np.arange(n * M)
+        self._obstacle_agent = oj
         self.row_cols = np.concatenate(
             [
                 np.stack([2 * self.iu, 2 * self.iu + 1, 2 * self.ju, 2 * self.ju + 1], axis=1),
                 np.stack([2 * wa, 2 * wa + 1, slack_cols, slack_cols], axis=1),
+                np.stack([2 * oj, 2 * oj + 1, 2 * oj, 2 * oj + 1], axis=1),
             ]
         )
+        self._filled_for = None
 
-    def fill(self, pairs: PairTerms, wall: WallTerms) -> None:
-        if self._filled_for is pairs:
+    def fill(
+        self, pairs: PairTerms, wall: WallTerms, obstacles: ObstacleTerms | None = None
+    ) -> None:
+        if self._filled_for is pairs and self._obstacles_for is obstacles:
             return
         n, P = self.n, self.P
-        self.neg_a = np.concatenate([-pairs.a, -wall.a[self.wall_agents]])
+        M = 0 if obstacles is None else obstacles.a.shape[1]
+        if M != self.M:
+            self._allocate(M)
+        parts = [-pairs.a, -wall.a[self.wall_agents]]
+        if M:  # obstacle row (j, k): b_jk on agent j's columns
+            assert obstacles is not None
+            parts.append(-obstacles.a.ravel())
+            b = obstacles.b.reshape(n * M, 2)
+            self.A[self._obstacle_rows, 2 * self._obstacle_agent] = b[:, 0]
+            self.A[self._obstacle_rows, 2 * self._obstacle_agent + 1] = b[:, 1]
+        self.neg_a = np.concatenate(parts)
         # pair row k: +b_k on agent iu[k]'s columns, -b_k on ju[k]'s (eq. h_constr)
         self.A[:P, : 2 * n] = (self.D[:, :, None] * pairs.b[:, None, :]).reshape(P, 2 * n)
         if self.W:
-            self.A[P:, : 2 * n] = (self.Sw[:, :, None] * wall.b[None, :, :]).reshape(self.W, 2 * n)
+            self.A[P : P + self.W, : 2 * n] = (self.Sw[:, :, None] * wall.b[None, :, :]).reshape(
+                self.W, 2 * n
+            )
         self._filled_for = pairs
+        self._obstacles_for = obstacles
 
 
 class JointQP:
@@ -314,6 +370,7 @@ class JointQP:
         min  sum_j |z_j - zref_j|^2 + rho sum_w s_w^2
         s.t. a_jk + b_jk ((z_j + c_j) - (z_k + c_k)) >= 0          for all pairs j < k
              a_w,j + b_w,j (z_j + cw_j) + s_j >= 0                 for j in wall_agents
+             a_jk + b_jk (z_j + cw_j) >= 0                         for every agent j, obstacle k
 
     The three policies differ only in zref (cost centre) and the offsets c, cw (see each).
     When zref (with s = 0) satisfies every row it is the solution and no QP is solved.
@@ -341,21 +398,24 @@ class JointQP:
         zref: FloatArray,
         c: FloatArray,
         cw: FloatArray,
+        obstacles: ObstacleTerms | None = None,
     ) -> tuple[FloatArray, FloatArray, int, bool, float]:
         """Returns (z (n,2), slack (n,) per agent, status, infeasible, violation).
+
+        Wall and obstacle rows act on z + cw; ``obstacles`` None: no obstacle rows.
 
         With status BRAKE (the solver failed twice) z is meaningless: the caller brakes.
         """
         L = self.L
         n, P, wa = L.n, L.P, L.wall_agents
-        L.fill(pairs, wall)  # once per sample for all hosts sharing the layout
+        L.fill(pairs, wall, obstacles)  # once per sample for all hosts sharing the layout
         Au = L.Au
         zr = zref.ravel()
         slack = np.zeros(n)
         # row values at the unconstrained optimum z = zref, s = 0 (pair rows use the offsets c,
-        # wall rows cw): F = a + b.(zref + offset) = Au (zref + c) - neg_a
+        # wall and obstacle rows cw): F = a + b.(zref + offset) = Au (zref + c) - neg_a
         r0 = Au @ (zr + c.ravel()) - L.neg_a
-        if cw is not c and L.W:
+        if cw is not c and r0.size > P:
             r0[P:] += Au[P:] @ (cw - c).ravel()
         if r0.min() >= 0.0:  # every row holds there: it is the solution, no QP needed
             return zref.copy(), slack, NOMINAL, False, 0.0

@@ -10,7 +10,9 @@ and agent i applies u_i = u_ii* + u_0i. Always feasible (Proposition 1).
 
 Wall rows (the paper is silent): the host's own row acts on its applied control
 u_ii + u_0i; by default the copy also carries every other agent's wall row on u_ij
-(``others_wall=True``): the host assumes the others respect the arena too.
+(``others_wall=True``): the host assumes the others respect the arena too. Static obstacle
+rows (hard, always for every agent) take the same offsets: the host's on u_ii + u_0i, the
+copies' on u_ij.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ class CCS2Agent(LocalAgent):
         self.c[i] = 2.0 * u0  # the "x 2" multiplier of eq. rQPccs
         self.cw[i] = u0  # the host's wall row acts on its applied u_ii + u_0i
         z, slack, status, infeasible, viol = self.qp.solve(
-            obs.pairs, obs.wall, self.zref, self.c, self.cw
+            obs.pairs, obs.wall, self.zref, self.c, self.cw, obs.obstacles
         )
         if status == BRAKE:
             return -self.params.lambda1 * obs.state.v[i], status, True, viol, 0.0

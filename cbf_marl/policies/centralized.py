@@ -3,6 +3,7 @@
     min_{u_1..u_N}  sum_i |u_i - u_0i|^2 + rho sum_i s_i^2
     s.t.            a_ij + b_ij (u_i - u_j) >= 0        for all i < j      (eq. h_constr)
                     a_w,i + b_w,i u_i + s_i >= 0        for all i          (soft wall)
+                    a_ik + b_ik u_i >= 0                for all i, obstacles k
 
 Needs every agent's nominal control, i.e. communication; feasible in C* (Proposition 1).
 """
@@ -38,7 +39,7 @@ class Centralized(SafetyFilter):
         u_nom = self._check(state, u_nom)
         pairs, wall = self.terms(state)
         z, slack, status, infeasible, viol = self.qp.solve(
-            pairs, wall, u_nom, self._zero, self._zero
+            pairs, wall, u_nom, self._zero, self._zero, self.obstacle_terms(state)
         )
         n = state.n_agents
         u = -self.params.lambda1 * state.v if status == BRAKE else z

@@ -4,6 +4,7 @@ Agent i decides only its own control:
 
     min_{u_i}  |u_i - u_0i|^2 + rho s_i^2
     s.t.       gamma a_ij + b_ij u_i >= 0        for all j != i
+               a_ik + b_ik u_i >= 0              for every static obstacle k (full a_ik)
                a_w,i + b_w,i u_i + s_i >= 0      (soft wall)
 
 with gamma = 1 (DF: full responsibility) or gamma = 1/2 (DR: half responsibility). Neither QP
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cbf_marl.barriers import PairTerms, WallTerms
+from cbf_marl.barriers import ObstacleTerms, PairTerms, WallTerms
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.base import (
     BRAKE,
@@ -37,7 +38,8 @@ class HostOnlyRows:
     """Every host's constraint rows at one sample, from public data only (shared by the hosts).
 
     Row block of host i: ``A[i] u_i >= lb[i]`` with the m = N - 1 rows
-    ``b_ij u_i >= -gamma a_ij`` (b_ij = 2 xi_ij, signed for the host) and the wall row
+    ``b_ij u_i >= -gamma a_ij`` (b_ij = 2 xi_ij, signed for the host), the M obstacle rows
+    ``b_ik u_i >= -a_ik`` (an obstacle takes no responsibility: no gamma) and, last, the wall row
     ``b_w,i u_i (+ s_i) >= -a_w,i``. Rebuilt when handed a new PairTerms object.
     """
 
@@ -51,18 +53,33 @@ class HostOnlyRows:
         ).reshape(n_agents, n_agents - 1)
         self.sign = np.where(iu[self.K] == np.arange(n_agents)[:, None], 1.0, -1.0)[:, :, None]
         self.gamma = gamma
-        self.A = np.zeros((n_agents, n_agents, 2))
-        self.lb = np.zeros((n_agents, n_agents))
+        self.n_agents = n_agents
+        self._allocate(0)
+
+    def _allocate(self, M: int) -> None:
+        n = self.n_agents
+        self.M = M
+        self.A = np.zeros((n, n + M, 2))
+        self.lb = np.zeros((n, n + M))
         self._for: object = None
 
-    def update(self, pairs: PairTerms, wall: WallTerms) -> None:
+    def update(
+        self, pairs: PairTerms, wall: WallTerms, obstacles: ObstacleTerms | None = None
+    ) -> None:
         if self._for is pairs:
             return
         m = self.K.shape[1]
+        M = 0 if obstacles is None else obstacles.a.shape[1]
+        if M != self.M:
+            self._allocate(M)
         self.A[:, :m] = pairs.b[self.K] * self.sign
-        self.A[:, m] = wall.b
         self.lb[:, :m] = -self.gamma * pairs.a[self.K]
-        self.lb[:, m] = -wall.a
+        if M:
+            assert obstacles is not None
+            self.A[:, m : m + M] = obstacles.b
+            self.lb[:, m : m + M] = -obstacles.a
+        self.A[:, -1] = wall.b
+        self.lb[:, -1] = -wall.a
         self._for = pairs
 
 
@@ -81,19 +98,24 @@ class HostOnlyAgent(LocalAgent):
         super().__init__(i, n_agents, params, solver)
         self.rows = rows
         self.fallback = fallback
-        m = n_agents - 1
         self.H = np.diag([1.0, 1.0, params.wall_weight])
-        self.A = np.zeros((m + 1, 3))
-        self.A[m, 2] = 1.0  # the wall slack
         self.f = np.zeros(3)
-        self.hard = np.ones(m + 1, dtype=bool)
-        self.hard[m] = False
         self.backend = get_backend(solver)
+        self._allocate(n_agents)
+
+    def _allocate(self, n_rows: int) -> None:
+        """Row arrays for n_rows = (N - 1) pair rows + M obstacle rows + the wall row (last)."""
+        self.A = np.zeros((n_rows, 3))
+        self.A[-1, 2] = 1.0  # the wall slack
+        self.hard = np.ones(n_rows, dtype=bool)
+        self.hard[-1] = False
 
     def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
         i, u0 = self.i, obs.u0_i
-        self.rows.update(obs.pairs, obs.wall)
+        self.rows.update(obs.pairs, obs.wall, obs.obstacles)
         A2, lb = self.rows.A[i], self.rows.lb[i]
+        if A2.shape[0] != self.A.shape[0]:
+            self._allocate(A2.shape[0])
         # every row holds at u_i = u_0i (no slack): the nominal is the QP's solution
         if (A2 @ u0 - lb).min() >= 0.0:
             return u0, NOMINAL, False, 0.0, 0.0

@@ -6,7 +6,7 @@ w_hat_j between what agent j actually applied and what i computed for it:
     min_{u_i1..u_iN}  |u_ii - u_0i|^2 + sum_{j != i} |u_ij|^2 + rho sum_j s_j^2
     s.t.  a_ij + b_ij (u_ii - u_ij - w_hat_j) >= 0                      for j != i
           a_jk + b_jk (u_ij + w_hat_j - u_ik - w_hat_k) >= 0            for j, k != i
-          wall rows (soft) on u_ii and on u_ij + w_hat_j
+          wall rows (soft) and static-obstacle rows (hard) on u_ii and on u_ij + w_hat_j
 
     w_hat_j = u_j - u*_ij                                               (eq. hatwj)
 
@@ -100,7 +100,7 @@ class PCCAAgent(LocalAgent):
         self.k += 1
         self.zref[i] = obs.u0_i
         z, slack, status, infeasible, viol = self.qp.solve(
-            obs.pairs, obs.wall, self.zref, self.w_hat, self.w_hat
+            obs.pairs, obs.wall, self.zref, self.w_hat, self.w_hat, obs.obstacles
         )
         if status == BRAKE:
             self.u_star[:] = -self.lambda1 * obs.state.v
