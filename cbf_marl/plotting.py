@@ -208,7 +208,7 @@ def _named_figure(
     from cbf_marl.envs.rendering import draw_arena
     from cbf_marl.montecarlo import run_trial
     from cbf_marl.policies import display_name
-    from cbf_marl.scenarios import named_scenario
+    from cbf_marl.scenes import named_scenario
 
     sc = named_scenario(scenario_name)
     params = replace(params, n_agents=sc.n_agents, barrier_margin=0.0)

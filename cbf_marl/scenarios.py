@@ -266,17 +266,3 @@ def fig5_dr_stationary() -> Scenario:
         goals=np.array([[0.0, 0.0], [8.0, 0.5], [-8.0, -0.5]]),
         name="fig5",
     )
-
-
-#: the paper's named scenarios by name
-NAMED_SCENARIOS = {"fig4": fig4_df_crossing, "fig5": fig5_dr_stationary}
-
-
-def named_scenario(name: str) -> Scenario:
-    """A named scenario (``"fig4"``, ``"fig5"``); unknown names raise a ValueError listing them."""
-    try:
-        return NAMED_SCENARIOS[name]()
-    except KeyError:
-        raise ValueError(
-            f"unknown scenario {name!r}; known scenarios: {', '.join(NAMED_SCENARIOS)}"
-        ) from None

@@ -54,8 +54,11 @@ def test_every_filter_keeps_clear_of_obstacles(policy):
 @pytest.mark.parametrize("policy", list(POLICIES))
 def test_obstacle_rows_hold_against_a_nominal_into_the_obstacle(policy):
     """One agent whose nominal pushes straight at an obstacle between it and its goal."""
-    sc = Scenario([[-6.0, 0.0], [0.0, 7.0]], [[6.0, 0.0], [0.0, 7.0]],
-                  obstacles=[[0.0, 0.0, 2.0], [0.0, -5.0, 1.0]])
+    sc = Scenario(
+        [[-6.0, 0.0], [0.0, 7.0]],
+        [[6.0, 0.0], [0.0, 7.0]],
+        obstacles=[[0.0, 0.0, 2.0], [0.0, -5.0, 1.0]],
+    )
     res = run_trial(policy, sc, record=True, max_steps=300)
     h = np.array([obstacle_h(pk, sc.obstacles, 2.0).min() for pk in res.p])
     assert h.min() >= -0.05

@@ -13,7 +13,8 @@ from cbf_marl.montecarlo import run_trial
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import POLICIES, PublicState, make_policy
 from cbf_marl.policies.base import LEAST_INFEASIBLE, NOMINAL, QP
-from cbf_marl.scenarios import named_scenario, sample_trials
+from cbf_marl.scenarios import sample_trials
+from cbf_marl.scenes import named_scenario
 
 PRM = ArenaParams()
 ALWAYS_FEASIBLE = ["centralized", "ccs2", "pcca", "pcca_lpf"]  # Proposition 1

@@ -9,7 +9,8 @@ from pettingzoo.test import parallel_api_test
 from cbf_marl.montecarlo import run_trial
 from cbf_marl.policies import POLICIES
 from cbf_marl.policies.nominal import LQR
-from cbf_marl.scenarios import named_scenario, sample_trials
+from cbf_marl.scenarios import sample_trials
+from cbf_marl.scenes import named_scenario
 from cbf_marl.shield import SafetyShield, shielded_env
 
 

@@ -20,6 +20,7 @@ from cbf_marl.policies.base import (
 )
 from cbf_marl.policies.ccs2 import CCS2
 from cbf_marl.policies.centralized import Centralized
+from cbf_marl.policies.deadlock import make_deadlock_resolution
 from cbf_marl.policies.decentralized import DecentralizedFollower, DecentralizedReciprocal
 from cbf_marl.policies.passthrough import Passthrough
 from cbf_marl.policies.pcca import PCCA, PCCALowPass
@@ -57,9 +58,12 @@ def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) 
     A spec with counts (``"pcca:4,none:1"``) makes a :class:`~cbf_marl.policies.mixed.Mixed`
     population: agent i runs the i-th listed policy. ``pos_noise``, ``vel_noise`` and
     ``noise_seed`` give a decentralized policy's agents noisy views of the others
-    (:class:`~cbf_marl.policies.base.Sensing`).
+    (:class:`~cbf_marl.policies.base.Sensing`). ``deadlock_resolution=True`` (or a dict of
+    options) turns on the right-hand-rule deadlock resolution of every agent with a filter
+    (:mod:`cbf_marl.policies.deadlock`; default off, the paper's).
     """
     noise = {k: options.pop(k) for k in ("pos_noise", "vel_noise", "noise_seed") if k in options}
+    deadlock = options.pop("deadlock_resolution", None)
     if ":" in policy or "," in policy:  # a mixed population, e.g. "pcca:4,none:1"
         from cbf_marl.policies.mixed import Mixed
 
@@ -70,6 +74,11 @@ def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) 
             filt = cls(params, **options)
         except TypeError as exc:
             raise ValueError(f"bad option for policy {policy!r}: {exc}") from None
+    resolver = make_deadlock_resolution(deadlock, filt.params.dt)
+    if resolver is not None:
+        if isinstance(filt, Passthrough):
+            raise ValueError("deadlock_resolution needs a safety filter; policy 'none' has none")
+        filt.deadlock = resolver
     if noise:
         if not isinstance(filt, DecentralizedFilter):
             raise ValueError(

@@ -34,7 +34,8 @@ from cbf_marl.barriers import (
     wall_terms,
 )
 from cbf_marl.params import ArenaParams
-from cbf_marl.qp import get_backend
+from cbf_marl.policies.deadlock import DeadlockResolution
+from cbf_marl.qp import Solution, get_backend, solve_least_infeasible
 
 FloatArray = NDArray[np.float64]
 
@@ -124,6 +125,25 @@ class FilterResult:
         }
 
 
+def least_infeasible(
+    H: FloatArray,
+    f: FloatArray,
+    A: FloatArray,
+    lb: FloatArray,
+    solver: str,
+    hard: NDArray[np.bool_],
+    obstacle_rows: NDArray[np.bool_],
+) -> tuple[Solution, float]:
+    """:func:`cbf_marl.qp.solve_least_infeasible` with static obstacles first: the obstacle rows
+    stay exact while the agent rows take the violation; only if the obstacle rows alone cannot
+    all hold are they relaxed too. Without obstacles this is exactly the paper's fallback."""
+    if obstacle_rows.any():
+        sol, viol = solve_least_infeasible(H, f, A, lb, solver, hard & ~obstacle_rows)
+        if sol.found:
+            return sol, viol
+    return solve_least_infeasible(H, f, A, lb, solver, hard)
+
+
 class SafetyFilter(abc.ABC):
     """Maps every agent's nominal control u_0 to safe controls.
 
@@ -135,6 +155,8 @@ class SafetyFilter(abc.ABC):
     display_name: ClassVar[str] = ""
     decentralized: ClassVar[bool] = True
     equation: ClassVar[str] = ""
+    #: the ``deadlock_resolution`` option (None: off, the paper's); see policies/deadlock.py
+    deadlock: DeadlockResolution | None = None
 
     def __init__(self, params: ArenaParams | None = None, solver: str = "daqp") -> None:
         self.params = params or ArenaParams()
@@ -161,6 +183,8 @@ class SafetyFilter(abc.ABC):
         if n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {n_agents!r}")
         self.n_agents = n_agents
+        if self.deadlock is not None:
+            self.deadlock.reset(n_agents)
 
     @abc.abstractmethod
     def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
@@ -178,6 +202,8 @@ class SafetyFilter(abc.ABC):
             raise ValueError(f"u_nom must have shape ({n}, 2), got {u_nom.shape}")
         if not np.all(np.isfinite(u_nom)):
             raise ValueError("u_nom must be finite (no NaN or inf)")
+        if self.deadlock is not None:  # row i from agent i's own v_i and u_0i only
+            u_nom = self.deadlock(state.v, u_nom)
         return u_nom
 
 
@@ -320,6 +346,8 @@ class JointLayout:
             self.A[P + np.arange(W), 2 * n + np.arange(W)] = 1.0
         self.hard = np.ones(rows, dtype=bool)
         self.hard[P : P + W] = False
+        self.obstacle_mask = np.zeros(rows, dtype=bool)
+        self.obstacle_mask[P + W :] = True
         self.Au = self.A[:, : 2 * n]  # the rows' control columns (a view)
         self.neg_a = np.zeros(rows)
         # per row, the columns it touches: both agents' (pair), the agent's and its slack
@@ -431,9 +459,7 @@ class JointQP:
             z = sol.x
             slack[wa] = np.maximum(z[2 * n :], 0.0)
             return z[: 2 * n].reshape(n, 2), slack, QP, False, 0.0
-        from cbf_marl.qp import solve_least_infeasible
-
-        sol2, viol = solve_least_infeasible(L.H, f, L.A, lb, self.solver, hard=L.hard)
+        sol2, viol = least_infeasible(L.H, f, L.A, lb, self.solver, L.hard, L.obstacle_mask)
         # stage 1 may find the rows satisfiable after all (a solver's false alarm)
         infeasible = viol > 1e-6
         if sol2.found:

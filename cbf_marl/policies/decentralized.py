@@ -30,8 +30,9 @@ from cbf_marl.policies.base import (
     FloatArray,
     LocalAgent,
     LocalObservation,
+    least_infeasible,
 )
-from cbf_marl.qp import get_backend, solve_least_infeasible
+from cbf_marl.qp import get_backend
 
 
 class HostOnlyRows:
@@ -109,6 +110,8 @@ class HostOnlyAgent(LocalAgent):
         self.A[-1, 2] = 1.0  # the wall slack
         self.hard = np.ones(n_rows, dtype=bool)
         self.hard[-1] = False
+        self.obstacle_rows = np.zeros(n_rows, dtype=bool)
+        self.obstacle_rows[self.n_agents - 1 : -1] = True  # after the N - 1 pair rows
 
     def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
         i, u0 = self.i, obs.u0_i
@@ -129,7 +132,9 @@ class HostOnlyAgent(LocalAgent):
             u = -self.params.lambda1 * v_i
             viol = float(max((lb - self.A[:, :2] @ u)[:-1].max(), 0.0))
             return u, BRAKE, True, viol, 0.0
-        sol2, viol = solve_least_infeasible(self.H, self.f, self.A, lb, self.solver, self.hard)
+        sol2, viol = least_infeasible(
+            self.H, self.f, self.A, lb, self.solver, self.hard, self.obstacle_rows
+        )
         if sol2.found:
             x = sol2.x
             return x[:2].copy(), LEAST_INFEASIBLE, viol > 1e-6, viol, max(float(x[2]), 0.0)

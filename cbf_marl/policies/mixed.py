@@ -76,6 +76,8 @@ class Mixed(DecentralizedFilter):
                 f"{n_agents}"
             )
         SafetyFilter.reset(self, n_agents)
+        if self.deadlock is not None:  # non-cooperating agents have no filter to resolve with
+            self.deadlock.reset(n_agents, enabled=[nm != "none" for nm in self.assignment])
         subs: dict[str, DecentralizedFilter] = {}
         for nm in dict.fromkeys(self.assignment):
             sub = make_policy(nm, self.params, solver=self.solver, **self._options_for(nm))

@@ -1,0 +1,273 @@
+"""Named scenes: the paper's Figs. 4-5 and the classic liveness benchmarks of multi-robot
+collision avoidance (issue 13), all as :class:`~cbf_marl.scenarios.Scenario` objects.
+
+``named_scenario(name, n_agents=N, params=None, seed=0, jitter=None)``; ``params`` gives the
+arena (default :func:`cbf_marl.bench.bench_params` (N): the paper's R0 = 11 for N <= 5, the
+paper's density beyond). Centres live in the disc |p| <= R_w = R0 - r0.
+
+* ``antipodal``: N agents evenly on the circle of radius 0.9 R_w, each to the opposite point.
+  Every straight path goes through the centre: the symmetric deadlock test (N = 2 ... 24).
+* ``swap``: two groups on the left and right arcs of that circle (within +-60 deg of the x axis)
+  exchange sides, each agent to its mirror image (x -> -x): head-on pairs on parallel lines
+  (N = 2 ... 16).
+* ``doorway``: a wall of touching obstacles of radius 1 on the y axis, from the arena edge to a
+  gap whose free width between the obstacle surfaces is 1.5 agent diameters (6 = 3 r0:
+  narrower than two agents side by side); half the agents start left of the wall, half right,
+  and each goes to its point reflection -p, so that every straight path runs through the door's
+  centre: the gridlock test (N = 2 ... 8).
+* ``crossing``: four streams (from west, south, east, north) of ceil(N/4) agents in a line, 5
+  apart, each stream through the centre to the mirror side: the four-way intersection (N = 4
+  ... 16).
+* ``obstacles``: ``n_obstacles`` (default 4) non-overlapping random obstacles, radius uniform in
+  [0.5, 1.5], centres uniform in |c| <= 0.6 R_w, then random starts and goals (uniform in the
+  arena, rejecting overlaps with agents and obstacles), all from ``seed`` (N = 1 ... 8).
+
+Perturbations: the exact symmetric scenes are measure-zero special cases (an exactly head-on
+pair has an exactly symmetric, deadlocked CBF solution). Every start and goal of ``antipodal``,
+``swap``, ``doorway`` and ``crossing`` is therefore moved by an independent uniform random
+displacement in a disc of radius ``jitter`` (default :data:`DEFAULT_JITTER` = 0.1, i.e. 5 % of
+r0), seeded by ``seed``; ``jitter=0`` gives the exact scene. ``cbf-marl table --scene NAME``
+draws trial k's perturbation from the k-th child of ``SeedSequence(seed)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbf_marl.params import ArenaParams
+from cbf_marl.scenarios import Scenario, fig4_df_crossing, fig5_dr_stationary
+
+FloatArray = NDArray[np.float64]
+
+#: radius of the disc of each start/goal's random displacement in the symmetric scenes
+DEFAULT_JITTER = 0.1
+#: the doorway's free width between the obstacle surfaces, in agent diameters (< 2)
+DOOR_WIDTH_DIAMETERS = 1.5
+#: radius of the obstacles that make the doorway's wall
+DOOR_OBSTACLE_RADIUS = 1.0
+#: fraction of R_w = R0 - r0 of the antipodal / swap circle
+RING_FRACTION = 0.9
+#: spacing of the agents of one crossing stream
+STREAM_SPACING = 5.0
+
+#: the N each benchmark scene supports with the default arena (bench_params(N)), inclusive
+SCENE_N_RANGE: dict[str, tuple[int, int]] = {
+    "antipodal": (2, 24),
+    "swap": (2, 16),
+    "doorway": (2, 8),
+    "crossing": (4, 8),
+    "obstacles": (1, 12),
+}
+
+
+def _ring(n: int, radius: float, phase: float = 0.0) -> FloatArray:
+    th = phase + 2.0 * np.pi * np.arange(n) / n
+    return radius * np.column_stack([np.cos(th), np.sin(th)])
+
+
+def antipodal(n: int, params: ArenaParams, rng: np.random.Generator) -> Scenario:
+    starts = _ring(n, RING_FRACTION * params.wall_radius)
+    return Scenario(starts, -starts, name="antipodal")
+
+
+def _arcs(n: int, radius: float) -> FloatArray:
+    """ceil(n/2) points on the left arc, floor(n/2) on the right, within +-60 deg of the axis."""
+    left, right = (n + 1) // 2, n // 2
+    out = []
+    for k, centre in ((left, np.pi), (right, 0.0)):
+        if k == 0:
+            continue
+        th = centre + (np.linspace(-1.0, 1.0, k) * np.pi / 3.0 if k > 1 else np.zeros(1))
+        out.append(radius * np.column_stack([np.cos(th), np.sin(th)]))
+    return np.concatenate(out)
+
+
+def swap(n: int, params: ArenaParams, rng: np.random.Generator) -> Scenario:
+    starts = _arcs(n, RING_FRACTION * params.wall_radius)
+    return Scenario(starts, starts * np.array([-1.0, 1.0]), name="swap")
+
+
+def door_obstacles(params: ArenaParams) -> FloatArray:
+    """The doorway's wall: touching obstacles on the y axis from the gap to the arena edge."""
+    rho = DOOR_OBSTACLE_RADIUS
+    half_gap = 0.5 * DOOR_WIDTH_DIAMETERS * 2.0 * params.agent_radius
+    ys = []
+    y = half_gap + rho
+    while y - rho < params.arena_radius:
+        ys += [y, -y]
+        y += 2.0 * rho
+    ys = sorted(ys)
+    return np.column_stack([np.zeros(len(ys)), ys, np.full(len(ys), rho)])
+
+
+def doorway(n: int, params: ArenaParams, rng: np.random.Generator) -> Scenario:
+    Rw, r0 = params.wall_radius, params.agent_radius
+    # a column of agents 2 r0 + 1 apart on each side, as far out as the arena allows
+    left, right = (n + 1) // 2, n // 2
+    rows = max(left, 1)
+    spacing = 2.0 * r0 + 1.0
+    ys = (np.arange(rows) - (rows - 1) / 2.0) * spacing
+    x = math.sqrt(max(Rw**2 - (ys.max() + 0.5) ** 2, 0.0)) - 0.5
+    if x < r0 + DOOR_OBSTACLE_RADIUS + 0.5:
+        raise ValueError(
+            f"doorway: {n} agents do not fit the arena of radius {params.arena_radius:g}"
+        )
+    starts = np.concatenate(
+        [
+            np.column_stack([np.full(left, -x), ys[:left]]),
+            np.column_stack([np.full(right, x), ys[:right][::-1]]),
+        ]
+    )
+    goals = -starts  # point reflection: every straight path goes through the door's centre
+    return Scenario(starts, goals, name="doorway", obstacles=door_obstacles(params))
+
+
+def crossing(n: int, params: ArenaParams, rng: np.random.Generator) -> Scenario:
+    per = math.ceil(n / 4)
+    d0 = params.wall_radius - 0.5 - STREAM_SPACING * (per - 1)
+    if d0 * math.sqrt(2.0) < 2.0 * params.agent_radius + 0.5:  # the streams' heads apart
+        raise ValueError(
+            f"crossing: {n} agents do not fit the arena of radius {params.arena_radius:g}"
+        )
+    starts, goals = [], []
+    for k in range(n):
+        stream, pos = k % 4, k // 4
+        th = stream * np.pi / 2.0  # 0: from the west heading east, then south, east, north
+        d = np.array([math.cos(th), math.sin(th)])
+        dist = d0 + STREAM_SPACING * pos
+        starts.append(-dist * d)
+        goals.append(dist * d)
+    return Scenario(np.array(starts), np.array(goals), name="crossing")
+
+
+def random_obstacles(
+    n: int, params: ArenaParams, rng: np.random.Generator, n_obstacles: int = 4
+) -> Scenario:
+    Rw, r0 = params.wall_radius, params.agent_radius
+    obst: list[list[float]] = []
+    for _ in range(10_000):
+        if len(obst) == n_obstacles:
+            break
+        rad = 0.6 * Rw * math.sqrt(rng.random())
+        th = 2.0 * np.pi * rng.random()
+        rho = rng.uniform(0.5, 1.5)
+        c = (rad * math.cos(th), rad * math.sin(th))
+        if all(math.dist(c, o[:2]) >= rho + o[2] for o in obst):
+            obst.append([c[0], c[1], rho])
+    obstacles = np.array(obst).reshape(-1, 3)
+
+    def place() -> FloatArray:
+        pts: list[FloatArray] = []
+        for _ in range(100_000):
+            if len(pts) == n:
+                return np.array(pts)
+            q = Rw * math.sqrt(rng.random()) * np.array(_unit(rng))
+            ok_agents = all(np.linalg.norm(q - p) >= 2.0 * r0 for p in pts)
+            ok_obst = all(np.linalg.norm(q - o[:2]) >= r0 + o[2] + 0.5 for o in obstacles)
+            if ok_agents and ok_obst:
+                pts.append(q)
+        raise ValueError(f"obstacles: could not place {n} agents in the arena")
+
+    return Scenario(place(), place(), name="obstacles", obstacles=obstacles)
+
+
+def _unit(rng: np.random.Generator) -> tuple[float, float]:
+    th = 2.0 * np.pi * rng.random()
+    return math.cos(th), math.sin(th)
+
+
+SceneBuilder = Callable[[int, ArenaParams, np.random.Generator], Scenario]
+
+#: the benchmark scenes (module docstring); each takes (n_agents, params, rng)
+SCENES: dict[str, SceneBuilder] = {
+    "antipodal": antipodal,
+    "swap": swap,
+    "doorway": doorway,
+    "crossing": crossing,
+    "obstacles": random_obstacles,
+}
+#: scenes whose starts and goals are jittered (module docstring)
+SYMMETRIC_SCENES: tuple[str, ...] = ("antipodal", "swap", "doorway", "crossing")
+
+#: the paper's fixed scenes (any n_agents, params, seed are ignored)
+PAPER_SCENES: dict[str, Callable[[], Scenario]] = {
+    "fig4": fig4_df_crossing,
+    "fig5": fig5_dr_stationary,
+}
+
+#: every name :func:`named_scenario` knows
+NAMED_SCENARIOS: tuple[str, ...] = (*PAPER_SCENES, *SCENES)
+
+
+def named_scenario(
+    name: str,
+    n_agents: int | None = None,
+    params: ArenaParams | None = None,
+    seed: int | np.random.SeedSequence | None = 0,
+    jitter: float | None = None,
+) -> Scenario:
+    """A named scene (module docstring), validated against its arena.
+
+    Args:
+        name: ``"fig4"``, ``"fig5"`` (the paper's, fixed) or a benchmark scene of :data:`SCENES`.
+        n_agents: agents (default: 8 for the benchmark scenes); must lie in
+            :data:`SCENE_N_RANGE`.
+        params: arena (default ``bench_params(n_agents)``).
+        seed: seed (or SeedSequence) of the perturbation and of the random obstacles.
+        jitter: radius of the start/goal perturbation of the symmetric scenes (default 0.1).
+
+    Raises:
+        ValueError: unknown name, N out of range, jitter < 0, or a scene that does not fit.
+    """
+    if name in PAPER_SCENES:
+        return PAPER_SCENES[name]()
+    if name not in SCENES:
+        raise ValueError(
+            f"unknown scenario {name!r}; known scenarios: {', '.join(NAMED_SCENARIOS)}"
+        )
+    n = 8 if n_agents is None else n_agents
+    lo, hi = SCENE_N_RANGE[name]
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not lo <= n <= hi:
+        raise ValueError(f"n_agents for scene {name!r} must be an integer in {lo}..{hi}, got {n!r}")
+    if params is None:
+        from cbf_marl.bench import bench_params
+
+        params = bench_params(int(n))
+    jitter = DEFAULT_JITTER if jitter is None else float(jitter)
+    if not (math.isfinite(jitter) and 0.0 <= jitter <= params.agent_radius):
+        raise ValueError(f"jitter must be in [0, r0 = {params.agent_radius:g}], got {jitter!r}")
+    rng = np.random.default_rng(seed)
+    sc = SCENES[name](int(n), params, rng)
+    if name in SYMMETRIC_SCENES and jitter > 0.0:
+        shift = [
+            jitter * np.sqrt(rng.random((n, 1))) * np.column_stack(_unit_many(rng, n))
+            for _ in range(2)
+        ]
+        sc = Scenario(
+            sc.starts + shift[0], sc.goals + shift[1], name=sc.name, obstacles=sc.obstacles
+        )
+    return sc.validate(params)
+
+
+def _unit_many(rng: np.random.Generator, n: int) -> tuple[FloatArray, FloatArray]:
+    th = 2.0 * np.pi * rng.random(n)
+    return np.cos(th), np.sin(th)
+
+
+def scene_trials(
+    name: str,
+    n_trials: int,
+    seed: int = 0,
+    params: ArenaParams | None = None,
+    n_agents: int | None = None,
+    jitter: float | None = None,
+) -> list[Scenario]:
+    """Trial k of a scene table: ``named_scenario`` seeded by the k-th child of seed."""
+    if n_trials < 0:
+        raise ValueError(f"n_trials must be >= 0, got {n_trials!r}")
+    seqs = np.random.SeedSequence(seed).spawn(n_trials)
+    return [named_scenario(name, n_agents, params, s, jitter) for s in seqs]

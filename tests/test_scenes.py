@@ -1,0 +1,109 @@
+"""Named benchmark scenes and the deadlock resolution option (issue 13)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cbf_marl.bench import bench_params
+from cbf_marl.montecarlo import run_trial
+from cbf_marl.policies import POLICIES, make_policy
+from cbf_marl.policies.deadlock import DeadlockResolution
+from cbf_marl.scenarios import sample_trials
+from cbf_marl.scenes import SCENE_N_RANGE, SCENES, named_scenario, scene_trials
+
+
+@pytest.mark.parametrize("name", list(SCENES))
+def test_every_scene_is_valid_over_its_n_range(name):
+    lo, hi = SCENE_N_RANGE[name]
+    for n in range(lo, hi + 1):
+        for seed in (0, 1):
+            sc = named_scenario(name, n, seed=seed)
+            assert sc.n_agents == n
+            sc.validate(bench_params(n))  # inside the arena, no overlaps, clear of obstacles
+    with pytest.raises(ValueError, match=f"n_agents for scene '{name}' must be an integer in"):
+        named_scenario(name, hi + 1)
+
+
+def test_scene_geometry():
+    sc = named_scenario("antipodal", 8, jitter=0.0)
+    np.testing.assert_allclose(sc.goals, -sc.starts)
+    sc = named_scenario("swap", 6, jitter=0.0)
+    np.testing.assert_allclose(sc.goals, sc.starts * [-1, 1])
+    door = named_scenario("doorway", 4, jitter=0.0)
+    obst = door.obstacles
+    assert np.all(obst[:, 0] == 0.0)
+    gap = np.min(np.abs(obst[:, 1]) - obst[:, 2]) * 2  # free width between the surfaces
+    r0 = bench_params(4).agent_radius
+    assert 2 * r0 < gap < 4 * r0  # one agent fits, two side by side do not
+    assert np.all(np.sign(door.starts[:, 0]) == -np.sign(door.goals[:, 0]))  # through the wall
+    rnd = named_scenario("obstacles", 5, seed=3)
+    assert rnd.n_obstacles == 4
+    np.testing.assert_array_equal(rnd.obstacles, named_scenario("obstacles", 5, seed=3).obstacles)
+
+
+def test_jitter_is_seeded_small_and_per_trial():
+    exact = named_scenario("antipodal", 8, jitter=0.0)
+    a, b = scene_trials("antipodal", 2, seed=0, n_agents=8)
+    assert np.abs(a.starts - exact.starts).max() <= 0.1
+    assert not np.allclose(a.starts, b.starts)
+    np.testing.assert_array_equal(
+        a.starts, scene_trials("antipodal", 1, seed=0, n_agents=8)[0].starts
+    )
+    with pytest.raises(ValueError, match="unknown scenario 'nope'; known scenarios: fig4, fig5"):
+        named_scenario("nope")
+    with pytest.raises(ValueError, match="jitter must be in"):
+        named_scenario("swap", 4, jitter=-1.0)
+
+
+def test_deadlock_resolution_only_acts_on_a_stalled_agent():
+    dr = DeadlockResolution(dt=0.05)
+    dr.reset(2)
+    u0 = np.array([[1.0, 0.0], [1.0, 0.0]])
+    moving = np.array([[0.5, 0.0], [0.0, 0.0]])  # agent 1 still, agent 0 moving
+    for _ in range(dr._n_stall - 1):
+        assert dr(moving, u0) is u0  # not stalled long enough yet: untouched
+    out = dr(moving, u0)
+    np.testing.assert_array_equal(out[0], u0[0])
+    np.testing.assert_allclose(out[1], [0.0, -1.0], atol=1e-12)  # right-hand: clockwise 90 deg
+    at_goal = np.zeros((2, 2))  # still and the nominal is ~0: at the goal, never stalled
+    dr.reset(2)
+    for _ in range(100):
+        assert dr(np.zeros((2, 2)), at_goal) is at_goal
+
+
+@pytest.mark.parametrize("policy", list(POLICIES))
+def test_deadlock_resolution_changes_nothing_when_no_agent_stalls(policy):
+    params = bench_params(5)
+    sc = sample_trials(1, 0, params, 5)[0]
+    filt = make_policy(policy, params, deadlock_resolution=True)
+    with_dr = run_trial(filt, sc, params, max_steps=400)
+    assert filt.deadlock.n_active == 0  # the premise: nobody stalled in this trial
+    without = run_trial(policy, sc, params, max_steps=400)
+    np.testing.assert_array_equal(with_dr.p, without.p)
+
+
+def test_antipodal_8_converges_under_pcca_with_deadlock_resolution():
+    params = bench_params(8)
+    for sc in (named_scenario("antipodal", 8, jitter=0.0), named_scenario("antipodal", 8)):
+        res = run_trial("pcca", sc, params, record=False, deadlock_resolution=True)
+        assert res.converged, res.time_to_goal
+        assert res.h_min >= -0.05
+
+
+def test_exact_swap_deadlocks_without_and_converges_with_resolution():
+    params = bench_params(4)
+    sc = named_scenario("swap", 4, jitter=0.0)
+    stuck = run_trial("pcca", sc, params, record=False, max_steps=800)
+    freed = run_trial("pcca", sc, params, record=False, deadlock_resolution=True)
+    assert not stuck.converged and max(np.abs(stuck.path_length)) > 0
+    assert freed.converged and freed.h_min >= -0.2
+
+
+def test_deadlock_resolution_option_errors():
+    with pytest.raises(ValueError, match="deadlock_resolution needs a safety filter"):
+        make_policy("none", deadlock_resolution=True)
+    with pytest.raises(ValueError, match="angle must be in"):
+        make_policy("pcca", deadlock_resolution={"angle": 120})
+    with pytest.raises(ValueError, match="deadlock_resolution must be True, False or a dict"):
+        make_policy("pcca", deadlock_resolution="yes")
