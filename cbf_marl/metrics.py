@@ -1,6 +1,8 @@
-"""Trial metrics of the paper (Sec. V): convergence and the minimum barrier value."""
+"""Trial metrics of the paper (Sec. V): convergence, the minimum barrier value, the safety cost."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,3 +28,56 @@ def h_true_min(p: FloatArray, params: ArenaParams) -> float:
     if p.shape[0] < 2:
         return float("inf")
     return float(np.min(pair_h(p, params.true_r_sq)))
+
+
+class SafetyViolations(NamedTuple):
+    """Per-agent violated safety constraints at one instant (:func:`safety_violations`).
+
+    Attributes:
+        n_contacts: number of other agents j with h_ij < 0 against the true size,
+            ``|p_i - p_j| < 2 r0`` (eq. h_ij with m = 0), shape (N,) int.
+        outside: the agent's centre is outside the arena, ``|p_i| > R0 - r0``, (N,) bool.
+        cost: the safety cost c_i, one per violated constraint: ``n_contacts + outside``, (N,).
+        depth: the continuous variant, metres of violation summed over the violated
+            constraints: ``sum_j max(0, 2 r0 - |xi_ij|) + max(0, |p_i| - (R0 - r0))``, (N,).
+    """
+
+    n_contacts: NDArray[np.int64]
+    outside: NDArray[np.bool_]
+    cost: FloatArray
+    depth: FloatArray
+
+
+def safety_violations(
+    p: FloatArray, params: ArenaParams, d2: FloatArray | None = None
+) -> SafetyViolations:
+    """The safety constraints every agent violates at positions ``p`` (N, 2).
+
+    The single definition of the safety cost (Safety-Gymnasium's ``infos["cost"]``) used by the
+    env, the shield and RL training. A constraint type is one term of ``cost`` and ``depth``;
+    new types (e.g. static obstacles) are added here as further terms.
+
+    Args:
+        p: positions, shape (N, 2).
+        params: the arena (``agent_radius``, ``arena_radius``).
+        d2: optional precomputed squared centre distances, shape (N, N) (diagonal ignored).
+    """
+    p = np.asarray(p, dtype=np.float64)
+    if d2 is None:
+        D = p[None, :, :] - p[:, None, :]
+        d2 = np.einsum("ijk,ijk->ij", D, D)
+    contact = d2 < params.true_r_sq  # h_ij < 0 against the true size 2 r0
+    np.fill_diagonal(contact, False)
+    n_contacts = contact.sum(axis=1)
+    gap = np.where(contact, 2.0 * params.agent_radius - np.sqrt(np.where(contact, d2, 0.0)), 0.0)
+    # arena wall: |p_i| <= R0 - r0 (the soft barrier h_w,i >= 0 of cbf_marl.barriers)
+    excess = np.sqrt(np.einsum("ij,ij->i", p, p)) - params.wall_radius
+    outside = excess > 0.0
+    cost = n_contacts + outside.astype(np.float64)
+    depth = gap.sum(axis=1) + np.maximum(excess, 0.0)
+    return SafetyViolations(n_contacts.astype(np.int64), outside, cost, depth)
+
+
+def safety_cost(p: FloatArray, params: ArenaParams) -> FloatArray:
+    """Per-agent safety cost c_i at positions ``p``: 1.0 per violated constraint (see above)."""
+    return safety_violations(p, params).cost

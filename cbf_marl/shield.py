@@ -2,18 +2,22 @@
 
 :class:`SafetyShield` is a PettingZoo ParallelEnv wrapper. The caller (an RL policy, the LQR, a
 person) gives every agent's *nominal* acceleration; the shield applies the chosen filter of
-:mod:`cbf_marl.policies` and steps the wrapped arena with the safe accelerations. Each
-``infos[agent]["filter"]`` then carries the filter's diagnostics for that agent:
+:mod:`cbf_marl.policies` and steps the wrapped arena with the safe accelerations. Every
+``infos[agent]`` then also carries the filter's diagnostics for that agent, as flat numeric keys
+(:data:`cbf_marl.envs.infos.SHIELD_INFO_KEYS`; present at reset too, with status -1):
 
-| key          | meaning                                                              |
-|--------------|----------------------------------------------------------------------|
-| status       | "nominal" (no QP needed), "qp", "least_infeasible" or "brake"       |
-| infeasible   | the agent's QP was infeasible at this step                           |
-| violation    | largest constraint violation of the applied least-infeasible point   |
-| wall_slack   | the agent's arena-wall slack s_i                                     |
-| u_nominal    | the nominal acceleration it was given, (2,)                          |
-| u_safe       | the acceleration the filter chose (before the env's ±max_accel clip) |
-| n_infeasible | samples so far this episode at which its QP was infeasible           |
+| key                 | meaning                                                          |
+|---------------------|------------------------------------------------------------------|
+| filter_status       | int: -1 reset, 0 nominal (no QP needed), 1 qp, 2 least_infeasible, 3 brake |
+| filter_infeasible   | bool: the agent's QP was infeasible at this step                 |
+| filter_violation    | largest constraint violation of the applied least-infeasible point |
+| filter_wall_slack   | the agent's arena-wall slack s_i                                 |
+| filter_u_nominal    | float64 (2,): the nominal acceleration it was given              |
+| filter_u_safe       | float64 (2,): the filter's choice (before the env's ±max_accel clip) |
+| filter_n_infeasible | int: samples so far this episode at which its QP was infeasible  |
+
+The safety cost (``cost``, ``episode_cost``) is the arena's: the shield changes the actions, not
+how violations are counted.
 
 Example::
 
@@ -34,6 +38,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from cbf_marl.envs.arena import ArenaEnv
 from cbf_marl.envs.arena import parallel_env as arena_parallel_env
+from cbf_marl.envs.infos import shield_infos
 from cbf_marl.policies import PublicState, SafetyFilter, make_policy
 from cbf_marl.policies.base import FilterResult
 
@@ -68,7 +73,7 @@ class SafetyShield(BaseParallelWrapper):
         self.filter.reset(self.arena.n)
         self._n_inf = np.zeros(self.arena.n, dtype=int)
         self.last_result = None
-        return obs, infos
+        return obs, shield_infos(infos, None, None, self._n_inf)
 
     def filter_actions(self, u_nom: np.ndarray) -> FilterResult:
         """The filter's answer for nominal accelerations ``u_nom`` (N, 2) at the current state."""
@@ -88,13 +93,7 @@ class SafetyShield(BaseParallelWrapper):
         self._n_inf += res.infeasible
         names = a.possible_agents
         obs, rew, term, trunc, infos = self.env.step(dict(zip(names, res.u, strict=True)))
-        for i, name in enumerate(names):
-            d = res.info(i)
-            d["u_nominal"] = u_nom[i].copy()
-            d["u_safe"] = res.u[i].copy()
-            d["n_infeasible"] = int(self._n_inf[i])
-            infos[name]["filter"] = d
-        return obs, rew, term, trunc, infos
+        return obs, rew, term, trunc, shield_infos(infos, res, u_nom, self._n_inf)
 
 
 def shielded_env(

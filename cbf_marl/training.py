@@ -335,9 +335,7 @@ class CurveCallback(BaseCallback):
                 "length": float(group[0]["episode"]["l"]),
                 "converged": float(not group[0]["TimeLimit.truncated"]),
                 "collided": float(any(g.get("collided", False) for g in group)),
-                "infeasible": float(
-                    any(g.get("filter", {}).get("n_infeasible", 0) > 0 for g in group)
-                ),
+                "infeasible": float(any(g.get("filter_n_infeasible", 0) > 0 for g in group)),
                 "h_min": float(min(g.get("h_min", math.inf) for g in group)),
             }
             self.episodes.append(ep)

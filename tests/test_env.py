@@ -17,7 +17,7 @@ from pettingzoo.test import (
 )
 
 from cbf_marl import arena_v0
-from cbf_marl.envs.arena import ArenaEnv
+from cbf_marl.envs.arena import DEFAULT_MAX_ACCEL, ArenaEnv
 from cbf_marl.params import ArenaParams
 from cbf_marl.scenarios import Scenario
 
@@ -176,8 +176,8 @@ def test_step_order_errors():
 
 
 def test_clipping_is_applied_and_counted():
-    params = ArenaParams(n_agents=3, max_accel=30.0)
-    env = ArenaEnv(params, scenario=ONE_AWAY)
+    env = ArenaEnv(scenario=ONE_AWAY, max_accel=30.0)
+    params = env.params
     env.reset()
     actions = zeros(env)
     actions["agent_1"] = np.array([100.0, -100.0])
@@ -283,7 +283,7 @@ def test_contact_and_wall_penalties():
         goals=[[4.99, 0.0], [9.0, 0.0]],
         velocities=[[2.0, 0.0], [2.0, 0.0]],
     )
-    env = ArenaEnv(p, scenario=sc, reward_progress=0.0)
+    env = ArenaEnv(p, scenario=sc, reward_progress=0.0, max_accel=30.0)
     env.reset()
     assert env.h_min >= 0.0
     _, rew, *_ = env.step_accelerations(np.array([[0.0, 0.0], [-20.0, 0.0]]))
@@ -294,7 +294,19 @@ def test_contact_and_wall_penalties():
 
 
 # ----- infos ----------------------------------------------------------------------------------
-INFO_KEYS = {"h", "h_min", "min_distance", "collided", "converged", "accel_clipped", "filter"}
+INFO_KEYS = {
+    "h",
+    "h_min",
+    "min_distance",
+    "collided",
+    "converged",
+    "accel_clipped",
+    "n_contacts",
+    "outside",
+    "cost",
+    "cost_depth",
+    "episode_cost",
+}
 
 
 def test_info_keys_and_values():
@@ -303,7 +315,7 @@ def test_info_keys_and_values():
     assert set(infos) == set(env.possible_agents)
     for info in infos.values():
         assert set(info) == INFO_KEYS
-        assert info["filter"] == {} and info["accel_clipped"] == 0
+        assert info["accel_clipped"] == 0 and info["cost"] == 0.0
     h_track = []
     for _ in range(20):
         _, _, _, _, infos = env.step({a: np.array([3.0, -2.0]) for a in env.agents})
@@ -426,7 +438,7 @@ def test_spaces_are_the_same_object():
         assert env.observation_space(a) is env.observation_space(a)
     sp = env.action_space("agent_0")
     assert sp.dtype == np.float32 and sp.shape == (2,)
-    m = float(np.float32(ArenaParams().max_accel))
+    m = float(np.float32(DEFAULT_MAX_ACCEL))
     assert sp.high.tolist() == [m, m] and sp.low.tolist() == [-m, -m]
 
 
@@ -475,7 +487,12 @@ def test_scenario_sets_n_agents_when_nothing_else_does():
         ({"max_cycles": 0}, "max_cycles"),
         ({"max_cycles": 2.5}, "max_cycles"),
         ({"n_agents": 0}, "n_agents"),
-        ({"n_agents": 40}, "n_agents=40"),
+        ({"n_agents": 40, "arena_radius": 11.0}, "n_agents=40"),
+        ({"n_agents": 15, "arena_radius": 11.0}, "arena_radius=11 is too small"),
+        ({"arena_radius": 1.0}, "arena_radius"),
+        ({"arena_radius": float("inf")}, "arena_radius"),
+        ({"max_accel": 0.0}, "max_accel"),
+        ({"max_accel": float("inf")}, "max_accel"),
         ({"n_agents": True}, "n_agents"),
         ({"reward_collision": float("nan")}, "reward_collision"),
         ({"reward_wall": "big"}, "reward_wall"),

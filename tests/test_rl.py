@@ -185,7 +185,7 @@ def test_success_and_intervention_rewards():
     env.reset(seed=0)
     push = {"agent_0": np.array([1, 0], np.float32), "agent_1": np.array([-1, 0], np.float32)}
     _, rew, _, _, infos = env.step(push)
-    du = (infos["agent_0"]["filter"]["u_safe"] - infos["agent_0"]["filter"]["u_nominal"]) / 5
+    du = (infos["agent_0"]["filter_u_safe"] - infos["agent_0"]["filter_u_nominal"]) / 5
     assert rew["agent_0"] < -0.1
     assert rew["agent_0"] == pytest.approx(-float(du @ du), rel=1e-6)
 

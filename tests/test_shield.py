@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
+from cbf_marl.envs.infos import ARENA_INFO_KEYS, SHIELD_INFO_KEYS
 from cbf_marl.montecarlo import run_trial
 from cbf_marl.policies import POLICIES
 from cbf_marl.policies.nominal import LQR
@@ -40,16 +41,15 @@ def test_shield_matches_run_trial(policy):
     r = run_trial(policy, sc, max_steps=150)
     n = min(len(ps), len(r.p))
     np.testing.assert_allclose(ps[:n], r.p[:n], rtol=0, atol=1e-12)
-    f = infos["agent_0"]["filter"]
-    assert set(f) >= {"status", "infeasible", "violation", "wall_slack", "u_nominal", "u_safe"}
+    assert set(infos["agent_0"]) == set(ARENA_INFO_KEYS) | set(SHIELD_INFO_KEYS)
 
 
 def test_shield_reports_infeasibility_fig5():
     sc = named_scenario("fig5")
     env = shielded_env("dr", n_agents=3)
     ps, infos = drive(env, sc, 200)
-    assert infos["agent_0"]["filter"]["n_infeasible"] > 0
-    assert infos["agent_1"]["filter"]["n_infeasible"] == 0
+    assert infos["agent_0"]["filter_n_infeasible"] > 0
+    assert infos["agent_1"]["filter_n_infeasible"] == 0
 
 
 def test_random_nominal_under_centralized_shield_is_safe():

@@ -6,8 +6,6 @@ PettingZoo's ``OrderEnforcingWrapper``; ``raw_env(**kw)`` is the AEC conversion 
 
 from __future__ import annotations
 
-import dataclasses
-import math
 import warnings
 from typing import Any
 
@@ -19,120 +17,69 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from cbf_marl.dynamics import step as zoh_step
+from cbf_marl.envs.infos import arena_infos
+from cbf_marl.envs.rewards import RewardWeights
+from cbf_marl.envs.setup import (
+    DEFAULT_MAX_ACCEL,
+    check_max_accel,
+    check_max_cycles,
+    check_random_fits,
+    env_params,
+)
+from cbf_marl.metrics import safety_violations
 from cbf_marl.params import ArenaParams
-from cbf_marl.scenarios import Scenario, check_fits, sample_scenario
+from cbf_marl.scenarios import Scenario, sample_scenario
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["ArenaEnv", "env", "parallel_env", "raw_env"]
-
-_REWARD_KWARGS = (
-    "reward_progress",
-    "reward_collision",
-    "reward_wall",
-    "reward_arrival",
-    "reward_effort",
-)
+__all__ = ["DEFAULT_MAX_ACCEL", "ArenaEnv", "env", "parallel_env", "raw_env"]
 
 
 class ArenaEnv(ParallelEnv):
     """N circular agents with double-integrator dynamics navigate to their goals in a disc.
 
-    ## Description
-
     The multi-agent arena of Jankovic & Santillo (Sec. III and V): every agent is a disc of
     radius ``r0`` whose centre obeys the double integrator ``p'' = u`` (eq. agent_i), stepped
-    exactly under a zero-order hold of the acceleration over ``dt``. A circle of radius ``R0``
-    encloses the agents; it is a *soft* barrier of the controllers, not a physical wall: the
-    environment does not stop an agent from leaving it (it only penalises it in the reward).
-    Agents do not bounce off each other either: collisions are counted and penalised, never
+    exactly under a zero-order hold of the acceleration over ``dt``. The circle of radius ``R0``
+    is a *soft* barrier of the controllers, not a physical wall, and agents do not bounce off
+    each other: contact and leaving the arena are counted (the safety cost) and penalised, never
     resolved. Keeping agents apart is the job of the safety filters (:mod:`cbf_marl.policies`).
+    The full reference (spaces, rewards, every info key, the cost) is docs/env.md.
 
-    ## Action Space
+    * **Actions**: agent i's acceleration ``u_i``, ``Box(-max_accel, max_accel, (2,),
+      float32)``, ``max_accel`` = :data:`DEFAULT_MAX_ACCEL` unless given. Out-of-box components
+      are clipped (counted in ``infos[agent]["accel_clipped"]``); NaN/inf, a wrong shape, an
+      unknown agent name or a missing live agent raise ``ValueError``.
+    * **Observations**: float32 ``(p_i, v_i, g_i, p_j - p_i, v_j - v_i, a_j)`` over the others j
+      in ascending order, size ``6 + 6 (N - 1)``; ``state()`` is ``(p_i, v_i, g_i, a_i)`` over
+      all agents, ``(8 N,)``.
+    * **Rewards**: :class:`cbf_marl.envs.rewards.RewardWeights` (``reward_*`` kwargs).
+    * **Cost**: ``infos[agent]["cost"]``, 1.0 per violated safety constraint
+      (:func:`cbf_marl.metrics.safety_violations`); ``episode_cost`` sums it over the episode.
+    * **Start**: starts and goals from :func:`cbf_marl.scenarios.sample_scenario` with
+      ``self.np_random``, or a fixed ``scenario`` (constructor or ``reset(options=
+      {"scenario": ...})``).
+    * **End**: all agents together: terminated when every agent is converged at once
+      (``|p_i - g_i| < 0.1``, ``|v_i| < 0.1``), truncated after ``max_cycles`` steps.
 
-    Each agent's action is its acceleration ``u_i = (u_x, u_y)``,
-    ``Box(-max_accel, max_accel, (2,), float32)`` with ``params.max_accel`` (default 1e6, so
-    that it changes none of the paper's Monte Carlo rows: the paper has no bound; RL adapters
-    rescale). Out-of-box components are clipped (counted in
-    ``infos[agent]["accel_clipped"]``); NaN/inf, a wrong shape, an unknown agent name or a
-    missing live agent raise ``ValueError``.
+    Arrays for controllers (read-only; every step replaces them): ``params``, ``p``, ``v``,
+    ``a_prev``, ``goals``, ``starts`` (float64 ``(N, 2)``), ``scenario``, ``num_steps``,
+    ``time``, ``converged``, ``h_min`` and the per-agent info arrays ``h_agents``,
+    ``h_min_agents``, ``min_distance``, ``collided``, ``accel_clipped``, ``violations``,
+    ``episode_cost``. :meth:`step_accelerations` steps from an ``(N, 2)`` array without dicts.
 
-    ## Observation Space
-
-    Agent i observes a float32 vector of size ``6 + 6 (N - 1)``; the others ``j != i`` appear
-    in ascending index order (m = N - 1):
-
-    | Index                  | Observation                         | Min        | Max       |
-    |------------------------|-------------------------------------|------------|-----------|
-    | 0:2                    | own position p_i                    | -inf       | inf       |
-    | 2:4                    | own velocity v_i                    | -inf       | inf       |
-    | 4:6                    | own goal g_i                        | -(R0 - r0) | R0 - r0   |
-    | 6 : 6+2m               | relative positions p_j - p_i        | -inf       | inf       |
-    | 6+2m : 6+4m            | relative velocities v_j - v_i       | -inf       | inf       |
-    | 6+4m : 6+6m            | others' last applied accel. a_j     | -max_accel | max_accel |
-
-    Positions and velocities are unbounded because an arbitrary action sequence can leave the
-    arena. ``a_j`` is the clipped acceleration applied on the previous step (zero at reset).
-
-    The global ``state()`` (``state_space``, shape ``(8 N,)``, float32) concatenates over the
-    agents ``(p_i, v_i, g_i, a_i)``.
-
-    ## Rewards
-
-    With ``d_i`` the distance of agent i to its goal, on each step k -> k+1:
-
-    | Term      | Weight kwarg (default)      | Value                                          |
-    |-----------|-----------------------------|------------------------------------------------|
-    | progress  | ``reward_progress`` (1.0)   | ``d_i(k) - d_i(k+1)``                          |
-    | collision | ``reward_collision`` (-10)  | 1 if touching another agent, ``|xi_ij| < 2 r0``|
-    | wall      | ``reward_wall`` (-1.0)      | 1 if outside the arena, ``|p_i| > R0 - r0``    |
-    | arrival   | ``reward_arrival`` (5.0)    | 1 on the first step the agent is converged     |
-    | effort    | ``reward_effort`` (-0.001)  | ``|u_i|^2``, the applied (clipped) acceleration|
-
-    ``r_i`` is the weighted sum. Contact and wall are evaluated at the new state.
-
-    ## Starting State
-
-    Starts and goals are drawn by :func:`cbf_marl.scenarios.sample_scenario` from
-    ``self.np_random`` (uniform in ``|p| <= R0 - r0``, no overlaps), with zero velocity, unless a
-    fixed ``scenario`` was given to the constructor or ``reset(options={"scenario": ...})``
-    pins one (validated against the params). Other option keys are ignored.
-
-    ## Episode End
-
-    Agent i is *converged* when ``|p_i - g_i| < goal_pos_tol`` and ``|v_i| < goal_vel_tol``
-    (paper: 0.1 and 0.1). All agents end together: ``terminations`` are all True on the step
-    where every agent is converged at once, ``truncations`` are all True when ``num_steps``
-    reaches ``max_cycles`` (default ``params.max_cycles``: 100 s / 50 ms = 2000). Then
-    ``agents`` becomes ``[]``.
-
-    ## Info
-
-    ``infos[agent]``: ``h`` (current min over the agent's pairs of ``|xi|^2 - (2 r0)^2``, inf
-    when alone), ``h_min`` (its minimum so far, including the initial state), ``min_distance``
-    (current centre distance to the nearest other agent), ``collided`` (``h < 0`` at some
-    instant of this episode), ``converged``, ``accel_clipped`` (cumulative clipped components)
-    and ``filter`` (an empty dict: room for a safety filter's diagnostics).
-
-    ## Arrays for controllers
-
-    ``params``, ``p``, ``v``, ``a_prev``, ``goals``, ``starts`` (float64 ``(N, 2)``),
-    ``scenario``, ``num_steps``, ``time``, ``converged``, ``h_min`` (float, over all pairs and
-    all instants so far), and the per-agent info arrays ``h_agents``, ``h_min_agents``,
-    ``min_distance``, ``collided``, ``accel_clipped``. Treat them as read-only: every step
-    replaces them with new arrays. :meth:`step_accelerations` steps from an ``(N, 2)`` array
-    without dicts.
-
-    ## Arguments
-
-    ``ArenaEnv(params=None, n_agents=None, max_cycles=None, render_mode=None, scenario=None,
-    reward_progress=1.0, reward_collision=-10.0, reward_wall=-1.0, reward_arrival=5.0,
-    reward_effort=-0.001)``. ``n_agents`` overrides ``params.n_agents``; when neither
-    ``params`` nor ``n_agents`` is given, a fixed ``scenario`` sets the number of agents.
-
-    ## Version History
-
-    * v0: initial version.
+    Args:
+        params: arena parameters (paper Sec. V defaults).
+        n_agents: number of agents; when given, the arena is scaled from ``params`` to keep the
+            paper's density (:func:`cbf_marl.params.scaled_arena_radius`) unless
+            ``arena_radius`` is given. Without it, ``params`` (or a fixed ``scenario``) decide.
+        max_cycles: steps before truncation (default ``params.max_cycles`` = 2000).
+        render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
+        scenario: a fixed :class:`Scenario` for every reset.
+        arena_radius: R0, overrides the (scaled) arena radius.
+        max_accel: the per-component action bound (default :data:`DEFAULT_MAX_ACCEL`).
+        **reward weights: ``reward_progress``, ``reward_collision``, ``reward_wall``,
+            ``reward_arrival``, ``reward_effort`` (:class:`RewardWeights`).
     """
 
     metadata = {
@@ -149,57 +96,28 @@ class ArenaEnv(ParallelEnv):
         max_cycles: int | None = None,
         render_mode: str | None = None,
         scenario: Scenario | None = None,
-        reward_progress: float = 1.0,
-        reward_collision: float = -10.0,
-        reward_wall: float = -1.0,
-        reward_arrival: float = 5.0,
-        reward_effort: float = -0.001,
+        arena_radius: float | None = None,
+        max_accel: float | None = None,
+        **reward_weights: float,
     ) -> None:
-        if params is not None and not isinstance(params, ArenaParams):
-            raise ValueError(f"params must be an ArenaParams or None, got {type(params).__name__}")
-        if scenario is not None and not isinstance(scenario, Scenario):
-            raise ValueError(f"scenario must be a Scenario or None, got {type(scenario).__name__}")
-        if n_agents is None and params is None and scenario is not None:
-            n_agents = scenario.n_agents
-        params = params or ArenaParams()
-        if n_agents is not None:
-            if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)):
-                raise ValueError(f"n_agents must be an integer, got {n_agents!r}")
-            params = dataclasses.replace(params, n_agents=int(n_agents))
-        check_fits(params.n_agents, params)
+        unknown = sorted(set(reward_weights) - set(RewardWeights.names()))
+        if unknown:
+            raise TypeError(f"ArenaEnv() got unexpected keyword arguments {unknown}")
+        self.reward_weights = RewardWeights(**reward_weights)
+        params = env_params(params, n_agents, scenario, arena_radius)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, "
                 f"got {render_mode!r}"
             )
-        if max_cycles is None:
-            max_cycles = params.max_cycles
-        if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)):
-            raise ValueError(f"max_cycles must be an integer, got {max_cycles!r}")
-        if max_cycles < 1:
-            raise ValueError(f"max_cycles must be >= 1, got {max_cycles!r}")
+        self.max_cycles = check_max_cycles(params.max_cycles if max_cycles is None else max_cycles)
+        self.max_accel = check_max_accel(max_accel)
         if scenario is not None:
             self._check_scenario(scenario, params, "scenario")
-        weights = dict(
-            reward_progress=reward_progress,
-            reward_collision=reward_collision,
-            reward_wall=reward_wall,
-            reward_arrival=reward_arrival,
-            reward_effort=reward_effort,
-        )
-        for name, w in weights.items():
-            if isinstance(w, bool) or not isinstance(w, (int, float, np.floating, np.integer)):
-                raise ValueError(f"{name} must be a real number, got {w!r}")
-            if not math.isfinite(w):
-                raise ValueError(f"{name} must be finite, got {w!r}")
-        self.reward_progress = float(reward_progress)
-        self.reward_collision = float(reward_collision)
-        self.reward_wall = float(reward_wall)
-        self.reward_arrival = float(reward_arrival)
-        self.reward_effort = float(reward_effort)
+        elif params.n_agents > 1:
+            check_random_fits(params)
 
         self.params = params
-        self.max_cycles = int(max_cycles)
         self.render_mode = render_mode
         self.fixed_scenario = scenario
 
@@ -213,7 +131,7 @@ class ArenaEnv(ParallelEnv):
         m = n - 1
         obs_dim = 6 + 6 * m
         self.obs_dim = obs_dim
-        a_max = np.float32(params.max_accel)
+        a_max = np.float32(self.max_accel)
         # float32 rounding is monotone: float32(g) <= float32(R0 - r0 + tol) for valid goals
         g_max = np.float32(params.wall_radius + 1e-9)  # Scenario.validate's tolerance
         low = np.full(obs_dim, -np.inf, dtype=np.float32)
@@ -282,7 +200,9 @@ class ArenaEnv(ParallelEnv):
         n = self.n
         D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
         self._D = D
-        d2 = np.einsum("ijk,ijk->ij", D, D).ravel()
+        d2 = np.einsum("ijk,ijk->ij", D, D)
+        self.violations = safety_violations(p, self.params, d2)
+        d2 = d2.ravel()
         d2[self._diag] = np.inf
         d2_min = d2.reshape(n, n).min(axis=1)
         self.h_agents = d2_min - self._true_r_sq
@@ -309,24 +229,7 @@ class ArenaEnv(ParallelEnv):
         return obs
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        h = self.h_agents.tolist()
-        hm = self.h_min_agents.tolist()
-        md = self.min_distance.tolist()
-        col = self.collided.tolist()
-        conv = self.converged.tolist()
-        clip = self.accel_clipped.tolist()
-        return {
-            name: {
-                "h": h[i],
-                "h_min": hm[i],
-                "min_distance": md[i],
-                "collided": col[i],
-                "converged": conv[i],
-                "accel_clipped": clip[i],
-                "filter": {},
-            }
-            for i, name in enumerate(self.possible_agents)
-        }
+        return arena_infos(self)
 
     # ----- PettingZoo API -------------------------------------------------------------------
     def reset(
@@ -352,8 +255,6 @@ class ArenaEnv(ParallelEnv):
         self._true_r_sq = params.true_r_sq
         self._pos_tol_sq = params.goal_pos_tol**2
         self._vel_tol_sq = params.goal_vel_tol**2
-        self._wall_r_sq = params.wall_radius**2
-        self._max_accel = float(params.max_accel)
         self.starts = np.array(scenario.starts, dtype=np.float64)
         self.goals = np.array(scenario.goals, dtype=np.float64)
         self.p = self.starts.copy()
@@ -362,6 +263,7 @@ class ArenaEnv(ParallelEnv):
         self.num_steps = 0
         self.accel_clipped = np.zeros(n, dtype=np.int64)
         self._measure()
+        self.episode_cost = self.violations.cost.copy()
         self.h_min_agents = self.h_agents.copy()
         self.collided = self.h_agents < 0.0
         self._arrived = self.converged.copy()
@@ -400,7 +302,7 @@ class ArenaEnv(ParallelEnv):
         u = np.array(u, dtype=np.float64)  # a private copy: becomes a_prev
         if u.shape != (n, 2):
             raise ValueError(f"u must have shape ({n}, 2), got {u.shape}")
-        m = self._max_accel
+        m = self.max_accel
         u_abs_max = np.abs(u).max()
         if not u_abs_max <= m:  # out of the box, or NaN: the slow path
             if not np.isfinite(u).all():
@@ -419,6 +321,7 @@ class ArenaEnv(ParallelEnv):
         self.a_prev = u
         self.num_steps += 1
         self._measure()
+        self.episode_cost = self.episode_cost + self.violations.cost
         self.h_min_agents = np.minimum(self.h_min_agents, self.h_agents)
         contact = self.h_agents < 0.0
         self.collided = self.collided | contact
@@ -426,13 +329,8 @@ class ArenaEnv(ParallelEnv):
         self._arrived = self._arrived | self.converged
 
         goal_d = np.sqrt(self._goal_d2)
-        outside = np.einsum("ij,ij->i", self.p, self.p) > self._wall_r_sq
-        rewards = (
-            self.reward_progress * (self._goal_d - goal_d)
-            + self.reward_collision * contact
-            + self.reward_wall * outside
-            + self.reward_arrival * arrival
-            + self.reward_effort * np.einsum("ij,ij->i", u, u)
+        rewards = self.reward_weights.rewards(
+            self._goal_d - goal_d, contact, self.violations.outside, arrival, u
         )
         self._goal_d = goal_d
 

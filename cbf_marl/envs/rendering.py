@@ -44,6 +44,15 @@ def _as_paths(x: ArrayLike | None, n: int, name: str) -> FloatArray | None:
     return arr
 
 
+def _near(paths: FloatArray | None, lim: float) -> FloatArray | None:
+    """Paths with points far outside the view (|x| > 3 lim) cut out (NaN): the rasterizer
+    overflows on huge coordinates, and such segments are off-screen anyway."""
+    if paths is None:
+        return None
+    far = np.abs(paths).max(axis=-1, keepdims=True) > 3.0 * lim
+    return np.where(far, np.nan, paths)
+
+
 def draw_arena(
     ax: Axes,
     params: ArenaParams,
@@ -85,6 +94,8 @@ def draw_arena(
         starts = np.asarray(starts, dtype=float)
         if starts.shape != (n, 2):
             raise ValueError(f"starts must have shape ({n}, 2), got {starts.shape}")
+    lim = 1.05 * R0
+    trail_paths, future_paths = _near(trail_paths, lim), _near(future_paths, lim)
     for i in range(n):
         c = agent_color(i)
         if trail_paths is not None and len(trail_paths) > 1:
@@ -94,9 +105,13 @@ def draw_arena(
         if starts is not None:
             ax.plot(*starts[i], "o", mfc="none", mec=c, ms=5, zorder=3)
         ax.plot(*goals[i], "x", color=c, ms=8, mew=2, zorder=3)
-        ax.add_patch(Circle(tuple(p[i]), r0, fc=(*c[:3], 0.35), ec=c, lw=1.5, zorder=4))
-        ax.text(p[i, 0], p[i, 1], str(i), ha="center", va="center", fontsize=8, zorder=5)
-    lim = 1.05 * R0
+        if np.abs(p[i]).max() <= lim + r0:
+            ax.add_patch(Circle(tuple(p[i]), r0, fc=(*c[:3], 0.35), ec=c, lw=1.5, zorder=4))
+            ax.text(p[i, 0], p[i, 1], str(i), ha="center", va="center", fontsize=8, zorder=5)
+        else:  # out of view (the wall is soft): a triangle on the frame, pointing at the agent
+            edge = p[i] * (0.97 * lim / np.abs(p[i]).max())
+            ang = np.degrees(np.arctan2(p[i, 1], p[i, 0])) - 90.0
+            ax.plot(*edge, marker=(3, 0, ang), color=c, ms=10, zorder=5, ls="none")
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
     ax.set_aspect("equal")

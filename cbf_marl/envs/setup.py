@@ -1,0 +1,100 @@
+"""The arena's construction arguments: parameter resolution, arena scaling, the action bound."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from cbf_marl.params import ArenaParams, scaled_arena_radius
+from cbf_marl.scenarios import Scenario, check_fits
+
+#: The env's default per-component acceleration bound a_max (m/s^2). The paper's LQR never asks
+#: for more than k_p * 2 (R0 - r0) = 0.447 * 18 = 8.05 per component in the paper's arena (its
+#: largest demand, at t = 0 from a start diametrically opposite the goal); Central, CCS2 and both
+#: PCCA never ask for more than that on the Monte Carlo (`python benchmarks/action_bound.py`).
+#: 10 keeps the LQR and the good filters unclipped while a library that rescales [-1, 1] onto
+#: the box produces accelerations of the size the task needs. The Monte Carlo does not use it:
+#: it clips at ``ArenaParams.max_accel`` (1e6, unbounded in effect), so Tables I/II are as before.
+DEFAULT_MAX_ACCEL = 10.0
+
+#: Random starts and goals need N r0^2 <= this * R0^2: the sequential sampler places 15, 30 or
+#: 50 agents reliably at 0.42 and fails at 0.47-0.5 (random sequential adsorption jams near 0.55).
+MAX_RANDOM_DENSITY = 0.4
+
+
+def _check_type(value: object, kind: type, name: str) -> None:
+    if value is not None and not isinstance(value, kind):
+        raise ValueError(f"{name} must be a {kind.__name__} or None, got {type(value).__name__}")
+
+
+def env_params(
+    params: ArenaParams | None,
+    n_agents: int | None,
+    scenario: Scenario | None,
+    arena_radius: float | None,
+) -> ArenaParams:
+    """The env's :class:`ArenaParams` from its constructor arguments (see ArenaEnv's docstring).
+
+    ``n_agents`` different from ``params.n_agents`` scales the arena to the paper's density
+    (:func:`scaled_arena_radius`); ``arena_radius`` overrides the radius; without ``params`` and
+    ``n_agents`` a fixed ``scenario`` sets the number of agents.
+    """
+    _check_type(params, ArenaParams, "params")
+    _check_type(scenario, Scenario, "scenario")
+    if n_agents is None and params is None and scenario is not None:
+        n_agents = scenario.n_agents
+    base = params or ArenaParams()
+    prm = base
+    if n_agents is not None:
+        if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)):
+            raise ValueError(f"n_agents must be an integer, got {n_agents!r}")
+        if n_agents < 1:
+            raise ValueError(f"n_agents must be >= 1, got {n_agents!r}")
+        if int(n_agents) != base.n_agents:
+            radius = scaled_arena_radius(int(n_agents), base)
+            prm = dataclasses.replace(base, n_agents=int(n_agents), arena_radius=radius)
+    if arena_radius is not None:
+        if (
+            isinstance(arena_radius, bool)
+            or not isinstance(arena_radius, (int, float, np.integer, np.floating))
+            or not math.isfinite(arena_radius)
+        ):
+            raise ValueError(f"arena_radius must be a finite number, got {arena_radius!r}")
+        prm = dataclasses.replace(prm, arena_radius=float(arena_radius))
+    check_fits(prm.n_agents, prm)
+    return prm
+
+
+def check_random_fits(params: ArenaParams) -> None:
+    """Raise a ValueError naming ``arena_radius`` when random starts cannot be drawn quickly."""
+    n, r0, R0 = params.n_agents, params.agent_radius, params.arena_radius
+    if n * r0 * r0 > MAX_RANDOM_DENSITY * R0 * R0:
+        need = math.sqrt(n * r0 * r0 / MAX_RANDOM_DENSITY)
+        raise ValueError(
+            f"arena_radius={R0:g} is too small for random starts of n_agents={n} agents of "
+            f"radius {r0:g}: use arena_radius >= {need:.2f} (or omit it to scale the arena)"
+        )
+
+
+def check_max_cycles(max_cycles: object) -> int:
+    """``max_cycles`` as an int >= 1, or a ValueError naming it."""
+    if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)):
+        raise ValueError(f"max_cycles must be an integer, got {max_cycles!r}")
+    if max_cycles < 1:
+        raise ValueError(f"max_cycles must be >= 1, got {max_cycles!r}")
+    return int(max_cycles)
+
+
+def check_max_accel(max_accel: object) -> float:
+    """``max_accel`` (None: :data:`DEFAULT_MAX_ACCEL`) as a finite float > 0, or a ValueError."""
+    if max_accel is None:
+        return DEFAULT_MAX_ACCEL
+    if (
+        isinstance(max_accel, bool)
+        or not isinstance(max_accel, (int, float, np.integer, np.floating))
+        or not 0 < max_accel < math.inf
+    ):
+        raise ValueError(f"max_accel must be a finite number > 0, got {max_accel!r}")
+    return float(max_accel)
