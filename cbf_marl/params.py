@@ -28,10 +28,11 @@ class ArenaParams:
         goal_vel_tol: ... and slower than this speed (paper: 0.1).
         barrier_margin: m >= 0 added to r^2: r^2 = (2 r0)^2 + m (Table II uses |h_min| of Table I).
         wall_weight: rho, the quadratic penalty on the arena-wall slack (our choice, see barriers).
-        max_accel: per-component bound on the applied acceleration (the env's action box).
-            The paper has no limit, so the default 1e6 changes none of its Monte Carlo rows (a
-            bound of 30 changed DF's Table I h_min; it binds only where a DR least-infeasible
-            point runs away; README, "Acceleration bound").
+        max_accel: per-component bound on the applied acceleration in the Monte Carlo
+            (:func:`cbf_marl.montecarlo.run_trial`). The paper has no limit, so the default 1e6
+            changes none of its rows (a bound of 30 changed DF's Table I h_min; README,
+            "Acceleration bound"). The env's action box is its own ``max_accel`` argument
+            (default ``cbf_marl.envs.setup.DEFAULT_MAX_ACCEL`` = 10).
     """
 
     n_agents: int = 5

@@ -10,13 +10,15 @@ import numpy as np
 from cbf_marl.params import ArenaParams, scaled_arena_radius
 from cbf_marl.scenarios import Scenario, check_fits
 
-#: The env's default per-component acceleration bound a_max (m/s^2). The paper's LQR never asks
-#: for more than k_p * 2 (R0 - r0) = 0.447 * 18 = 8.05 per component in the paper's arena (its
-#: largest demand, at t = 0 from a start diametrically opposite the goal); Central, CCS2 and both
-#: PCCA never ask for more than that on the Monte Carlo (`python benchmarks/action_bound.py`).
-#: 10 keeps the LQR and the good filters unclipped while a library that rescales [-1, 1] onto
-#: the box produces accelerations of the size the task needs. The Monte Carlo does not use it:
-#: it clips at ``ArenaParams.max_accel`` (1e6, unbounded in effect), so Tables I/II are as before.
+#: The env's default per-component acceleration bound a_max (m/s^2), measured by
+#: ``python benchmarks/action_bound.py``: the paper's LQR can ask for at most
+#: k_p * 2 (R0 - r0) = 0.447 * 18 = 8.05 (at rest, goal diametrically opposite) and asks for at
+#: most 7.82 on the 100 Table I trials, as do Central, CCS2 and both PCCA; a CBF shield under a
+#: random nominal drawn from the box asks for at most ~12 (0.3-0.4 % of components clipped, no
+#: contact). 10 keeps the LQR and the good filters unclipped, and a library that rescales
+#: [-1, 1] onto the box produces accelerations of the size the task needs. The Monte Carlo does
+#: not use it: it clips at ``ArenaParams.max_accel`` (1e6, unbounded in effect; DF/DR's
+#: least-infeasible points ask for up to 152), so Tables I/II are unchanged.
 DEFAULT_MAX_ACCEL = 10.0
 
 #: Random starts and goals need N r0^2 <= this * R0^2: the sequential sampler places 15, 30 or
