@@ -12,6 +12,10 @@ from cbf_marl.params import ArenaParams
 
 FloatArray = NDArray[np.float64]
 
+#: at the end of a gridlocked trial every agent is slower than this (units/s); also the stall
+#: threshold of the deadlock resolution (cbf_marl.policies.deadlock)
+GRIDLOCK_SPEED = 0.05
+
 
 def agents_converged(
     p: FloatArray, v: FloatArray, goals: FloatArray, params: ArenaParams

@@ -34,13 +34,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbf_marl.barriers import pair_index
+from cbf_marl.metrics import GRIDLOCK_SPEED
 from cbf_marl.params import ArenaParams
 from cbf_marl.scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
 
-#: at the end of a gridlocked trial every agent is slower than this (units/s)
-GRIDLOCK_SPEED = 0.05
 #: a "serious" collision: h_min below this (h = -1 is a centre distance of sqrt(15) = 3.87,
 #: 0.13 inside 2 r0 = 4, the size of the paper's DF/DR Table I violations)
 SERIOUS_H_MIN = -1.0

@@ -38,6 +38,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
+from cbf_marl.bench import bench_params
 from cbf_marl.params import ArenaParams
 from cbf_marl.scenarios import Scenario, fig4_df_crossing, fig5_dr_stationary
 
@@ -234,8 +235,6 @@ def named_scenario(
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not lo <= n <= hi:
         raise ValueError(f"n_agents for scene {name!r} must be an integer in {lo}..{hi}, got {n!r}")
     if params is None:
-        from cbf_marl.bench import bench_params
-
         params = bench_params(int(n))
     jitter = DEFAULT_JITTER if jitter is None else float(jitter)
     if not (math.isfinite(jitter) and 0.0 <= jitter <= params.agent_radius):

@@ -12,9 +12,10 @@ cells", IEEE RA-L 2(2), 2017) use the same rule.
 
 Here, for every agent i with a safety filter, at every sample (issue 13):
 
-* *stalled*: its own speed |v_i| is below :data:`cbf_marl.outcomes.GRIDLOCK_SPEED` (the very
-  threshold the trial outcome uses to call a trial a gridlock) while its own nominal still asks
-  to move, |u_0i| > ``stall_accel`` (it is away from its goal: the LQR nominal vanishes there);
+* *stalled*: its own speed |v_i| is below :data:`cbf_marl.metrics.GRIDLOCK_SPEED` (the very
+  threshold the trial outcomes use to call a trial a gridlock) while its own nominal still
+  asks to move, |u_0i| > ``stall_accel`` (it is away from its goal: the LQR nominal vanishes
+  there);
 * *triggered* once it has been stalled for ``stall_time`` seconds in a row (the start, where
   every agent is at rest for a sample or two, does not count);
 * *active* for ``hold_time`` seconds from the trigger: the filter is handed
@@ -34,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from cbf_marl.metrics import GRIDLOCK_SPEED
 
 FloatArray = NDArray[np.float64]
 
@@ -59,8 +62,6 @@ class DeadlockResolution:
     stall_speed: float | None = None
 
     def __post_init__(self) -> None:
-        from cbf_marl.outcomes import GRIDLOCK_SPEED
-
         if self.stall_speed is None:
             self.stall_speed = GRIDLOCK_SPEED
         for name in ("dt", "stall_time", "hold_time", "stall_accel", "stall_speed"):
