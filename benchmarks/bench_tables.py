@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from cbf_marl.experiment import TableConfig, run_tables
+from cbf_marl.montecarlo import TableConfig, run_tables
 from cbf_marl.policies import POLICIES, display_name
 
 

@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from cbf_marl.commands import CLIError
+
 #: sub-command modules, in the order ``--help`` lists them
 COMMANDS = [
     "demo",
@@ -21,10 +23,6 @@ COMMANDS = [
     "train",
     "falsify",
 ]
-
-
-class CLIError(Exception):
-    """A user error: printed as one line on stderr, exit code 2, no traceback."""
 
 
 def build_parser() -> argparse.ArgumentParser:

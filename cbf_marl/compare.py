@@ -16,17 +16,18 @@ policy. ``scripts/rl_vs_lqr.py`` writes ``docs/rl_vs_lqr.md`` with them.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from cbf_marl.montecarlo import run_trial
+from cbf_marl.montecarlo.tables import TrialSpec, run_trials
+from cbf_marl.montecarlo.tables import summarize as table_row
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import POLICIES, display_name
-from cbf_marl.scenarios import Scenario, sample_trials
+from cbf_marl.policies.nominal import make_nominal
+from cbf_marl.scenarios import sample_trials
 
 SUMMARY_COLUMNS = ("success", "t_mean", "h_min", "collisions", "infeasible")
 
@@ -50,37 +51,19 @@ class PairSummary:
     seconds: float = 0.0
 
 
-def _run_chunk(
-    policy: str, nominal: str, scenarios: Sequence[Scenario], params: ArenaParams
-) -> tuple[list[dict[str, Any]], float]:
-    t0 = time.perf_counter()
-    out = []
-    for sc in scenarios:
-        r = run_trial(policy, sc, params, nominal=nominal, record=False)
-        out.append(
-            {
-                "converge_time": r.converge_time,
-                "h_min": r.h_min,
-                "collided": r.collided,
-                "infeasible": r.infeasible,
-            }
-        )
-    return out, time.perf_counter() - t0
-
-
 def summarize(nominal: str, policy: str, results: Sequence[dict[str, Any]]) -> PairSummary:
-    times = [r["converge_time"] for r in results]
-    conv = [t for t in times if t is not None]
+    """The comparison's row of one (nominal, policy) from its per-trial result dicts."""
+    row = table_row(results)
     return PairSummary(
         nominal=nominal,
         policy=policy,
         trials=len(results),
-        success=len(conv),
-        t_mean=float(np.mean(conv)) if conv else None,
-        h_min=float(min(r["h_min"] for r in results)) if results else math.inf,
+        success=len(results) - row["n_no_converge"],
+        t_mean=row["t_mean"],
+        h_min=float(row["h_min"]) if results else math.inf,
         collisions=sum(bool(r["collided"]) for r in results),
         infeasible=sum(bool(r["infeasible"]) for r in results),
-        converge_times=times,
+        converge_times=[r["converge_time"] for r in results],
     )
 
 
@@ -91,7 +74,6 @@ def compare_nominals(
     seed: int = 0,
     params: ArenaParams | None = None,
     n_jobs: int = 1,
-    chunk: int = 10,
 ) -> list[PairSummary]:
     """Run every nominal under every policy on ``sample_trials(trials, seed, params)``.
 
@@ -101,34 +83,22 @@ def compare_nominals(
         trials, seed: the trial set (the same for every pair).
         params: arena parameters (paper defaults; full 100 s horizon).
         n_jobs: joblib workers (1: in process). RL models load once per worker.
-        chunk: trials per joblib task.
 
     Returns:
         one :class:`PairSummary` per (nominal, policy), nominals outermost.
     """
-    from joblib import Parallel, delayed
-
-    from cbf_marl.policies.nominal import make_nominal
-
     params = params or ArenaParams()
     for nom in nominals:
         make_nominal(nom, params)  # fail early: a missing model or the rl extra
     scenarios = sample_trials(trials, seed, params)
-    chunks = [scenarios[i : i + chunk] for i in range(0, len(scenarios), max(chunk, 1))]
     grid = [(nom, pol) for nom in nominals for pol in policies]
-    tasks = [(nom, pol, ci) for nom, pol in grid for ci in range(len(chunks))]
-    outs = Parallel(n_jobs=n_jobs)(
-        delayed(_run_chunk)(pol, nom, chunks[ci], params) for nom, pol, ci in tasks
-    )
-    by_pair: dict[tuple[str, str], list[dict[str, Any]]] = {g: [] for g in grid}
-    secs: dict[tuple[str, str], float] = dict.fromkeys(grid, 0.0)
-    for (nom, pol, _), (res, dt) in zip(tasks, outs, strict=True):
-        by_pair[nom, pol].extend(res)  # tasks are in chunk order, so trials stay in order
-        secs[nom, pol] += dt
+    specs = [TrialSpec.make(pol, sc, params, nom) for nom, pol in grid for sc in scenarios]
+    results = run_trials(specs, n_jobs, seconds=True)
     summaries = []
-    for g in grid:
-        s = summarize(g[0], g[1], by_pair[g])
-        s.seconds = secs[g]
+    for g, (nom, pol) in enumerate(grid):
+        part = results[g * len(scenarios) : (g + 1) * len(scenarios)]
+        s = summarize(nom, pol, [r for r, _ in part])
+        s.seconds = float(sum(dt for _, dt in part))
         summaries.append(s)
     return summaries
 

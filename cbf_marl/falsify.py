@@ -31,6 +31,7 @@ budget and policy give the same evaluations and the same worst scenarios for any
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -39,11 +40,16 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import cma
 import numpy as np
 from numpy.typing import NDArray
 
-from cbf_marl.params import ArenaParams
-from cbf_marl.scenarios import Scenario
+from cbf_marl.montecarlo import parallel
+from cbf_marl.montecarlo.report import atomic_write_text
+from cbf_marl.montecarlo.trial import run_trial
+from cbf_marl.params import ArenaParams, scaled_params
+from cbf_marl.policies import make_policy
+from cbf_marl.scenarios import Scenario, sample_trials
 
 FloatArray = NDArray[np.float64]
 
@@ -160,8 +166,6 @@ def evaluate(
     options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Fitness of one decision vector: the trial's h_min, or the penalty (module docstring)."""
-    from cbf_marl.montecarlo import run_trial
-
     sc, overlap = decode(x, n_agents, params)
     if sc is None:
         return {
@@ -259,20 +263,12 @@ def falsify(
         top_k: worst scenarios kept.
         sigma0: CMA-ES initial step size (in the squashed coordinates, |z| ~ 1 is mid-disc).
         popsize: CMA-ES population (default: its own, 4 + 3 ln(4N)).
-        params: arena parameters (default: :func:`cbf_marl.bench.bench_params` of n_agents).
+        params: arena parameters (default: :func:`cbf_marl.params.scaled_params` of n_agents).
         replay: rerun the top-k at the full horizon of ``params``.
         options: policy options (e.g. ``{"vel_noise": 0.01}``).
         progress: a callable ``(evaluations, best h_min)`` called after each generation.
         patience: restart after this many generations without improvement (None: never).
     """
-    import cma
-    from joblib import Parallel, delayed
-
-    from cbf_marl.bench import bench_params
-    from cbf_marl.montecarlo import run_trial
-    from cbf_marl.policies import make_policy
-    from cbf_marl.scenarios import sample_trials
-
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise ValueError(f"budget must be a positive integer, got {budget!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -283,73 +279,74 @@ def falsify(
         raise ValueError(f"top_k must be >= 1, got {top_k!r}")
     if patience is not None and patience < 1:
         raise ValueError(f"patience must be None or >= 1, got {patience!r}")
-    params = replace(params or bench_params(n_agents), n_agents=n_agents)
+    params = replace(params or scaled_params(n_agents), n_agents=n_agents)
     make_policy(policy, params, **(options or {})).reset(n_agents)  # fail early: bad names/mix
     max_steps = int(round(horizon / params.dt))
     out = FalsifyResult(policy, n_agents, budget, seed, float(horizon), params, patience)
     found: list[Found] = []
     t0 = time.perf_counter()
-    n_workers = max(1, int(__import__("joblib").effective_n_jobs(n_jobs)))
+    n_workers = parallel.effective_n_jobs(n_jobs)
     args = (policy, n_agents, params, max_steps, options)
     best = math.inf
-    with Parallel(n_jobs=n_jobs) as par:
-        restart = 0
-        while out.evaluations < budget:
-            # a fresh random start scenario per restart, from (seed, restart) only
-            (sc0,) = sample_trials(
-                1, seed=10_000 * seed + restart, params=params, n_agents=n_agents
+    restart = 0
+    while out.evaluations < budget:
+        # a fresh random start scenario per restart, from (seed, restart) only
+        (sc0,) = sample_trials(
+            1, seed=10_000 * seed + restart, params=params, n_agents=n_agents
+        )
+        opts = {
+            "seed": 1_000_003 * seed + restart + 1,
+            "verbose": -9,
+            "verb_log": 0,
+            "verb_disp": 0,
+            "maxfevals": budget - out.evaluations,
+        }
+        if popsize:
+            opts["popsize"] = popsize
+        es = cma.CMAEvolutionStrategy(encode(sc0, params), sigma0, opts)
+        gen = 0
+        run_best, stale = math.inf, 0
+        while not es.stop() and out.evaluations < budget:
+            xs = es.ask()
+            xs = xs[: budget - out.evaluations]
+            chunks = [xs[k::n_workers] for k in range(n_workers)]
+            res_chunks = parallel.parallel_ordered(
+                _evaluate_chunk, [(c, *args) for c in chunks if c], n_jobs
             )
-            opts = {
-                "seed": 1_000_003 * seed + restart + 1,
-                "verbose": -9,
-                "verb_log": 0,
-                "verb_disp": 0,
-                "maxfevals": budget - out.evaluations,
-            }
-            if popsize:
-                opts["popsize"] = popsize
-            es = cma.CMAEvolutionStrategy(encode(sc0, params), sigma0, opts)
-            gen = 0
-            run_best, stale = math.inf, 0
-            while not es.stop() and out.evaluations < budget:
-                xs = es.ask()
-                xs = xs[: budget - out.evaluations]
-                chunks = [xs[k::n_workers] for k in range(n_workers)]
-                res_chunks = par(delayed(_evaluate_chunk)(c, *args) for c in chunks if c)
-                # undo the round-robin split: candidate m is chunk m % W, position m // W
-                results = [res_chunks[m % n_workers][m // n_workers] for m in range(len(xs))]
-                fit = [r["fitness"] for r in results]
-                for r in results:
-                    out.history.append((out.evaluations, restart, gen, r["fitness"]))
-                    if r["h_min"] is None:
-                        out.n_penalised += 1
-                    else:
-                        found.append(
-                            Found(
-                                out.evaluations,
-                                restart,
-                                gen,
-                                r["h_min"],
-                                r["starts"],
-                                r["goals"],
-                                r["converge_time"],
-                            )
-                        )
-                        best = min(best, r["h_min"])
-                    out.evaluations += 1
-                if len(xs) == es.popsize:
-                    es.tell(xs, fit)
-                gen += 1
-                if min(fit) < run_best - PATIENCE_TOL:
-                    run_best, stale = min(fit), 0
+            # undo the round-robin split: candidate m is chunk m % W, position m // W
+            results = [res_chunks[m % n_workers][m // n_workers] for m in range(len(xs))]
+            fit = [r["fitness"] for r in results]
+            for r in results:
+                out.history.append((out.evaluations, restart, gen, r["fitness"]))
+                if r["h_min"] is None:
+                    out.n_penalised += 1
                 else:
-                    stale += 1
-                    if patience is not None and stale >= patience:
-                        break
-                if progress is not None:
-                    progress(out.evaluations, best)
-            restart += 1
-        out.restarts = restart
+                    found.append(
+                        Found(
+                            out.evaluations,
+                            restart,
+                            gen,
+                            r["h_min"],
+                            r["starts"],
+                            r["goals"],
+                            r["converge_time"],
+                        )
+                    )
+                    best = min(best, r["h_min"])
+                out.evaluations += 1
+            if len(xs) == es.popsize:
+                es.tell(xs, fit)
+            gen += 1
+            if min(fit) < run_best - PATIENCE_TOL:
+                run_best, stale = min(fit), 0
+            else:
+                stale += 1
+                if patience is not None and stale >= patience:
+                    break
+            if progress is not None:
+                progress(out.evaluations, best)
+        restart += 1
+    out.restarts = restart
     found.sort(key=lambda f: (f.h_min, f.index))
     best_of_run: dict[int, Found] = {}
     for f in found:
@@ -380,8 +377,6 @@ def scenario_dict(starts: Any, goals: Any, name: str = "") -> dict[str, Any]:
 
 
 def save_scenario(path: str | Path, scenario: Scenario) -> Path:
-    from cbf_marl.cache import atomic_write_text
-
     d = scenario_dict(scenario.starts, scenario.goals, scenario.name)
     d["velocities"] = np.asarray(scenario.velocities).tolist()
     if scenario.n_obstacles:  # [x, y, radius] rows; absent for the paper's open arena
@@ -406,10 +401,6 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def write_result(result: FalsifyResult, out_dir: str | Path) -> list[Path]:
     """worst_01.json ... (replayable scenarios), history.csv and falsify.json (the summary)."""
-    import dataclasses
-
-    from cbf_marl.cache import atomic_write_text
-
     out_dir = Path(out_dir)
     files = []
     worst = []

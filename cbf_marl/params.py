@@ -7,7 +7,7 @@ Variants are made with :func:`dataclasses.replace`; derived values (``r``, ``lam
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 
 @dataclass(frozen=True)
@@ -171,3 +171,16 @@ def parse_param_overrides(
             kind = "an integer" if types[key] in ("int", int) else "a real number"
             raise ValueError(f"{flag} {key}={text}: {key} must be {kind}") from None
     return out
+def scaled_params(
+    n_agents: int, base: ArenaParams | None = None, arena_radius: float | None = None
+) -> ArenaParams:
+    """``base`` (paper defaults) with ``n_agents`` agents in an arena that keeps the paper's
+    density: R0 = r0 + (R0_paper - r0) sqrt(N / 5) for N > 5, R0 = 11 for N <= 5
+    (:func:`scaled_arena_radius`). ``arena_radius`` overrides the scaled radius.
+
+    Every place that scales the arena with N uses this: ``cbf-marl table --n-agents``,
+    ``cbf-marl bench``, the falsifier and the scale study.
+    """
+    base = base or ArenaParams()
+    radius = scaled_arena_radius(n_agents, base) if arena_radius is None else arena_radius
+    return replace(base, n_agents=n_agents, arena_radius=radius)

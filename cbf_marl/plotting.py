@@ -15,18 +15,31 @@ parameters stored in ``tables.json``. Matplotlib's Agg canvas is used directly (
 
 from __future__ import annotations
 
-import os
-import tempfile
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle
 from numpy.typing import NDArray
 
-from cbf_marl.barriers import pair_h
+from cbf_marl.barriers import pair_h, pair_index
+from cbf_marl.envs.rendering import draw_arena
+from cbf_marl.montecarlo.report import (
+    atomic_write,
+    load_tables_json,
+    load_trials_csv,
+    params_from_json,
+)
+from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.spec import row_label
+from cbf_marl.scenarios import sample_trials
+from cbf_marl.scenes import named_scenario
 
 FloatArray = NDArray[np.float64]
 
@@ -44,9 +57,6 @@ _MARKERS = "osD^v<>ph*"
 
 
 def _new_figure(figsize: tuple[float, float]) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
     fig = Figure(figsize=figsize, dpi=_DPI)
     FigureCanvasAgg(fig)
     return fig
@@ -54,21 +64,14 @@ def _new_figure(figsize: tuple[float, float]) -> Any:
 
 def _save(fig: Any, out_dir: Path, name: str, formats: Sequence[str]) -> list[Path]:
     """Save ``fig`` as out_dir/name.<fmt> for each format, each file atomically."""
-    out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for fmt in formats:
-        path = out_dir / f"{name}.{fmt}"
-        fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=f".{name}.", suffix=f".{fmt}")
-        os.close(fd)
-        try:
-            fig.savefig(tmp, format=fmt, dpi=_DPI, bbox_inches="tight",
-                        metadata={"CreationDate": None} if fmt == "pdf" else None)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        paths.append(path)
+        meta = {"CreationDate": None} if fmt == "pdf" else None
+
+        def write(f: Any, fmt: str = fmt, meta: Any = meta) -> None:
+            fig.savefig(f, format=fmt, dpi=_DPI, bbox_inches="tight", metadata=meta)
+
+        paths.append(atomic_write(out_dir / f"{name}.{fmt}", write, fsync=False))
     return paths
 
 
@@ -104,11 +107,6 @@ def fig1_snapshot(
     at: float = 0.35,
 ) -> Any:
     """Fig. 1: trial ``trial`` of ``seed`` under ``policy``, drawn at fraction ``at`` of its run."""
-    from cbf_marl.envs.rendering import draw_arena
-    from cbf_marl.montecarlo import run_trial
-    from cbf_marl.policies import display_name
-    from cbf_marl.scenarios import sample_trials
-
     params = replace(params, n_agents=n_agents, barrier_margin=0.0)
     sc = sample_trials(trial + 1, seed, params, n_agents)[trial]
     res = run_trial(policy, sc, params, nominal=nominal, record=True)
@@ -117,7 +115,7 @@ def fig1_snapshot(
     ax = fig.add_subplot(111)
     draw_arena(
         ax, params, res.p[k], sc.goals, sc.starts, trails=res.p[: k + 1], future=res.p[k:],
-        title=f"{display_name(policy)}, trial {trial} (seed {seed}), t = {k * params.dt:.2f} s",
+        title=f"{row_label(policy)}, trial {trial} (seed {seed}), t = {k * params.dt:.2f} s",
     )
     return fig
 
@@ -130,8 +128,6 @@ def fig2_convergence(
     table: int = 1,
 ) -> Any:
     """Fig. 2: convergence time per trial, sorted by the average over converged policies."""
-    from cbf_marl.experiment import row_label as display_name  # policies and mixes
-
     t = _per_trial(records, table, policies, "converge_time")
     with np.errstate(invalid="ignore"), _quiet_nanmean():
         avg = np.nanmean(t, axis=0)
@@ -143,7 +139,7 @@ def fig2_convergence(
     for i, p in enumerate(policies):
         ti = t[i, order]
         (line,) = ax.plot(x, ti, marker=_MARKERS[i % len(_MARKERS)], ms=3.5, lw=0.9,
-                          label=display_name(p))
+                          label=row_label(p))
         nc = np.isnan(ti)
         if nc.any():
             ax.plot(x[nc], np.full(nc.sum(), horizon), ls="none", marker="x", ms=6,
@@ -162,8 +158,6 @@ def fig3_hmin(
     records: Sequence[Mapping[str, Any]], policies: Sequence[str], table: int = 1
 ) -> Any:
     """Fig. 3: per-trial h_min for every policy, sorted by the average over policies."""
-    from cbf_marl.experiment import row_label as display_name  # policies and mixes
-
     h = _per_trial(records, table, policies, "h_min")
     order = np.argsort(np.mean(h, axis=0), kind="stable")
     x = np.arange(1, h.shape[1] + 1)
@@ -171,7 +165,7 @@ def fig3_hmin(
     ax = fig.add_subplot(111)
     for i, p in enumerate(policies):
         ax.plot(x, h[i, order], marker=_MARKERS[i % len(_MARKERS)], ms=3.5, lw=0.9,
-                label=display_name(p))
+                label=row_label(p))
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_xlabel("trial (sorted by average h_min, min to max)")
     ax.set_ylabel(r"$h_{\min} = \min\ |\xi_{ij}|^2 - (2 r_0)^2$")
@@ -185,7 +179,6 @@ class _quiet_nanmean:
     """Silence numpy's 'Mean of empty slice' for all-NaN columns."""
 
     def __enter__(self) -> None:
-        import warnings
 
         self._w = warnings.catch_warnings()
         self._w.__enter__()
@@ -203,12 +196,7 @@ def _named_figure(
     params: ArenaParams,
     nominal: str,
 ) -> Any:
-    from matplotlib.patches import Circle
 
-    from cbf_marl.envs.rendering import draw_arena
-    from cbf_marl.montecarlo import run_trial
-    from cbf_marl.policies import display_name
-    from cbf_marl.scenes import named_scenario
 
     sc = named_scenario(scenario_name)
     params = replace(params, n_agents=sc.n_agents, barrier_margin=0.0)
@@ -221,7 +209,7 @@ def _named_figure(
     verdict = "collision" if res.h_min < 0 else "closest approach"
     draw_arena(
         ax, params, res.p[k], sc.goals, sc.starts, trails=res.p[: k + 1], future=res.p[k:],
-        title=f"{display_name(policy)}: {verdict} at t = {k * params.dt:.2f} s "
+        title=f"{row_label(policy)}: {verdict} at t = {k * params.dt:.2f} s "
         f"(h_min = {res.h_min:.2f})",
     )
     if res.h_min < 0:  # ring the overlapping agents
@@ -234,7 +222,7 @@ def _named_figure(
     for p, r in runs.items():
         hp = _pair_h_traj(r.p, params.true_r_sq).min(axis=1)
         t = np.arange(len(hp)) * params.dt
-        ax2.plot(t, hp, lw=1.6 if p == policy else 1.1, label=display_name(p))
+        ax2.plot(t, hp, lw=1.6 if p == policy else 1.1, label=row_label(p))
     ax2.axhline(0.0, color="k", lw=0.8)
     ax2.set_yscale("symlog", linthresh=1.0)
     ax2.set_xlabel("t (s)")
@@ -267,7 +255,6 @@ def make_figures(
 
     Raises FileNotFoundError when tables.json / trials.csv are missing.
     """
-    from cbf_marl.experiment import load_tables_json, load_trials_csv, params_from_json
 
     from_dir = Path(from_dir)
     out = Path(out_dir) if out_dir is not None else from_dir / "figures"
@@ -306,11 +293,7 @@ def worst_instant(
     """A trial of ``policy`` on ``scenario`` drawn at the sample of its smallest h (e.g. a
     scenario found by ``cbf-marl falsify``): paths so far solid, the rest dashed, the pair that
     comes closest ringed in red."""
-    from matplotlib.patches import Circle
 
-    from cbf_marl.barriers import pair_index
-    from cbf_marl.envs.rendering import draw_arena
-    from cbf_marl.montecarlo import run_trial
 
     params = replace(params, n_agents=scenario.n_agents)
     res = run_trial(policy, scenario, params, nominal=nominal, record=True, max_steps=max_steps)
@@ -338,7 +321,6 @@ def sorted_per_trial(
 ) -> Any:
     """One panel per (title, rows): each row's per-trial ``field`` of trials.csv sorted from
     min to max (trials without a value left out), e.g. ``h_min_noncoop`` of the mixes."""
-    from cbf_marl.experiment import row_label
 
     fig = _new_figure((4.6 * len(panels), 3.6))
     for m, (title, rows) in enumerate(panels):

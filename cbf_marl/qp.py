@@ -29,7 +29,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import daqp
 import numpy as np
+import qpsolvers
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -68,8 +70,6 @@ _UB: dict[int, FloatArray] = {}
 
 
 def _solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> Solution:
-    import daqp
-
     m = lb.shape[0]
     ub = _UB.get(m)
     if ub is None:
@@ -95,8 +95,6 @@ def _qpsolvers_raw(
     name: str,
 ) -> Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution]:
     def _solve(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> Solution:
-        import qpsolvers
-
         problem = qpsolvers.Problem(H, f, G=-A, h=-lb)
         try:
             sol = qpsolvers.solve_problem(problem, solver=name, **_QPSOLVERS_SETTINGS.get(name, {}))
@@ -135,8 +133,6 @@ SOLVERS: dict[str, Callable[[FloatArray, FloatArray, FloatArray, FloatArray], So
 
 def available_solvers() -> list[str]:
     """Names accepted by :func:`solve`: the native ones and those qpsolvers has installed."""
-    import qpsolvers
-
     return sorted(set(SOLVERS) | set(qpsolvers.available_solvers))
 
 
@@ -146,8 +142,6 @@ def get_backend(
     """The backend function for ``solver``; raises UnknownSolverError listing the known names."""
     if solver in SOLVERS:
         return SOLVERS[solver]
-    import qpsolvers
-
     if solver in qpsolvers.available_solvers:
         backend = _qpsolvers_backend(solver)
         SOLVERS[solver] = backend

@@ -2,7 +2,7 @@
 collision avoidance (issue 13), all as :class:`~cbf_marl.scenarios.Scenario` objects.
 
 ``named_scenario(name, n_agents=N, params=None, seed=0, jitter=None)``; ``params`` gives the
-arena (default :func:`cbf_marl.bench.bench_params` (N): the paper's R0 = 11 for N <= 5, the
+arena (default :func:`cbf_marl.params.scaled_params` (N): the paper's R0 = 11 for N <= 5, the
 paper's density beyond). Centres live in the disc |p| <= R_w = R0 - r0.
 
 * ``antipodal``: N agents evenly on the circle of radius 0.9 R_w, each to the opposite point.
@@ -38,8 +38,7 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from cbf_marl.bench import bench_params
-from cbf_marl.params import ArenaParams
+from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.scenarios import Scenario, fig4_df_crossing, fig5_dr_stationary
 
 FloatArray = NDArray[np.float64]
@@ -55,7 +54,7 @@ RING_FRACTION = 0.9
 #: spacing of the agents of one crossing stream
 STREAM_SPACING = 5.0
 
-#: the N each benchmark scene supports with the default arena (bench_params(N)), inclusive
+#: the N each benchmark scene supports with the default arena (scaled_params(N)), inclusive
 SCENE_N_RANGE: dict[str, tuple[int, int]] = {
     "antipodal": (2, 24),
     "swap": (2, 16),
@@ -217,7 +216,7 @@ def named_scenario(
         name: ``"fig4"``, ``"fig5"`` (the paper's, fixed) or a benchmark scene of :data:`SCENES`.
         n_agents: agents (default: 8 for the benchmark scenes); must lie in
             :data:`SCENE_N_RANGE`.
-        params: arena (default ``bench_params(n_agents)``).
+        params: arena (default ``scaled_params(n_agents)``).
         seed: seed (or SeedSequence) of the perturbation and of the random obstacles.
         jitter: radius of the start/goal perturbation of the symmetric scenes (default 0.1).
 
@@ -235,7 +234,7 @@ def named_scenario(
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not lo <= n <= hi:
         raise ValueError(f"n_agents for scene {name!r} must be an integer in {lo}..{hi}, got {n!r}")
     if params is None:
-        params = bench_params(int(n))
+        params = scaled_params(int(n))
     jitter = DEFAULT_JITTER if jitter is None else float(jitter)
     if not (math.isfinite(jitter) and 0.0 <= jitter <= params.agent_radius):
         raise ValueError(f"jitter must be in [0, r0 = {params.agent_radius:g}], got {jitter!r}")

@@ -8,7 +8,7 @@
   k's noise is seeded with ``noise_seed = k``, so the noise differs between trials but is the
   same for every variant and level (common random numbers).
 * :func:`scale_study`: Table I for N = 5, 10, 20 agents in density-preserving arenas
-  (:func:`cbf_marl.bench.bench_params`), through :func:`cbf_marl.experiment.run_tables` (so
+  (:func:`cbf_marl.params.scaled_params`), through :func:`cbf_marl.montecarlo.run_tables` (so
   cached and resumable), one policy at a time to measure its wall time.
 
 ``scripts/noise_sweep.py`` and ``scripts/scale_tables.py`` are the thin entry points.
@@ -24,9 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from cbf_marl.outcomes import SERIOUS_H_MIN, classify
-from cbf_marl.params import ArenaParams
-from cbf_marl.scenarios import Scenario, sample_trials
+from cbf_marl.montecarlo.cache import TrialCache
+from cbf_marl.montecarlo.config import TableConfig
+from cbf_marl.montecarlo.outcomes import SERIOUS_H_MIN, classify
+from cbf_marl.montecarlo.report import atomic_write_text
+from cbf_marl.montecarlo.tables import TrialSpec, iter_trials, run_tables
+from cbf_marl.params import ArenaParams, scaled_params
+from cbf_marl.policies import POLICIES
+from cbf_marl.scenarios import sample_trials
 
 #: noise standard deviations of the sweep (pos_noise = vel_noise)
 NOISE_LEVELS: tuple[float, ...] = (0.0, 0.001, 0.003, 0.01, 0.03, 0.1)
@@ -54,26 +59,6 @@ NOISE_COLUMNS: tuple[str, ...] = (
 )
 
 
-def _noise_trial(
-    policy: str, sc: Scenario, params: ArenaParams, options: dict[str, Any], max_steps: int | None
-) -> dict[str, Any]:
-    from cbf_marl.montecarlo import run_trial
-
-    res = run_trial(policy, sc, params, record=True, max_steps=max_steps, **options)
-    speeds = np.linalg.norm(res.v[-1], axis=1)
-    return {
-        "h_min": float(res.h_min),
-        "converge_time": res.converge_time,
-        "outcome": classify(res.converged, speeds.tolist()),
-        "infeasible": bool(res.infeasible),
-        "steps": res.steps,
-    }
-
-
-def _run_noise_batch(batch: list[tuple]) -> list[tuple[int, dict[str, Any]]]:
-    return [(idx, _noise_trial(*args)) for idx, args in batch]
-
-
 def noise_sweep(
     trials: int = 100,
     seed: int = 0,
@@ -89,28 +74,23 @@ def noise_sweep(
     Every trial of every (variant, level) is independent; they are batched over joblib workers
     (longest expected first), so the numbers do not depend on ``n_jobs``.
     """
-    from cbf_marl.experiment import _parallel_map, make_batches
-
     variants = ACCEL_VARIANTS if variants is None else variants
     params = params or ArenaParams()
     scenarios = sample_trials(trials, seed, params, params.n_agents)
-    tasks, costs, keys = [], [], []
+    specs, costs, keys = [], [], []
     for name, opts in variants.items():
         for level in levels:
             for k, sc in enumerate(scenarios):
                 o = dict(opts)
                 if level > 0:
                     o.update(pos_noise=float(level), vel_noise=float(level), noise_seed=k)
-                idx = len(keys)
                 keys.append((name, float(level), k))
-                tasks.append((idx, (policy, sc, params, o, max_steps)))
+                specs.append(TrialSpec.make(policy, sc, params, options=o, max_steps=max_steps))
                 costs.append(1.0 + level)  # noisier trials tend to run longer
-    records: list[dict[str, Any] | None] = [None] * len(tasks)
-    batches = make_batches(tasks, costs, max(1, _n_workers(n_jobs)), max_cost=40.0)
-    for out in _parallel_map(_run_noise_batch, batches, n_jobs):
-        for idx, rec in out:
-            name, level, k = keys[idx]
-            records[idx] = {"variant": name, "level": level, "trial": k, **rec}
+    records: list[dict[str, Any] | None] = [None] * len(specs)
+    for idx, res, _ in iter_trials(specs, n_jobs, costs, max_cost=40.0):
+        name, level, k = keys[idx]
+        records[idx] = {"variant": name, "level": level, "trial": k, **noise_record(res)}
     done = [r for r in records if r is not None]
     rows = []
     for name in variants:
@@ -118,6 +98,17 @@ def noise_sweep(
             rs = [r for r in done if r["variant"] == name and r["level"] == float(level)]
             rows.append(noise_row(name, float(level), rs))
     return rows, done
+
+
+def noise_record(result: dict[str, Any]) -> dict[str, Any]:
+    """The sweep's per-trial record from a trial's result dict."""
+    return {
+        "h_min": result["h_min"],
+        "converge_time": result["converge_time"],
+        "outcome": classify(result["converge_time"] is not None, result["final_speed"]),
+        "infeasible": result["infeasible"],
+        "steps": result["steps"],
+    }
 
 
 def noise_row(variant: str, level: float, records: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -139,18 +130,12 @@ def noise_row(variant: str, level: float, records: Sequence[dict[str, Any]]) -> 
     }
 
 
-def _n_workers(n_jobs: int) -> int:
-    import joblib
-
-    return max(1, int(joblib.effective_n_jobs(n_jobs)))
-
-
 def plot_noise_sweep(rows: Sequence[dict[str, Any]], path: str | Path, title: str = "") -> Path:
     """Two panels over the noise level: worst h_min, and mean convergence time / # no converge."""
-    import matplotlib
+    import matplotlib  # optional heavy dependency, only for the figure
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after choosing the Agg backend
 
     levels = sorted({r["level"] for r in rows})
     x = np.arange(len(levels))
@@ -225,16 +210,11 @@ def scale_study(
     Wall time is measured per policy (one ``run_tables`` call each); a fully cached policy
     reports wall 0 and ``computed`` 0, and ``compute_seconds`` is then read from the cache.
     """
-    from cbf_marl.bench import bench_params
-    from cbf_marl.cache import TrialCache
-    from cbf_marl.experiment import TableConfig, run_tables
-    from cbf_marl.policies import POLICIES
-
     policies = tuple(policies or POLICIES)
     rows = []
     for n in ns:
         n_trials = trials if isinstance(trials, int) else trials[n]
-        params = bench_params(n)
+        params = scaled_params(n)
         out = Path(out_root) / f"n{n}"
         cache = TrialCache(out / "cache")
         for p in policies:
@@ -272,8 +252,6 @@ def scale_study(
 def replace_section(path: str | Path, name: str, text: str) -> Path:
     """Put ``text`` between ``<!-- name:begin -->`` and ``<!-- name:end -->`` in a Markdown file
     (appended with the markers when absent), so a script can refresh its table in place."""
-    from cbf_marl.cache import atomic_write_text
-
     path = Path(path)
     begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
     doc = path.read_text(encoding="utf-8") if path.is_file() else ""

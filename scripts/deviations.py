@@ -17,10 +17,7 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-from joblib import Parallel, delayed
-
-from cbf_marl.montecarlo import run_trial
+from cbf_marl.montecarlo import TrialSpec, run_trials, summarize
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import POLICIES, display_name
 from cbf_marl.scenarios import sample_trials
@@ -28,33 +25,22 @@ from cbf_marl.scenarios import sample_trials
 COLS = ("t_mean", "t_max", "h_min", "n_no_converge", "n_infeasible")
 
 
-def _one(policy, sc, params, nominal, opts):
-    r = run_trial(policy, sc, params, nominal=nominal, record=False, **opts)
-    return r.converge_time, r.h_min, r.infeasible, r.h_min_after_start
-
-
-def _row(results):
-    ct = [c for c, _, _, _ in results if c is not None]
-    return {
-        "t_mean": float(np.mean(ct)) if ct else None,
-        "t_max": float(np.max(ct)) if ct else None,
-        "h_min": float(min(h for _, h, _, _ in results)),
-        "h_min_after_start": float(min(h for _, _, _, h in results)),
-        "n_no_converge": sum(c is None for c, _, _, _ in results),
-        "n_infeasible": sum(bool(i) for _, _, i, _ in results),
-    }
-
-
 def run_variant(policies, trials, params, nominal="lqr", options=None, jobs=-1):
+    """Table I rows of ``policies`` on ``trials`` (plus h_min over t > 0 only)."""
     options = options or {}
-    tasks = [(p, k) for p in policies for k in range(len(trials))]
-    out = Parallel(n_jobs=jobs, batch_size=8)(
-        delayed(_one)(p, trials[k], params, nominal, options.get(p, {})) for p, k in tasks
-    )
-    by = {p: [] for p in policies}
-    for (p, _), r in zip(tasks, out, strict=True):
-        by[p].append(r)
-    return {p: _row(v) for p, v in by.items()}
+    specs = [
+        TrialSpec.make(p, sc, params, nominal, options.get(p, {}))
+        for p in policies
+        for sc in trials
+    ]
+    res = run_trials(specs, jobs)
+    rows = {}
+    for i, p in enumerate(policies):
+        rs = res[i * len(trials) : (i + 1) * len(trials)]
+        row = summarize(rs)
+        row["h_min_after_start"] = min(r["h_min_after_start"] for r in rs)
+        rows[p] = row
+    return rows
 
 
 def fmt(x, col):

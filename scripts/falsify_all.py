@@ -16,6 +16,7 @@ import json
 import shutil
 from pathlib import Path
 
+from cbf_marl.params import scaled_params
 from cbf_marl.policies import POLICIES, display_name
 from cbf_marl.studies import fmt, replace_section
 
@@ -89,11 +90,10 @@ def main(argv: list[str] | None = None) -> int:
         replace_section(args.doc, args.section, f"Command: `{cmd}`\n\n" + "\n".join(lines))
     pcca = Path(args.scenarios) / "pcca_worst.json"
     if args.scenarios and pcca.is_file() and args.figure:
-        from cbf_marl.bench import bench_params
         from cbf_marl.falsify import load_scenario
         from cbf_marl.plotting import _save, worst_instant
 
-        fig = worst_instant("pcca", load_scenario(pcca), bench_params(args.n_agents))
+        fig = worst_instant("pcca", load_scenario(pcca), scaled_params(args.n_agents))
         figure = Path(args.figure)
         _save(fig, figure.parent, figure.stem, ["png"])
     print("\n".join(lines))

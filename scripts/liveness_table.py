@@ -12,7 +12,8 @@ import argparse
 import csv
 from pathlib import Path
 
-from cbf_marl.experiment import load_tables_json, row_label
+from cbf_marl.montecarlo.report import load_tables_json
+from cbf_marl.policies.spec import row_label
 from cbf_marl.studies import fmt, replace_section
 
 

@@ -20,9 +20,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from cbf_marl.experiment import canonical_row, load_tables_json, load_trials_csv, params_from_json
 from cbf_marl.montecarlo import run_trial
-from cbf_marl.outcomes import assignment_of, worst_pair
+from cbf_marl.montecarlo.outcomes import worst_pair
+from cbf_marl.montecarlo.report import load_tables_json, load_trials_csv, params_from_json
+from cbf_marl.policies.spec import assignment_of, canonical_row
 from cbf_marl.scenarios import sample_trials
 from cbf_marl.studies import fmt, replace_section
 

@@ -16,7 +16,8 @@ import argparse
 import csv
 from pathlib import Path
 
-from cbf_marl.experiment import load_tables_json, row_label
+from cbf_marl.montecarlo.report import load_tables_json, load_trials_csv
+from cbf_marl.policies.spec import row_label
 from cbf_marl.studies import fmt, replace_section
 
 
@@ -76,7 +77,6 @@ def main(argv: list[str] | None = None) -> int:
                 cells.append(f"{meta['margins'][p]:.3g}")
             lines.append("| " + " | ".join(cells) + " |")
     if args.figure:
-        from cbf_marl.experiment import load_trials_csv
         from cbf_marl.plotting import _save, sorted_per_trial
 
         mixes = [p for p in meta["policies"] if ":" in p]

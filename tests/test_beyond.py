@@ -10,23 +10,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cbf_marl.bench import bench_params
-from cbf_marl.cache import CACHE_FORMAT, TrialCache, policy_dirname
 from cbf_marl.cli import main
-from cbf_marl.experiment import (
+from cbf_marl.montecarlo import TableConfig, run_trial
+from cbf_marl.montecarlo.cache import CACHE_FORMAT, TrialCache, policy_dirname
+from cbf_marl.montecarlo.outcomes import classify, pair_split, trajectory_extras, trial_outcome
+from cbf_marl.montecarlo.report import (
     LIVENESS_CSV_COLUMNS,
     SAFETY_CSV_COLUMNS,
     TABLE_CSV_COLUMNS,
     TRIAL_CSV_COLUMNS,
-    TableConfig,
-    canonical_row,
-    option_accepted,
-    row_label,
-    row_margin,
 )
-from cbf_marl.montecarlo import run_trial
-from cbf_marl.outcomes import classify, pair_split, trajectory_extras, trial_outcome
+from cbf_marl.montecarlo.tables import row_margin
 from cbf_marl.params import scaled_arena_radius
+from cbf_marl.params import scaled_params as bench_params
+from cbf_marl.policies.spec import canonical_row, option_accepted, row_label
 from cbf_marl.scenarios import Scenario
 
 #: two agents swapping places head-on on one line: every symmetric CBF policy stops them
@@ -444,7 +441,7 @@ def test_replace_section_is_idempotent(tmp_path):
 
 
 def test_worst_pair_names_the_cooperating_agent_first():
-    from cbf_marl.outcomes import worst_pair
+    from cbf_marl.montecarlo.outcomes import worst_pair
 
     # agent 0 (none) closes in on agent 1 (pcca); agent 2 (pcca) far away
     p = np.array([[[0.0, 0.0], [5.0, 0.0], [0.0, 8.0]], [[1.5, 0.0], [5.0, 0.0], [0.0, 8.0]]])
@@ -455,7 +452,7 @@ def test_worst_pair_names_the_cooperating_agent_first():
 
 
 def test_figures_of_a_mix_run(mix_run, tmp_path):
-    from cbf_marl.experiment import load_trials_csv
+    from cbf_marl.montecarlo.report import load_trials_csv
     from cbf_marl.plotting import _save, make_figures, sorted_per_trial
 
     recs = load_trials_csv(mix_run)

@@ -282,7 +282,8 @@ def test_wall_stops_lone_agent_pushed_outward():
 
 
 def test_mixed_population_runs_each_agents_own_policy():
-    from cbf_marl.policies.mixed import Mixed, parse_mix
+    from cbf_marl.policies.mixed import Mixed
+    from cbf_marl.policies.spec import parse_mix
 
     assert parse_mix("pcca:3,none,df:1") == ["pcca"] * 3 + ["none", "df"]
     s = state(**SQUEEZE)

@@ -13,20 +13,20 @@ pytest.importorskip("stable_baselines3")
 ss = pytest.importorskip("supersuit")
 
 from cbf_marl.cli import main  # noqa: E402
-from cbf_marl.envs.shared_policy import SharedPolicyEnv  # noqa: E402
 from cbf_marl.montecarlo import run_trial  # noqa: E402
 from cbf_marl.params import ArenaParams  # noqa: E402
 from cbf_marl.policies.nominal import make_nominal  # noqa: E402
 from cbf_marl.policies.rl import (  # noqa: E402
     RLNominal,
-    RLSpec,
     load_policy,
     resolve_model_path,
-    rl_features,
     shipped_model_path,
 )
+from cbf_marl.rl.env import SharedPolicyEnv  # noqa: E402
+from cbf_marl.rl.features import RLSpec, rl_features  # noqa: E402
+from cbf_marl.rl.training import TrainConfig, make_vec_env  # noqa: E402
+from cbf_marl.rl.vec_env import SuperSuitVecEnv  # noqa: E402
 from cbf_marl.scenarios import Scenario, sample_trials  # noqa: E402
-from cbf_marl.training import SuperSuitVecEnv, TrainConfig, make_vec_env  # noqa: E402
 
 
 def _random_state(rng, n):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cbf_marl.bench import bench_params
 from cbf_marl.montecarlo import run_trial
+from cbf_marl.params import scaled_params
 from cbf_marl.policies import POLICIES, make_policy
 from cbf_marl.policies.deadlock import DeadlockResolution
 from cbf_marl.scenarios import sample_trials
@@ -20,7 +20,7 @@ def test_every_scene_is_valid_over_its_n_range(name):
         for seed in (0, 1):
             sc = named_scenario(name, n, seed=seed)
             assert sc.n_agents == n
-            sc.validate(bench_params(n))  # inside the arena, no overlaps, clear of obstacles
+            sc.validate(scaled_params(n))  # inside the arena, no overlaps, clear of obstacles
     with pytest.raises(ValueError, match=f"n_agents for scene '{name}' must be an integer in"):
         named_scenario(name, hi + 1)
 
@@ -34,7 +34,7 @@ def test_scene_geometry():
     obst = door.obstacles
     assert np.all(obst[:, 0] == 0.0)
     gap = np.min(np.abs(obst[:, 1]) - obst[:, 2]) * 2  # free width between the surfaces
-    r0 = bench_params(4).agent_radius
+    r0 = scaled_params(4).agent_radius
     assert 2 * r0 < gap < 4 * r0  # one agent fits, two side by side do not
     assert np.all(np.sign(door.starts[:, 0]) == -np.sign(door.goals[:, 0]))  # through the wall
     rnd = named_scenario("obstacles", 5, seed=3)
@@ -74,7 +74,7 @@ def test_deadlock_resolution_only_acts_on_a_stalled_agent():
 
 @pytest.mark.parametrize("policy", list(POLICIES))
 def test_deadlock_resolution_changes_nothing_when_no_agent_stalls(policy):
-    params = bench_params(5)
+    params = scaled_params(5)
     sc = sample_trials(1, 0, params, 5)[0]
     filt = make_policy(policy, params, deadlock_resolution=True)
     with_dr = run_trial(filt, sc, params, max_steps=400)
@@ -84,7 +84,7 @@ def test_deadlock_resolution_changes_nothing_when_no_agent_stalls(policy):
 
 
 def test_antipodal_8_converges_under_pcca_with_deadlock_resolution():
-    params = bench_params(8)
+    params = scaled_params(8)
     for sc in (named_scenario("antipodal", 8, jitter=0.0), named_scenario("antipodal", 8)):
         res = run_trial("pcca", sc, params, record=False, deadlock_resolution=True)
         assert res.converged, res.time_to_goal
@@ -92,7 +92,7 @@ def test_antipodal_8_converges_under_pcca_with_deadlock_resolution():
 
 
 def test_exact_swap_deadlocks_without_and_converges_with_resolution():
-    params = bench_params(4)
+    params = scaled_params(4)
     sc = named_scenario("swap", 4, jitter=0.0)
     stuck = run_trial("pcca", sc, params, record=False, max_steps=800)
     freed = run_trial("pcca", sc, params, record=False, deadlock_resolution=True)

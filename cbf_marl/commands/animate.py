@@ -3,7 +3,16 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
+
+from cbf_marl.falsify import load_scenario
+from cbf_marl.montecarlo.report import load_tables_json
+from cbf_marl.montecarlo.trial import run_trial
+from cbf_marl.params import scaled_params
+from cbf_marl.policies import make_policy
+from cbf_marl.policies.spec import canonical_row
+from cbf_marl.scenarios import sample_trials
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -37,8 +46,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _table2_margin(from_dir: str, policy: str, seed: int | None, n_agents: int, nominal: str
                    ) -> float:
-    from cbf_marl.experiment import canonical_row, load_tables_json
-
     meta = load_tables_json(from_dir)
     policy = canonical_row(policy)
     if 2 not in meta["tables"] or policy not in meta["margins"]:
@@ -54,22 +61,14 @@ def _table2_margin(from_dir: str, policy: str, seed: int | None, n_agents: int, 
 
 
 def run(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    import matplotlib
+    import matplotlib  # optional heavy dependency, only for drawing
 
     matplotlib.use("Agg")
-    from cbf_marl.bench import bench_params
-    from cbf_marl.envs.rendering import save_animation
-    from cbf_marl.montecarlo import run_trial
-    from cbf_marl.policies import make_policy
-    from cbf_marl.scenarios import sample_trials
+    from cbf_marl.envs.rendering import save_animation  # matplotlib, after choosing Agg
 
     make_policy(args.policy)  # unknown names, centralized in a mix: ValueError
     sc = None
     if args.scenario is not None:
-        from cbf_marl.falsify import load_scenario
-
         sc = load_scenario(args.scenario)
         args.n_agents = sc.n_agents
     if args.trial < 0:
@@ -82,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--table must be 1 or 2, got {args.table}")
     if args.stride < 1:
         raise ValueError(f"--stride must be >= 1, got {args.stride}")
-    params = bench_params(args.n_agents)
+    params = scaled_params(args.n_agents)
     if args.horizon is not None:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")

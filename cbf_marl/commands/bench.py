@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 
+from cbf_marl.bench import bench_step
+from cbf_marl.montecarlo.report import atomic_write_text
 from cbf_marl.policies import POLICIES, get_policy_class
 
 
@@ -44,8 +44,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cbf_marl.bench import bench_step
-
     policies = list(POLICIES) if args.policies == ["all"] else args.policies
     for name in policies:
         get_policy_class(name)  # unknown names: ValueError listing the known ones
@@ -66,10 +64,5 @@ def run(args: argparse.Namespace) -> int:
                 flush=True,
             )
     if args.json:
-        d = os.path.dirname(os.path.abspath(args.json))
-        os.makedirs(d, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(rows, fh, indent=1)
-        os.replace(tmp, args.json)
+        atomic_write_text(args.json, json.dumps(rows, indent=1))
     return 0

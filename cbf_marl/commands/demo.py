@@ -6,7 +6,9 @@ import argparse
 
 import numpy as np
 
+from cbf_marl.envs.arena import ArenaEnv
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.nominal import LQR
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -25,9 +27,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from cbf_marl.envs.arena import ArenaEnv
-    from cbf_marl.envs.rendering import save_animation
-    from cbf_marl.policies.nominal import LQR
+    from cbf_marl.envs.rendering import save_animation  # matplotlib, only for drawing
 
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")

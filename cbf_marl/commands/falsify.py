@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import sys
+
+from cbf_marl.falsify import DEFAULT_HORIZON, falsify, write_result
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -47,10 +50,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
-    from cbf_marl.falsify import DEFAULT_HORIZON, falsify, write_result
-
     if args.budget < 1:
         raise ValueError(f"--budget must be >= 1, got {args.budget}")
     if args.seed < 0:

@@ -24,10 +24,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import matplotlib
+    import matplotlib  # optional heavy dependency, only for drawing
 
     matplotlib.use("Agg")
-    from cbf_marl.plotting import make_figures
+    from cbf_marl.plotting import make_figures  # matplotlib, after choosing Agg
 
     formats = [f.strip() for f in args.formats.split(",") if f.strip()]
     if not formats:

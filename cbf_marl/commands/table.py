@@ -1,12 +1,20 @@
-"""``cbf-marl table``: the paper's Monte Carlo Tables I and II (logic in cbf_marl.experiment)."""
+"""``cbf-marl table``: the paper's Monte Carlo Tables I and II (logic in cbf_marl.montecarlo)."""
 
 from __future__ import annotations
 
 import argparse
+import ast
 import sys
 import warnings
+from dataclasses import replace
 
-from cbf_marl.experiment import BACKENDS
+from cbf_marl.commands import CLIError
+from cbf_marl.montecarlo.config import TableConfig
+from cbf_marl.montecarlo.parallel import BACKENDS, BackendUnavailableError
+from cbf_marl.montecarlo.report import tables_markdown
+from cbf_marl.montecarlo.tables import CodeVersionMismatchError, run_tables
+from cbf_marl.params import parse_param_overrides, scaled_params
+from cbf_marl.policies.spec import option_accepted, parse_mixes, parse_policy_list
 
 _HELP_SUPPRESS = argparse.SUPPRESS
 
@@ -51,7 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=5,
         help="agents per trial (default 5); the arena is scaled to keep the paper's density "
-        "(cbf_marl.bench.bench_params: R0 = 11 for N <= 5, (R0 - r0) ~ sqrt(N) beyond)",
+        "(cbf_marl.params.scaled_params: R0 = 11 for N <= 5, (R0 - r0) ~ sqrt(N) beyond)",
     )
     p.add_argument(
         "--arena-radius",
@@ -91,42 +99,8 @@ def _one_line_warning(message, category, filename, lineno, line=None) -> str:
     return f"cbf-marl table: warning: {message}\n"
 
 
-def parse_policies(spec: str) -> tuple[str, ...]:
-    """``"all"`` or comma-separated keys -> registry keys in registry order."""
-    from cbf_marl.policies import POLICIES, get_policy_class
-
-    if spec.strip() == "all":
-        return tuple(POLICIES)
-    names = [s.strip() for s in spec.split(",") if s.strip()]
-    if not names:
-        raise ValueError("--policies needs 'all' or at least one policy name")
-    for n in names:
-        get_policy_class(n)
-    order = {k: i for i, k in enumerate([*POLICIES, "none"])}
-    return tuple(sorted(dict.fromkeys(names), key=lambda k: order.get(k, len(order))))
-
-
-def parse_mixes(values: list[str]) -> tuple[str, ...]:
-    """``--mix`` values (each possibly ``;``-separated) -> canonical mix specs, in order."""
-    from cbf_marl.experiment import canonical_row, is_mix
-
-    out: list[str] = []
-    for value in values:
-        for spec in value.split(";"):
-            if not spec.strip():
-                continue
-            if not is_mix(spec):
-                raise ValueError(
-                    f"--mix {spec!r}: expected policy:count pairs, e.g. pcca:4,none:1"
-                )
-            out.append(canonical_row(spec))
-    return tuple(dict.fromkeys(out))
-
-
 def parse_option_value(text: str):  # noqa: ANN201
     """A Python literal (``0.1``, ``None``, ``True``, ``'x'``), else the text as a string."""
-    import ast
-
     low = text.strip()
     if low.lower() in ("none", "null"):
         return None
@@ -143,8 +117,6 @@ def parse_policy_options(values: list[str], rows: tuple[str, ...]) -> dict[str, 
 
     An option that no row accepts is an error (a typo would otherwise be silently ignored).
     """
-    from cbf_marl.experiment import option_accepted
-
     opts: dict[str, object] = {}
     for item in values:
         key, eq, val = item.partition("=")
@@ -175,18 +147,6 @@ def parse_tables(spec: str) -> tuple[int, ...]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    from cbf_marl.bench import bench_params
-    from cbf_marl.cli import CLIError
-    from cbf_marl.experiment import (
-        BackendUnavailableError,
-        CodeVersionMismatchError,
-        TableConfig,
-        run_tables,
-    )
-    from cbf_marl.params import parse_param_overrides
-
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
     if args.seed < 0:
@@ -197,9 +157,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--jobs must be a positive number of workers or -1 (all cores)")
     if args.backend not in BACKENDS:
         raise ValueError(f"--backend must be one of {', '.join(BACKENDS)}; got {args.backend!r}")
-    params = bench_params(args.n_agents)
-    if args.arena_radius is not None:
-        params = replace(params, arena_radius=args.arena_radius)
+    params = scaled_params(args.n_agents, arena_radius=args.arena_radius)
     if args.horizon is not None:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
@@ -210,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ValueError(f"--param: {exc}") from None
     mixes = parse_mixes(args.mix)
-    policies = () if args.policies is None and mixes else parse_policies(args.policies or "all")
+    policies = () if args.policies is None and mixes else parse_policy_list(args.policies or "all")
     rows = (*policies, *mixes)
     config = TableConfig(
         trials=args.trials,
@@ -237,8 +195,6 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(str(exc)) from None
     finally:
         warnings.formatwarning = format_before
-    from cbf_marl.experiment import tables_markdown
-
     sys.stdout.write(tables_markdown(result))
     n_cached = sum(s.cached for s in result.stats.values())
     n_new = sum(s.computed for s in result.stats.values())

@@ -50,8 +50,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        from cbf_marl.training import TrainConfig, train
+    try:  # torch and stable-baselines3 (the rl extra)
+        from cbf_marl.rl.training import TrainConfig, train
     except ImportError as exc:
         raise ValueError(f"training needs the rl extra: pip install -e '.[rl]' ({exc})") from None
 

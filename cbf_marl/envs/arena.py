@@ -424,7 +424,7 @@ class ArenaEnv(ParallelEnv):
             return None
         if not self._started:
             raise RuntimeError("call reset() before render()")
-        from cbf_marl.envs.rendering import ArenaRenderer
+        from cbf_marl.envs.rendering import ArenaRenderer  # matplotlib, only when rendering
 
         if self._renderer is None:
             self._renderer = ArenaRenderer(self.params, human=self.render_mode == "human")

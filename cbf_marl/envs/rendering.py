@@ -135,15 +135,15 @@ def _canvas_rgb(canvas: FigureCanvasAgg) -> NDArray[np.uint8]:
 
 def _interactive_backend() -> bool:
     """True when pyplot's backend can open windows."""
-    import matplotlib.pyplot as plt  # noqa: F401  (resolves the backend)
+    import matplotlib.pyplot as plt  # noqa: F401  importing pyplot resolves the backend
 
     backend = matplotlib.get_backend().lower()
-    try:
+    try:  # the backend registry of matplotlib >= 3.9
         from matplotlib.backends import BackendFilter, backend_registry
 
         non_interactive = set(backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE))
     except ImportError:  # matplotlib < 3.9
-        from matplotlib import rcsetup
+        from matplotlib import rcsetup  # its older list of backends
 
         non_interactive = set(rcsetup.non_interactive_bk)
     return backend not in non_interactive and "inline" not in backend
@@ -180,7 +180,7 @@ class ArenaRenderer:
             if not _interactive_backend():
                 self._headless = True
                 return False
-            import matplotlib.pyplot as plt
+            import matplotlib.pyplot as plt  # only for a window (the human render mode)
 
             self._plt = plt
             self._fig = plt.figure(figsize=_FIGSIZE, dpi=_DPI)
@@ -223,7 +223,7 @@ def save_animation(
     Returns:
         The path written.
     """
-    from matplotlib.animation import FFMpegWriter, PillowWriter
+    from matplotlib.animation import FFMpegWriter, PillowWriter  # only when saving a video
 
     traj = np.asarray(trajectory, dtype=float)
     if traj.ndim != 3 or traj.shape[2] != 2 or traj.shape[0] < 1:

@@ -1,8 +1,8 @@
 """CBF safety filters of the paper (Sec. IV) and the policy registry.
 
-``POLICIES`` maps each registry key to its filter class; the CLI's choices, the tests'
-parametrisation and the tables' rows all iterate over it. Adding a policy is one module and one
-line here.
+``POLICIES`` (:mod:`cbf_marl.policies.registry`) maps each registry key to its filter class;
+the CLI's choices, the tests' parametrisation and the tables' rows all iterate over it. Adding a
+policy is one module and one line in the registry.
 """
 
 from __future__ import annotations
@@ -18,38 +18,17 @@ from cbf_marl.policies.base import (
     SafetyFilter,
     Sensing,
 )
-from cbf_marl.policies.ccs2 import CCS2
-from cbf_marl.policies.centralized import Centralized
 from cbf_marl.policies.deadlock import make_deadlock_resolution
-from cbf_marl.policies.decentralized import DecentralizedFollower, DecentralizedReciprocal
+from cbf_marl.policies.mixed import Mixed
 from cbf_marl.policies.passthrough import Passthrough
-from cbf_marl.policies.pcca import PCCA, PCCALowPass
-
-POLICIES: dict[str, type[SafetyFilter]] = {
-    "centralized": Centralized,  # eq. rQPc
-    "df": DecentralizedFollower,  # eq. rQPd
-    "dr": DecentralizedReciprocal,  # eq. rQPr
-    "ccs2": CCS2,  # eq. rQPccs
-    "pcca": PCCA,  # eq. rQPp, one-sample delay
-    "pcca_lpf": PCCALowPass,  # eq. rQPp, 0.2 s low-pass filter
-}
-
-
-#: filters that are not policies of the paper but are accepted wherever a policy name is
-EXTRA_FILTERS: dict[str, type[SafetyFilter]] = {"none": Passthrough}
-
-
-def display_name(policy: str) -> str:
-    """Table label of a registry key (``"pcca_lpf"`` -> ``"PCCA_0.2"``)."""
-    return get_policy_class(policy).display_name
-
-
-def get_policy_class(policy: str) -> type[SafetyFilter]:
-    cls = POLICIES.get(policy) or EXTRA_FILTERS.get(policy)
-    if cls is None:
-        known = ", ".join([*POLICIES, *EXTRA_FILTERS])
-        raise ValueError(f"unknown policy {policy!r}; known policies: {known}")
-    return cls
+from cbf_marl.policies.registry import (
+    EXTRA_FILTERS,
+    POLICIES,
+    display_name,
+    get_policy_class,
+    instantiate,
+)
+from cbf_marl.policies.spec import SENSING_OPTIONS, is_mix
 
 
 def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) -> SafetyFilter:
@@ -62,18 +41,13 @@ def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) 
     options) turns on the right-hand-rule deadlock resolution of every agent with a filter
     (:mod:`cbf_marl.policies.deadlock`; default off, the paper's).
     """
-    noise = {k: options.pop(k) for k in ("pos_noise", "vel_noise", "noise_seed") if k in options}
+    noise = {k: options.pop(k) for k in SENSING_OPTIONS if k in options}
     deadlock = options.pop("deadlock_resolution", None)
-    if ":" in policy or "," in policy:  # a mixed population, e.g. "pcca:4,none:1"
-        from cbf_marl.policies.mixed import Mixed
-
-        filt: SafetyFilter = Mixed(params, assignment=policy, **options)
+    filt: SafetyFilter
+    if is_mix(policy):  # a mixed population, e.g. "pcca:4,none:1"
+        filt = Mixed(params, assignment=policy, **options)
     else:
-        cls = get_policy_class(policy)
-        try:
-            filt = cls(params, **options)
-        except TypeError as exc:
-            raise ValueError(f"bad option for policy {policy!r}: {exc}") from None
+        filt = instantiate(policy, params, **options)
     resolver = make_deadlock_resolution(deadlock, filt.params.dt)
     if resolver is not None:
         if isinstance(filt, Passthrough):
@@ -93,6 +67,7 @@ def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) 
 __all__ = [
     "EXTRA_FILTERS",
     "POLICIES",
+    "Mixed",
     "Passthrough",
     "DecentralizedFilter",
     "FilterResult",

@@ -29,7 +29,9 @@ from cbf_marl.barriers import (
     ObstacleTerms,
     PairTerms,
     WallTerms,
+    difference_matrix,
     obstacle_terms,
+    pair_index,
     pair_terms,
     wall_terms,
 )
@@ -321,8 +323,6 @@ class JointLayout:
     """
 
     def __init__(self, n: int, wall_agents: NDArray[np.intp], rho: float) -> None:
-        from cbf_marl.barriers import difference_matrix, pair_index
-
         wa = np.asarray(wall_agents, dtype=np.intp)
         self.iu, self.ju = pair_index(n)
         W = wa.size
@@ -459,6 +459,7 @@ class JointQP:
             z = sol.x
             slack[wa] = np.maximum(z[2 * n :], 0.0)
             return z[: 2 * n].reshape(n, 2), slack, QP, False, 0.0
+
         sol2, viol = least_infeasible(L.H, f, L.A, lb, self.solver, L.hard, L.obstacle_mask)
         # stage 1 may find the rows satisfiable after all (a solver's false alarm)
         infeasible = viol > 1e-6
@@ -474,7 +475,6 @@ class JointQP:
         The reduced QP keeps only the variables its rows touch: an agent in no working row has
         its unconstrained optimum z_j = zref_j (H is diagonal), a wall slack with no row is 0.
         """
-        from cbf_marl.qp import Solution
 
         L = self.L
         A, Hd = L.A, np.diag(L.H)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cbf_marl.barriers import ObstacleTerms, PairTerms, WallTerms
+from cbf_marl.barriers import ObstacleTerms, PairTerms, WallTerms, pair_index
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.base import (
     BRAKE,
@@ -45,8 +45,6 @@ class HostOnlyRows:
     """
 
     def __init__(self, n_agents: int, gamma: float) -> None:
-        from cbf_marl.barriers import pair_index
-
         iu, ju = pair_index(n_agents)
         # K[i] = the pairs that involve i; sign +1 where i is the pair's first index
         self.K = np.array(

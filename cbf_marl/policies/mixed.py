@@ -13,26 +13,8 @@ from typing import Any
 
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.base import DecentralizedFilter, LocalAgent, SafetyFilter
-
-
-def parse_mix(spec: str) -> list[str]:
-    """``"pcca:4,none:1"`` -> ``["pcca"] * 4 + ["none"]`` (a count of 1 may be omitted)."""
-    out: list[str] = []
-    for part in spec.split(","):
-        part = part.strip()
-        if not part:
-            continue
-        name, _, count = part.partition(":")
-        try:
-            k = int(count) if count else 1
-        except ValueError:
-            raise ValueError(f"mix: bad count in {part!r} (expected policy:count)") from None
-        if k < 1:
-            raise ValueError(f"mix: count must be >= 1 in {part!r}")
-        out += [name.strip()] * k
-    if not out:
-        raise ValueError(f"mix: empty spec {spec!r} (expected e.g. 'pcca:4,none:1')")
-    return out
+from cbf_marl.policies.registry import POLICIES, get_policy_class, instantiate
+from cbf_marl.policies.spec import accepted_options, parse_mix
 
 
 class Mixed(DecentralizedFilter):
@@ -49,8 +31,6 @@ class Mixed(DecentralizedFilter):
         assignment: list[str] | str = (),
         **policy_options: Any,
     ) -> None:
-        from cbf_marl.policies import get_policy_class
-
         super().__init__(params, solver)
         names = parse_mix(assignment) if isinstance(assignment, str) else list(assignment)
         if not names:
@@ -61,15 +41,13 @@ class Mixed(DecentralizedFilter):
                 raise ValueError(
                     f"policy {nm!r} cannot run on one agent of a mixed population: it is "
                     "centralized (it needs every agent's nominal control); use a decentralized "
-                    "policy (df, dr, ccs2, pcca, pcca_lpf) or none"
+                    f"policy ({', '.join(_decentralized_names())}) or none"
                 )
         self.assignment = names
         self.policy_options = policy_options
         self.spec = ",".join(names)
 
     def reset(self, n_agents: int) -> None:
-        from cbf_marl.policies import make_policy
-
         if n_agents != len(self.assignment):
             raise ValueError(
                 f"the mix assigns {len(self.assignment)} agents ({self.spec}) but the trial has "
@@ -80,18 +58,19 @@ class Mixed(DecentralizedFilter):
             self.deadlock.reset(n_agents, enabled=[nm != "none" for nm in self.assignment])
         subs: dict[str, DecentralizedFilter] = {}
         for nm in dict.fromkeys(self.assignment):
-            sub = make_policy(nm, self.params, solver=self.solver, **self._options_for(nm))
+            sub = instantiate(nm, self.params, solver=self.solver, **self._options_for(nm))
             sub.reset(n_agents)
             subs[nm] = sub  # type: ignore[assignment]
         self.agents: list[LocalAgent] = [subs[nm].agents[i] for i, nm in enumerate(self.assignment)]
 
     def _options_for(self, name: str) -> dict[str, Any]:
-        import inspect
-
-        from cbf_marl.policies import get_policy_class
-
-        accepted = inspect.signature(get_policy_class(name).__init__).parameters
+        accepted = accepted_options(name)
         return {k: v for k, v in self.policy_options.items() if k in accepted}
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:  # pragma: no cover - see reset
         raise NotImplementedError
+
+
+def _decentralized_names() -> list[str]:
+    """Registry keys of the policies one agent of a mix can run."""
+    return [k for k, cls in POLICIES.items() if issubclass(cls, DecentralizedFilter)]

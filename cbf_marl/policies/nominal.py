@@ -13,8 +13,9 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from cbf_marl.dynamics import continuous_matrices
+from cbf_marl.dynamics import continuous_matrices, discrete_matrices
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.rl import RLNominal
 
 FloatArray = NDArray[np.float64]
 
@@ -47,8 +48,6 @@ def lqr_gain(q: float = 0.2, r: float = 1.0) -> FloatArray:
 
 def dlqr_gain(q: float, r: float, dt: float) -> FloatArray:
     """Discrete-time LQR gain (shape (2, 4)) for the exact ZOH model at sample time dt."""
-    from cbf_marl.dynamics import discrete_matrices
-
     Ad, Bd = discrete_matrices(dt)
     Q, R = q * np.eye(4), r * np.eye(2)
     P = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R)
@@ -118,7 +117,6 @@ def make_nominal(
         path = spec[3:]
         if not path:
             raise ValueError("nominal 'rl:PATH' needs a model path after 'rl:'")
-        from cbf_marl.policies.rl import RLNominal  # optional dependency (the rl extra)
 
         return RLNominal(path, params)
     raise ValueError(f"nominal must be 'lqr', 'lqr:discrete' or 'rl:PATH', got {spec!r}")

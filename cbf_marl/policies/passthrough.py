@@ -5,6 +5,7 @@ from __future__ import annotations
 from cbf_marl.policies.base import (
     NOMINAL,
     DecentralizedFilter,
+    FilterResult,
     FloatArray,
     LocalAgent,
     LocalObservation,
@@ -28,8 +29,6 @@ class Passthrough(DecentralizedFilter):
 
     def __call__(self, state, u_nom):  # type: ignore[no-untyped-def]
         # same result as the per-agent loop, without its overhead
-        from cbf_marl.policies.base import FilterResult
-
         u_nom = self._check(state, u_nom)
         res = FilterResult.empty(state.n_agents)
         res.u[:] = u_nom

@@ -1,35 +1,8 @@
 """A learned nominal controller: one stable-baselines3 policy shared by every agent.
 
-The policy's interface (observation features and action scaling) is :class:`RLSpec`, and
-:func:`rl_features` is the *only* implementation of the observation: the training env
-(:mod:`cbf_marl.envs.shared_policy`) and :class:`RLNominal` both call it, so a model sees at
-test time exactly what it saw in training.
-
-Observation of agent i (``RLSpec.dim = 13 + 6 K`` floats, all O(1), clipped to ``±clip``):
-
-| Index        | Feature                                              | Scale                     |
-|--------------|------------------------------------------------------|---------------------------|
-| 0:2          | goal offset e_i = g_i - p_i                          | / pos_scale               |
-| 2:4          | e_i, fine: e_i / (fine_pos + |e_i|)                  | ~ e_i / fine_pos near goal|
-| 4:6          | own velocity v_i                                     | / vel_scale               |
-| 6:8          | v_i, fine: v_i / (fine_vel + |v_i|)                  | ~ v_i / fine_vel when slow|
-| 8:10         | own position p_i (the wall's direction)              | / pos_scale               |
-| 10           | distance to the arena wall, (R0 - r0) - |p_i|        | / pos_scale               |
-| 11:13        | own last applied acceleration a_i (shows the shield) | / accel_scale             |
-| 13 + 6k ...  | k-th nearest other agent, k = 0..K-1:                |                           |
-|   +0         |   present (1) or padding (0)                         |                           |
-|   +1:+3      |   relative position p_j - p_i                        | / pos_scale               |
-|   +3:+5      |   relative velocity v_j - v_i                        | / vel_scale               |
-|   +5         |   gap to contact, |p_j - p_i| - 2 r0                 | / pos_scale               |
-
-Others are sorted by distance (nearest first), so the features do not depend on how the agents
-are numbered. With fewer than K others the missing slots are padding (present 0, zeros, and the
-gap of an agent across the arena, 2 R0 - 2 r0). The fine goal and velocity terms give the
-policy resolution at the scale of the convergence tolerance (0.1) without blowing up far away.
-No agent sees another agent's goal or nominal control.
-
-Action: a normalized ``a_i`` in [-1, 1]^2; the nominal acceleration is
-``u_0i = accel_scale * clip(a_i, -1, 1)``.
+The adapter only: model files, loading (torch and SB3 imported on first use) and
+:class:`RLNominal`. The observation and action interface is :mod:`cbf_marl.rl.features`;
+training lives in :mod:`cbf_marl.rl.training`, which this module never imports.
 
 Usage::
 
@@ -40,12 +13,9 @@ Usage::
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import math
 import os
 import zipfile
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -54,6 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbf_marl.params import ArenaParams
+from cbf_marl.rl.algos import ALGOS
+from cbf_marl.rl.features import RLSpec, actions_to_accel, rl_features
 
 FloatArray = NDArray[np.float64]
 
@@ -69,132 +41,6 @@ CONFIG_FILE = "train_config.json"
 SPEC_ATTR = "cbf_marl_spec"
 
 _RL_EXTRA_HINT = "the learned nominal needs the rl extra: pip install -e '.[rl]'"
-
-
-@dataclass(frozen=True)
-class RLSpec:
-    """The observation and action interface of a shared policy (module docstring).
-
-    Attributes:
-        k_neighbors: K, how many nearest other agents the policy observes.
-        pos_scale: positions and distances are divided by this (m).
-        vel_scale: velocities are divided by this (m/s).
-        fine_pos: length scale of the fine goal-offset feature (m).
-        fine_vel: speed scale of the fine velocity feature (m/s).
-        accel_scale: nominal acceleration of a unit action (m/s^2), per component.
-        clip: every feature is clipped to [-clip, clip].
-    """
-
-    k_neighbors: int = 4
-    pos_scale: float = 10.0
-    vel_scale: float = 5.0
-    fine_pos: float = 0.1
-    fine_vel: float = 0.1
-    accel_scale: float = 5.0
-    clip: float = 10.0
-
-    def __post_init__(self) -> None:
-        k = self.k_neighbors
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-            raise ValueError(f"k_neighbors must be an integer >= 0, got {k!r}")
-        for f in dataclasses.fields(self):
-            if f.name == "k_neighbors":
-                continue
-            x = getattr(self, f.name)
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-                raise ValueError(f"{f.name} must be a finite number, got {x!r}")
-            if x <= 0:
-                raise ValueError(f"{f.name} must be > 0, got {x!r}")
-
-    @property
-    def dim(self) -> int:
-        """Observation size per agent, 13 + 6 K."""
-        return OWN_DIM + NEIGHBOR_DIM * self.k_neighbors
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> RLSpec:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown RLSpec fields {unknown}")
-        return cls(**d)
-
-
-#: features of the agent itself, and per observed neighbour (module docstring)
-OWN_DIM = 13
-NEIGHBOR_DIM = 6
-
-
-def rl_features(
-    p: FloatArray,
-    v: FloatArray,
-    goals: FloatArray,
-    a_prev: FloatArray,
-    params: ArenaParams,
-    spec: RLSpec | None = None,
-) -> NDArray[np.float32]:
-    """Every agent's observation for the shared policy (module docstring), shape (N, spec.dim).
-
-    Args:
-        p, v: positions and velocities, shape (N, 2).
-        goals: goal positions, shape (N, 2).
-        a_prev: accelerations applied at the previous sample, shape (N, 2).
-        params: the arena (``agent_radius``, ``arena_radius``).
-        spec: the interface (default :class:`RLSpec()`).
-    """
-    spec = spec or RLSpec()
-    p = np.asarray(p, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
-    n = p.shape[0]
-    K = spec.k_neighbors
-    ips, ivs = 1.0 / spec.pos_scale, 1.0 / spec.vel_scale
-    e = np.asarray(goals, dtype=np.float64) - p
-    e_norm = np.sqrt(np.einsum("ij,ij->i", e, e))[:, None]
-    v_norm = np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
-    p_norm = np.sqrt(np.einsum("ij,ij->i", p, p))[:, None]
-    parts = [
-        e * ips,
-        e / (spec.fine_pos + e_norm),
-        v * ivs,
-        v / (spec.fine_vel + v_norm),
-        p * ips,
-        (params.wall_radius - p_norm) * ips,
-        np.asarray(a_prev, dtype=np.float64) * (1.0 / spec.accel_scale),
-    ]
-    m = min(K, n - 1)
-    contact = 2.0 * params.agent_radius
-    if m > 0:
-        D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
-        dist = np.sqrt(np.einsum("ijk,ijk->ij", D, D))
-        ranked = dist + np.diag(np.full(n, np.inf))  # never oneself
-        order = np.argsort(ranked, axis=1, kind="stable")[:, :m]  # nearest first
-        rows = np.arange(n)[:, None]
-        # per pair (present, p_j - p_i, v_j - v_i, gap), gathered in distance order
-        pair = np.concatenate(
-            [
-                np.ones((n, m, 1)),
-                D[rows, order] * ips,
-                (v[order] - v[:, None, :]) * ivs,
-                ((dist[rows, order] - contact) * ips)[:, :, None],
-            ],
-            axis=2,
-        )
-        parts.append(pair.reshape(n, m * NEIGHBOR_DIM))
-    if K > m:  # padding: an absent agent, as far as two agents can be inside the arena
-        pad = np.zeros((K - m, NEIGHBOR_DIM))
-        pad[:, 5] = (2.0 * params.arena_radius - contact) * ips
-        parts.append(np.broadcast_to(pad.reshape(1, -1), (n, (K - m) * NEIGHBOR_DIM)))
-    out = np.concatenate(parts, axis=1)
-    np.clip(out, -spec.clip, spec.clip, out=out)
-    return out.astype(np.float32)
-
-
-def actions_to_accel(actions: NDArray[Any], spec: RLSpec) -> FloatArray:
-    """Normalized actions (N, 2) -> nominal accelerations ``accel_scale * clip(a, -1, 1)``."""
-    return spec.accel_scale * np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
 
 
 # ----- model files -----------------------------------------------------------------------------
@@ -266,17 +112,15 @@ def load_policy(model_path: str | os.PathLike[str]) -> tuple[Any, RLSpec]:
     if hit is not None:
         return hit
     spec = read_spec(path)
-    try:
+    try:  # the optional rl extra
         import torch
-
-        from cbf_marl.training import ALGOS
     except ImportError as exc:
         raise ImportError(f"{_RL_EXTRA_HINT} ({exc})") from None
     torch.set_num_threads(1)
     algo = _algo_name(path)
     if algo not in ALGOS:
         raise ValueError(f"{path}: unknown algorithm {algo!r}; known: {', '.join(ALGOS)}")
-    model = ALGOS[algo].cls.load(str(path), device="cpu")
+    model = ALGOS[algo].load_class().load(str(path), device="cpu")
     policy = model.policy
     policy.set_training_mode(False)
     if policy.observation_space.shape != (spec.dim,):
@@ -310,7 +154,7 @@ class RLNominal:
         self.spec = read_spec(self.path)
         self.goals: FloatArray | None = None
         self._policy: Any = None
-        try:  # fail now, not in the first trial step, when the extra is missing
+        try:  # the optional rl extra: fail now, not in the first trial step, when it is missing
             import stable_baselines3  # noqa: F401
             import torch  # noqa: F401
         except ImportError as exc:
@@ -342,7 +186,7 @@ class RLNominal:
 
 def predict_deterministic(policy: Any, obs: NDArray[np.float32]) -> NDArray[np.float32]:
     """The policy's deterministic actions for a batch of observations (B, D) -> (B, 2)."""
-    import torch
+    import torch  # the optional rl extra
 
     with torch.no_grad():
         obs_t = torch.from_numpy(obs)
@@ -357,8 +201,8 @@ def predict_deterministic(policy: Any, obs: NDArray[np.float32]) -> NDArray[np.f
 
 
 def _is_gaussian_actor_critic(policy: Any) -> bool:
-    from stable_baselines3.common.distributions import DiagGaussianDistribution
-    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.distributions import DiagGaussianDistribution  # the rl extra
+    from stable_baselines3.common.policies import ActorCriticPolicy  # the rl extra
 
     return isinstance(policy, ActorCriticPolicy) and isinstance(
         policy.action_dist, DiagGaussianDistribution

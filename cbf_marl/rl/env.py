@@ -5,7 +5,7 @@ in the loop.
 (itself over :class:`cbf_marl.envs.arena.ArenaEnv`). Every agent has the same spaces, so one
 policy can drive all of them (parameter sharing):
 
-* observation: :func:`cbf_marl.policies.rl.rl_features` (goal-relative, the K nearest others
+* observation: :func:`cbf_marl.rl.features.rl_features` (goal-relative, the K nearest others
   sorted by distance, wall distance), ``Box(-clip, clip, (13 + 6 K,), float32)``;
 * action: a normalized ``a_i`` in ``Box(-1, 1, (2,), float32)``; the nominal acceleration is
   ``accel_scale * clip(a_i, -1, 1)``. The shield filters the nominal with the chosen CBF policy
@@ -56,7 +56,7 @@ from pettingzoo import ParallelEnv
 
 from cbf_marl.envs.arena import ArenaEnv
 from cbf_marl.params import ArenaParams
-from cbf_marl.policies.rl import RLSpec, actions_to_accel, rl_features
+from cbf_marl.rl.features import RLSpec, actions_to_accel, rl_features
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import SafetyShield
 

@@ -1,6 +1,6 @@
 """Trial outcomes beyond the paper's tables: gridlock, per-agent liveness, h_min by pair type.
 
-Per trial (from a recorded :class:`~cbf_marl.montecarlo.TrialResult`,
+Per trial (from a recorded :class:`~cbf_marl.montecarlo.trial.TrialResult`,
 :func:`trajectory_extras`):
 
 * ``pair_h_min``: per pair i < j (``barriers.pair_index`` order), min over time of
@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from cbf_marl.barriers import pair_index
 from cbf_marl.metrics import GRIDLOCK_SPEED
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.spec import assignment_of
 from cbf_marl.scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -113,15 +114,6 @@ def trajectory_extras(
         "final_speed": [float(x) for x in np.linalg.norm(v[-1], axis=1)],
         "final_dist": [float(x) for x in np.linalg.norm(p[-1] - goals, axis=1)],
     }
-
-
-def assignment_of(policy: str, n_agents: int) -> list[str]:
-    """Per-agent policy of a table row: a mix spec (``"pcca:4,none:1"``) or one policy for all."""
-    from cbf_marl.policies.mixed import parse_mix
-
-    if ":" in policy or "," in policy:
-        return parse_mix(policy)
-    return [policy] * n_agents
 
 
 def classify(

@@ -24,46 +24,28 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+import cbf_marl
+from cbf_marl.montecarlo.report import atomic_write_text
+from cbf_marl.montecarlo.trial import RESULT_FIELDS
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.rl import resolve_model_path
 from cbf_marl.scenarios import Scenario
 
-#: bump when the layout of a cache entry changes (2: per-pair minima and final speeds)
-CACHE_FORMAT = 2
+#: bump when the layout of a cache entry changes (2: per-pair minima and final speeds;
+#: 3: h_min_after_start)
+CACHE_FORMAT = 3
 
 #: the candidate source files of the code version (relative to the package directory)
-RESULT_MODULE_GLOBS: tuple[str, ...] = ("*.py", "policies/*.py")
+RESULT_MODULE_GLOBS: tuple[str, ...] = ("*.py", "policies/*.py", "montecarlo/*.py", "rl/*.py")
 
 #: modules the trial results are computed by: their module-level imports are followed
-RESULT_ROOTS: tuple[str, ...] = ("cbf_marl.experiment",)
-
-#: fields every cached trial result carries (TrialResult.summary() plus per-agent lists)
-RESULT_FIELDS: tuple[str, ...] = (
-    "converge_time",
-    "h_min",
-    "infeasible",
-    "steps",
-    "n_infeasible_steps",
-    "n_least_infeasible",
-    "collided",
-    "n_clipped",
-    "max_accel_used",
-    "max_wall_slack",
-    "infeasible_per_agent",
-    "time_to_goal",
-    "path_length",
-    "pair_h_min",
-    "final_speed",
-    "final_dist",
-)
-
+RESULT_ROOTS: tuple[str, ...] = ("cbf_marl.montecarlo.tables",)
 
 # ----- code version and keys ------------------------------------------------------------------
 def _module_level_imports(tree: ast.Module) -> set[str]:
@@ -92,8 +74,6 @@ def result_sources() -> list[Path]:
     scenarios, ...). Modules only imported lazily by other commands (training, plotting, the
     CLI) do not change the numbers and so do not invalidate the cache.
     """
-    import cbf_marl
-
     root = Path(cbf_marl.__file__).resolve().parent
     allowed = {f.resolve() for pattern in RESULT_MODULE_GLOBS for f in root.glob(pattern)}
 
@@ -128,10 +108,8 @@ def code_version() -> str:
     """``__version__`` + sha256 (first 16 hex digits) of :func:`result_sources`, as on disk now.
 
     Not cached: a long-lived process (a notebook, a reused worker) may have loaded older code
-    than what is on disk; :mod:`cbf_marl.experiment` compares the two.
+    than what is on disk; :mod:`cbf_marl.montecarlo.tables` compares the two.
     """
-    import cbf_marl
-
     root = Path(cbf_marl.__file__).resolve().parent
     h = hashlib.sha256()
     for f in result_sources():
@@ -153,8 +131,6 @@ def nominal_fingerprint(nominal: str) -> str:
         raise ValueError(f"nominal must be a spec string ('lqr' or 'rl:PATH'), got {nominal!r}")
     if not nominal.startswith("rl:"):
         return nominal
-    from cbf_marl.policies.rl import resolve_model_path  # "shipped", a zip or a train dir
-
     path = resolve_model_path(nominal[3:])
     h = hashlib.sha256(path.read_bytes())
     config = path.with_name("train_config.json")
@@ -193,39 +169,6 @@ def trial_key(
     }
     blob = json.dumps(payload, sort_keys=True, default=repr).encode()
     return hashlib.sha256(blob).hexdigest()
-
-
-# ----- atomic files ---------------------------------------------------------------------------
-def _file_mode() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
-#: permissions of the files we write (mkstemp would leave them 0600)
-_FILE_MODE = _file_mode()
-
-
-def atomic_write_text(path: str | Path, text: str, fsync: bool = True) -> Path:
-    """Write ``text`` to ``path`` atomically: a temp file in the same directory, then replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.chmod(tmp, _FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
 
 
 # ----- the cache ------------------------------------------------------------------------------

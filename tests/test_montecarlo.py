@@ -14,18 +14,13 @@ from pathlib import Path
 
 import pytest
 
-import cbf_marl.experiment as experiment
-from cbf_marl.cache import TrialCache, atomic_write_text, code_version, trial_key
+import cbf_marl.montecarlo.tables as tables
 from cbf_marl.cli import main
-from cbf_marl.experiment import (
-    TABLE_CSV_COLUMNS,
-    TRIAL_CSV_COLUMNS,
-    TableConfig,
-    make_batches,
-    margin_from_h_min,
-    summarize,
-)
-from cbf_marl.montecarlo import run_trial
+from cbf_marl.montecarlo import TableConfig, run_trial
+from cbf_marl.montecarlo.cache import TrialCache, code_version, trial_key
+from cbf_marl.montecarlo.parallel import make_batches, parallel_map
+from cbf_marl.montecarlo.report import TABLE_CSV_COLUMNS, TRIAL_CSV_COLUMNS, atomic_write_text
+from cbf_marl.montecarlo.tables import margin_from_h_min, summarize
 from cbf_marl.paper import PAPER_TABLE_I, PAPER_TABLE_II
 from cbf_marl.params import ArenaParams, parse_param_overrides
 from cbf_marl.policies import POLICIES
@@ -140,7 +135,7 @@ def test_jobs_do_not_change_numbers(reference, tmp_path):
 def test_rerun_reuses_everything(reference, copy_of, monkeypatch):
     run = copy_of(reference)
     counter = CountingRunTrial()
-    monkeypatch.setattr(experiment, "run_trial", counter)
+    monkeypatch.setattr(tables, "run_trial", counter)
     assert table_cli(run) == 0
     assert counter.calls == 0
     assert read_outputs(run) == read_outputs(reference)
@@ -153,7 +148,7 @@ def test_resume_after_deleting_entries(reference, copy_of, monkeypatch):
     for t, p, k in gone:
         cache.path(t, p, k).unlink()
     counter = CountingRunTrial()
-    monkeypatch.setattr(experiment, "run_trial", counter)
+    monkeypatch.setattr(tables, "run_trial", counter)
     assert table_cli(run) == 0
     assert counter.calls == len(gone)
     assert read_outputs(run) == read_outputs(reference)
@@ -162,12 +157,12 @@ def test_resume_after_deleting_entries(reference, copy_of, monkeypatch):
 def test_resume_after_crash_mid_run(reference, tmp_path, monkeypatch):
     run = tmp_path / "crash"
     crashing = CountingRunTrial(fail_after=5, exc=KeyboardInterrupt)
-    monkeypatch.setattr(experiment, "run_trial", crashing)
+    monkeypatch.setattr(tables, "run_trial", crashing)
     assert table_cli(run) == 130  # interrupted
     assert not (run / "tables.json").exists()  # no half result published
     assert len(list((run / "cache").rglob("*.json"))) == 5  # finished trials kept
     counter = CountingRunTrial()
-    monkeypatch.setattr(experiment, "run_trial", counter)
+    monkeypatch.setattr(tables, "run_trial", counter)
     assert table_cli(run) == 0
     assert counter.calls == N_TRIALS_TOTAL - 5
     assert read_outputs(run) == read_outputs(reference)
@@ -184,7 +179,7 @@ def test_corrupt_entries_are_recomputed(reference, copy_of, monkeypatch):
     del entry["result"]["h_min"]
     q.write_text(json.dumps(entry))
     counter = CountingRunTrial()
-    monkeypatch.setattr(experiment, "run_trial", counter)
+    monkeypatch.setattr(tables, "run_trial", counter)
     with pytest.warns(RuntimeWarning, match="corrupt"):
         assert table_cli(run) == 0
     assert counter.calls == 3
@@ -200,7 +195,7 @@ def test_mismatched_entries_are_not_reused(reference, copy_of, monkeypatch):
     entry["result"]["h_min"] = 123.0  # a wrong value that must not leak into the tables
     q.write_text(json.dumps(entry))
     counter = CountingRunTrial()
-    monkeypatch.setattr(experiment, "run_trial", counter)
+    monkeypatch.setattr(tables, "run_trial", counter)
     with pytest.warns(RuntimeWarning, match="do not match"):
         assert table_cli(run) == 0
     assert counter.calls == 1
@@ -210,7 +205,7 @@ def test_mismatched_entries_are_not_reused(reference, copy_of, monkeypatch):
 def test_changed_parameters_recompute_everything(reference, copy_of, monkeypatch):
     run = copy_of(reference)
     counter = CountingRunTrial()
-    monkeypatch.setattr(experiment, "run_trial", counter)
+    monkeypatch.setattr(tables, "run_trial", counter)
     with pytest.warns(RuntimeWarning, match="do not match"):
         assert main(["table", *BASE[:-3], "--horizon", "13", "--no-progress", "--jobs", "1",
                      "--out", str(run)]) == 0
@@ -221,7 +216,7 @@ def test_changed_parameters_recompute_everything(reference, copy_of, monkeypatch
 def test_param_flag_changes_the_gain_and_recomputes(reference, copy_of, monkeypatch):
     run = copy_of(reference)
     counter = CountingRunTrial()
-    monkeypatch.setattr(experiment, "run_trial", counter)
+    monkeypatch.setattr(tables, "run_trial", counter)
     with pytest.warns(RuntimeWarning, match="do not match"):
         assert table_cli(run, "--param", "lqr_q=5", "--param", "max_accel=30") == 0
     assert counter.calls == N_TRIALS_TOTAL  # in the cache key: nothing reused
@@ -266,7 +261,7 @@ def test_atomic_write_keeps_the_old_file_on_failure(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr("cbf_marl.cache.os.replace", boom)
+    monkeypatch.setattr("cbf_marl.montecarlo.report.os.replace", boom)
     with pytest.raises(OSError):
         atomic_write_text(target, "half")
     assert target.read_text() == "good\n"
@@ -350,12 +345,12 @@ def test_missing_dist_extra_names_the_extra(tmp_path, capsys):
 
 
 def test_code_version_covers_the_trial_code_only():
-    from cbf_marl.cache import result_sources
+    from cbf_marl.montecarlo.cache import result_sources
 
     names = {p.relative_to(p.parents[1] if p.parent.name == "policies" else p.parent).as_posix()
              for p in result_sources()}
-    for must in ("montecarlo.py", "params.py", "scenarios.py", "qp.py", "barriers.py",
-                 "experiment.py", "policies/pcca.py", "policies/base.py"):
+    for must in ("trial.py", "params.py", "scenarios.py", "qp.py", "barriers.py",
+                 "tables.py", "policies/pcca.py", "policies/base.py"):
         assert must in names
     for never in ("cli.py", "plotting.py"):
         assert never not in names
@@ -369,17 +364,15 @@ def test_backends_without_result_generators_fall_back_to_rounds():
     """Ray's joblib backend cannot stream results; multiprocessing has the same limitation."""
     import joblib
 
-    from cbf_marl.experiment import _parallel_map
-
     batches = [[k, k + 1] for k in range(0, 20, 2)]
     with joblib.parallel_config(backend="multiprocessing", n_jobs=2):
-        out = list(_parallel_map(_square_all, batches, 2))
+        out = list(parallel_map(_square_all, batches, 2))
     assert sorted(x for b in out for x in b) == [k * k for k in range(20)]
 
 
 def test_stale_loaded_code_is_refused(tmp_path, monkeypatch, capsys):
     """A process whose loaded code differs from the source on disk must not fill the cache."""
-    monkeypatch.setattr(experiment, "LOADED_CODE_VERSION", "0.0.0+stale")
+    monkeypatch.setattr(tables, "LOADED_CODE_VERSION", "0.0.0+stale")
     assert table_cli(tmp_path / "stale") == 2
     err = capsys.readouterr().err
     assert "source on disk" in err and len(err.strip().splitlines()) == 1

@@ -25,7 +25,6 @@ import csv
 import dataclasses
 import json
 import logging
-import math
 import platform
 import sys
 import time
@@ -34,18 +33,34 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium
+import matplotlib
 import numpy as np
+import pettingzoo
 import stable_baselines3
+import supersuit
 import torch
-from stable_baselines3 import PPO
-from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
-from cbf_marl.envs.shared_policy import DEFAULT_MAX_CYCLES, SharedPolicyEnv
+import cbf_marl
+from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import EXTRA_FILTERS, POLICIES
-from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR, RLSpec
+from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR, RLNominal
+from cbf_marl.rl.algos import ALGOS
+from cbf_marl.rl.callbacks import (
+    CURVE_COLUMNS,
+    CURVE_FILE,
+    CURVE_PLOT,
+    CurveCallback,
+    TqdmCallback,
+    rich_available,
+)
+from cbf_marl.rl.env import DEFAULT_MAX_CYCLES, SharedPolicyEnv
+from cbf_marl.rl.features import RLSpec
+from cbf_marl.rl.vec_env import SuperSuitVecEnv
+from cbf_marl.scenarios import sample_trials
 
 logger = logging.getLogger(__name__)
 
@@ -67,50 +82,6 @@ DEFAULT_REWARDS: dict[str, float] = {
     "reward_intervention": -0.1,
     "reward_proximity": -0.1,
 }
-
-CURVE_FILE = "training_curve.csv"
-CURVE_PLOT = "training_curve.png"
-CURVE_COLUMNS = (
-    "timesteps",
-    "episodes",
-    "return_mean",
-    "return_std",
-    "length_mean",
-    "success_rate",
-    "collision_rate",
-    "infeasible_rate",
-    "h_min_mean",
-)
-
-
-@dataclass(frozen=True)
-class AlgoSpec:
-    """An SB3 algorithm and its default hyperparameters (keyword arguments of the class)."""
-
-    cls: type[BaseAlgorithm]
-    hyperparameters: dict[str, Any]
-
-
-#: algorithms of ``cbf-marl train --algo``; adding one is one line
-ALGOS: dict[str, AlgoSpec] = {
-    "ppo": AlgoSpec(
-        PPO,
-        {
-            "n_steps": 128,  # per vector slot: 8 arenas x 5 agents x 128 = 5120 per rollout
-            "batch_size": 512,
-            "n_epochs": 10,
-            "learning_rate": 3e-4,
-            "gamma": 0.99,  # 100 steps = 5 s of look-ahead
-            "gae_lambda": 0.95,
-            "clip_range": 0.2,
-            "ent_coef": 0.0,
-            "vf_coef": 0.5,
-            "max_grad_norm": 0.5,
-            "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -0.5},
-        },
-    ),
-}
-
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -195,86 +166,6 @@ class TrainConfig:
         return d
 
 
-# ----- the vector env --------------------------------------------------------------------------
-class SuperSuitVecEnv(VecEnv):
-    """An SB3 VecEnv over SuperSuit's gymnasium vector env of PettingZoo agents.
-
-    SuperSuit's own SB3 wrapper drops the seed and reports ``done = terminated or truncated``
-    without ``TimeLimit.truncated``, so SB3 would treat the 20 s horizon as a terminal state.
-    Here, for every finished slot, ``infos[i]["TimeLimit.truncated"]`` is True exactly when
-    truncation (not termination) ended the episode, and ``infos[i]["terminal_observation"]``
-    (set by SuperSuit) holds the last observation, which SB3 bootstraps from. ``seed(s)`` takes
-    effect at the next ``reset`` (arena k then gets ``s + k``).
-
-    Args:
-        venv: ``concat_vec_envs_v1(pettingzoo_env_to_vec_env_v1(env), n, base_class="gymnasium")``.
-        n_agents: agents per arena (consecutive slots belong to one arena).
-    """
-
-    def __init__(self, venv: Any, n_agents: int) -> None:
-        self.venv = venv
-        self.n_agents = n_agents
-        self._actions: np.ndarray | None = None
-        super().__init__(venv.num_envs, venv.observation_space, venv.action_space)
-
-    # the PettingZoo env behind each slot
-    def _par_env(self, i: int) -> Any:
-        return self.venv.vec_envs[i // self.n_agents].par_env
-
-    def _indices(self, indices: Any) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, int):
-            return [indices]
-        return list(indices)
-
-    def reset(self) -> np.ndarray:
-        seed, options = self._seeds[0], self._options[0] or None
-        obs, infos = self.venv.reset(seed=seed, options=options)
-        self._reset_seeds()
-        self._reset_options()
-        self.reset_infos = list(infos)
-        return obs
-
-    def step_async(self, actions: np.ndarray) -> None:
-        self._actions = actions
-
-    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
-        obs, rewards, terms, truncs, infos = self.venv.step(self._actions)
-        terms = np.asarray(terms, dtype=bool)
-        truncs = np.asarray(truncs, dtype=bool)
-        dones = terms | truncs
-        infos = list(infos)
-        for i in np.flatnonzero(dones):
-            info = dict(infos[i])
-            if "terminal_observation" not in info:  # pragma: no cover - SuperSuit sets it
-                raise RuntimeError("the vector env did not report a terminal_observation")
-            info["TimeLimit.truncated"] = bool(truncs[i] and not terms[i])
-            infos[i] = info
-        return obs, np.asarray(rewards, dtype=np.float32), dones, infos
-
-    def close(self) -> None:
-        self.venv.close()
-
-    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        if attr_name == "render_mode":
-            return [self.venv.render_mode for _ in self._indices(indices)]
-        return [getattr(self._par_env(i), attr_name) for i in self._indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-        for i in self._indices(indices):
-            setattr(self._par_env(i), attr_name, value)
-
-    def env_method(self, method_name: str, *args: Any, indices: Any = None, **kw: Any) -> list:
-        return [getattr(self._par_env(i), method_name)(*args, **kw) for i in self._indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-        return [False for _ in self._indices(indices)]
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        return [self._par_env(i).render() for i in range(0, self.num_envs, self.n_agents)]
-
-
 def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPolicyEnv:
     """One training arena of ``config`` (PettingZoo ParallelEnv)."""
     return SharedPolicyEnv(
@@ -289,130 +180,15 @@ def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPo
 
 def make_vec_env(config: TrainConfig, monitor: bool = True) -> VecEnv:
     """``config.n_envs`` arenas as one SB3 VecEnv with ``n_envs * n_agents`` slots."""
-    import supersuit as ss
-
-    vec = ss.pettingzoo_env_to_vec_env_v1(make_env(config))
-    vec = ss.concat_vec_envs_v1(vec, config.n_envs, num_cpus=0, base_class="gymnasium")
+    vec = supersuit.pettingzoo_env_to_vec_env_v1(make_env(config))
+    vec = supersuit.concat_vec_envs_v1(vec, config.n_envs, num_cpus=0, base_class="gymnasium")
     venv: VecEnv = SuperSuitVecEnv(vec, config.n_agents)
     return VecMonitor(venv) if monitor else venv
-
-
-# ----- callbacks -------------------------------------------------------------------------------
-class CurveCallback(BaseCallback):
-    """Records every finished arena episode; one curve row per rollout (:data:`CURVE_COLUMNS`).
-
-    A row summarises the last ``window`` finished episodes (a rollout of 8 arenas x 128 steps
-    ends only 2-3 episodes of 400 steps); ``episodes`` is the number finished so far. An
-    episode's return is the mean over its agents of their undiscounted returns. With
-    ``csv_path``, every row is appended to that CSV as soon as it exists (to watch a long run).
-    """
-
-    def __init__(self, n_agents: int, csv_path: Path | None = None, window: int = 32) -> None:
-        super().__init__()
-        self.n_agents = n_agents
-        self.csv_path = csv_path
-        self.window = window
-        self.rows: list[dict[str, float]] = []
-        self.episodes: list[dict[str, float]] = []
-        self._new = 0
-
-    def _on_training_start(self) -> None:
-        if self.csv_path is not None:
-            with self.csv_path.open("w", newline="") as fh:
-                csv.writer(fh).writerow(CURVE_COLUMNS)
-
-    def _on_step(self) -> bool:
-        infos = self.locals["infos"]
-        dones = self.locals["dones"]
-        n = self.n_agents
-        for k in range(0, len(dones), n):
-            if not dones[k]:
-                continue
-            group = infos[k : k + n]
-            ep = {
-                "timesteps": float(self.num_timesteps),
-                "return": float(np.mean([g["episode"]["r"] for g in group])),
-                "length": float(group[0]["episode"]["l"]),
-                "converged": float(not group[0]["TimeLimit.truncated"]),
-                "collided": float(any(g.get("collided", False) for g in group)),
-                "infeasible": float(any(g.get("filter_n_infeasible", 0) > 0 for g in group)),
-                "h_min": float(min(g.get("h_min", math.inf) for g in group)),
-            }
-            self.episodes.append(ep)
-            self._new += 1
-        return True
-
-    def _on_rollout_end(self) -> None:
-        if not self._new:
-            return
-        self._new = 0
-        w = self.episodes[-self.window :]
-        ret = np.array([e["return"] for e in w])
-        self.rows.append(
-            {
-                "timesteps": self.num_timesteps,
-                "episodes": len(self.episodes),
-                "return_mean": float(ret.mean()),
-                "return_std": float(ret.std()),
-                "length_mean": float(np.mean([e["length"] for e in w])),
-                "success_rate": float(np.mean([e["converged"] for e in w])),
-                "collision_rate": float(np.mean([e["collided"] for e in w])),
-                "infeasible_rate": float(np.mean([e["infeasible"] for e in w])),
-                "h_min_mean": float(np.mean([e["h_min"] for e in w])),
-            }
-        )
-        r = self.rows[-1]
-        if self.csv_path is not None:
-            with self.csv_path.open("a", newline="") as fh:
-                csv.writer(fh).writerow([r[k] for k in CURVE_COLUMNS])
-        logger.info(
-            "%d timesteps: return %.2f, success %.2f, collisions %.2f",
-            r["timesteps"],
-            r["return_mean"],
-            r["success_rate"],
-            r["collision_rate"],
-        )
-
-
-class TqdmCallback(BaseCallback):
-    """A tqdm progress bar over timesteps (SB3's own needs ``rich``)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.bar: Any = None
-
-    def _on_training_start(self) -> None:
-        from tqdm.auto import tqdm
-
-        total = self.locals["total_timesteps"] - self.model.num_timesteps
-        self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, disable=None)
-
-    def _on_step(self) -> bool:
-        self.bar.update(self.training_env.num_envs)
-        return True
-
-    def _on_training_end(self) -> None:
-        self.bar.close()
-
-
-def _rich_available() -> bool:
-    try:
-        import rich  # noqa: F401
-        import tqdm.rich  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 # ----- outputs ---------------------------------------------------------------------------------
 def versions() -> dict[str, str]:
     """Versions of everything a model depends on."""
-    import gymnasium
-    import pettingzoo
-    import supersuit
-
-    import cbf_marl
-
     return {
         "python": platform.python_version(),
         "platform": platform.platform(),
@@ -435,10 +211,8 @@ def write_curve(rows: Sequence[dict[str, float]], out_dir: Path) -> tuple[Path, 
         for r in rows:
             w.writerow({k: r[k] for k in CURVE_COLUMNS})
 
-    import matplotlib
-
     matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after choosing the Agg backend
 
     png_path = out_dir / CURVE_PLOT
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
@@ -472,10 +246,6 @@ def evaluate(
 ) -> dict[str, dict[str, Any]]:
     """Deterministic RL and LQR nominals under ``shield`` on ``sample_trials(n_trials, seed)``,
     over the paper's full horizon."""
-    from cbf_marl.montecarlo import run_trial
-    from cbf_marl.policies.rl import RLNominal
-    from cbf_marl.scenarios import sample_trials
-
     params = ArenaParams(n_agents=n_agents)
     trials = sample_trials(n_trials, seed, params)
     out: dict[str, dict[str, Any]] = {}
@@ -523,7 +293,7 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
     torch.set_num_threads(config.torch_threads)
     venv = make_vec_env(config)
     hp = fit_batch_size(config.algo_hyperparameters, venv.num_envs)
-    model = ALGOS[config.algo].cls(
+    model = ALGOS[config.algo].load_class()(
         "MlpPolicy",
         venv,
         seed=config.seed,  # seeds torch/numpy, the action space and (at reset) the arenas
@@ -534,7 +304,7 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
     setattr(model, SPEC_ATTR, config.spec.to_dict())  # saved in model.zip's data
     curve = CurveCallback(config.n_agents, out_dir / CURVE_FILE)
     callbacks: list[BaseCallback] = [curve]
-    rich = progress and _rich_available()
+    rich = progress and rich_available()
     if progress and not rich:
         callbacks.append(TqdmCallback())
     t0 = time.perf_counter()

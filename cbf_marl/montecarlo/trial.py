@@ -2,8 +2,11 @@
 
 ``run_trial`` is a lean array loop (no PettingZoo dicts) over the very same pieces the env uses:
 :func:`cbf_marl.dynamics.step`, the env's acceleration clipping, and
-:func:`cbf_marl.metrics.agents_converged`. ``tests/test_montecarlo.py`` checks that it produces
+:func:`cbf_marl.metrics.agents_converged`. ``tests/test_shield.py`` checks that it produces
 the same trajectory as stepping the env through the shield.
+
+``on_step`` sees every filter call (:class:`StepInfo`: the public state, the nominal controls,
+the filter's result and the wall time of the call) without wrapping the filter.
 
 Trial semantics: up to ``params.horizon`` seconds; converged when every agent is within
 ``goal_pos_tol`` of its goal with speed below ``goal_vel_tol``, and the trial stops there.
@@ -14,22 +17,70 @@ without obstacles).
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from cbf_marl.barriers import obstacle_h, pair_h
 from cbf_marl.dynamics import step as zoh_step
 from cbf_marl.metrics import agents_converged
+from cbf_marl.montecarlo.outcomes import trajectory_extras
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import SafetyFilter, make_policy
-from cbf_marl.policies.base import LEAST_INFEASIBLE, NOMINAL, PublicState
+from cbf_marl.policies.base import LEAST_INFEASIBLE, NOMINAL, FilterResult, PublicState
 from cbf_marl.policies.nominal import NominalController, make_nominal
 from cbf_marl.scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
+
+
+class StepInfo(NamedTuple):
+    """What ``run_trial(..., on_step=f)`` hands ``f`` after every filter call.
+
+    Attributes:
+        state: the public state the filter saw (``state.step`` is the sample index k).
+        u_nominal: every agent's nominal control u_0, shape (n_agents, 2).
+        result: the filter's output (before the env's acceleration clip).
+        filter: the filter itself (its agents' memory after this call).
+        seconds: wall time of the filter call.
+    """
+
+    state: PublicState
+    u_nominal: FloatArray
+    result: FilterResult
+    filter: SafetyFilter
+    seconds: float
+
+
+#: fields of a result dict (:func:`result_dict`; the cache stores these per trial)
+RESULT_FIELDS: tuple[str, ...] = (
+    "converge_time",
+    "h_min",
+    "infeasible",
+    "steps",
+    "n_infeasible_steps",
+    "n_least_infeasible",
+    "collided",
+    "n_clipped",
+    "max_accel_used",
+    "max_wall_slack",
+    "infeasible_per_agent",
+    "time_to_goal",
+    "path_length",
+    "h_min_after_start",
+    "pair_h_min",
+    "final_speed",
+    "final_dist",
+)
+
+
+#: the type of ``run_trial``'s ``on_step`` hook
+StepHook = Callable[[StepInfo], None]
 
 
 @dataclass
@@ -107,14 +158,12 @@ def clip_accel(u: FloatArray, max_accel: float) -> tuple[FloatArray, int]:
     return u, n
 
 
-def _single_threaded_blas():
+def _single_threaded_blas() -> threadpool_limits:
     """A context with BLAS limited to one thread.
 
     The per-sample linear algebra is tiny; idle OpenBLAS threads that spin after a call compete
     with the simulation for the cores (measured: about 2x slower wall time on 2 cores).
     """
-    from threadpoolctl import threadpool_limits
-
     return threadpool_limits(limits=1, user_api="blas")
 
 
@@ -125,6 +174,7 @@ def run_trial(
     nominal: str | NominalController = "lqr",
     record: bool = True,
     max_steps: int | None = None,
+    on_step: StepHook | None = None,
     **policy_options: Any,
 ) -> TrialResult:
     """Simulate one trial of ``policy`` on ``scenario``.
@@ -138,6 +188,8 @@ def run_trial(
         nominal: ``"lqr"``, ``"rl:PATH"`` (a trained SB3 model) or a NominalController.
         record: keep the trajectory (p, v, u).
         max_steps: stop after this many samples (default: the horizon, ``params.max_cycles``).
+        on_step: called with a :class:`StepInfo` after every filter call (diagnostics,
+            timing); it must not change the arrays it is given.
         **policy_options: passed to the policy, e.g. ``lowpass_tau=0.1``.
     """
     params = params or ArenaParams()
@@ -159,7 +211,7 @@ def run_trial(
         raise ValueError(f"max_steps must be >= 0, got {max_steps!r}")
 
     with _single_threaded_blas():
-        return _simulate(filt, nom, scenario, params, horizon, record)
+        return _simulate(filt, nom, scenario, params, horizon, record, on_step)
 
 
 def _simulate(
@@ -169,6 +221,7 @@ def _simulate(
     params: ArenaParams,
     horizon: int,
     record: bool,
+    on_step: StepHook | None = None,
 ) -> TrialResult:
     n = scenario.n_agents
     goals = scenario.goals
@@ -204,7 +257,13 @@ def _simulate(
         if k >= horizon:
             break
         u0 = nom(p, v, a_prev)
-        res = filt(PublicState(p, v, a_prev, k, obstacles), u0)
+        if on_step is None:
+            res = filt(PublicState(p, v, a_prev, k, obstacles), u0)
+        else:
+            state = PublicState(p, v, a_prev, k, obstacles)
+            t0 = time.perf_counter()
+            res = filt(state, u0)
+            on_step(StepInfo(state, u0, res, filt, time.perf_counter() - t0))
         st = res.status.max()
         if st >= LEAST_INFEASIBLE:
             n_li += int(np.count_nonzero(res.status >= LEAST_INFEASIBLE))
@@ -262,3 +321,35 @@ def _simulate(
         v=np.array(vs) if record else None,
         u=np.array(us).reshape(-1, n, 2) if record else None,
     )
+
+
+def result_dict(res: TrialResult, true_r_sq: float | None = None) -> dict[str, Any]:
+    """The cached fields (:data:`RESULT_FIELDS`) of a :class:`TrialResult`, as plain Python.
+
+    The trajectory (``record=True``) is reduced to per-pair minima of the barrier against
+    ``true_r_sq`` = (2 r0)^2 (default: the paper's r0) and final speeds and distances.
+    """
+    s = res.summary()
+    out = {
+        "converge_time": None if s["converge_time"] is None else float(s["converge_time"]),
+        "h_min": float(s["h_min"]),
+        "infeasible": bool(s["infeasible"]),
+        "steps": int(s["steps"]),
+        "n_infeasible_steps": int(s["n_infeasible_steps"]),
+        "n_least_infeasible": int(res.n_least_infeasible),
+        "collided": bool(s["collided"]),
+        "n_clipped": int(s["n_clipped"]),
+        "max_accel_used": float(s["max_accel_used"]),
+        "max_wall_slack": float(s["max_wall_slack"]),
+        "infeasible_per_agent": [int(x) for x in res.infeasible_per_agent],
+        "time_to_goal": [None if t is None else float(t) for t in res.time_to_goal],
+        "path_length": [float(x) for x in res.path_length],
+        "h_min_after_start": float(res.h_min_after_start),
+    }
+    if res.p is None or res.v is None or res.scenario is None:
+        raise ValueError("result_dict needs a recorded trial (run_trial(..., record=True))")
+    r_sq = ArenaParams().true_r_sq if true_r_sq is None else true_r_sq
+    out.update(trajectory_extras(res.p, res.v, res.scenario.goals, r_sq))
+    if tuple(out) != RESULT_FIELDS:  # pragma: no cover - a field added in one place only
+        raise RuntimeError("result_dict and RESULT_FIELDS disagree")
+    return out

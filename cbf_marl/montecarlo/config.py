@@ -1,0 +1,184 @@
+"""What a table run computes (:class:`TableConfig`) and what it produced (:class:`TablesRun`)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from cbf_marl.params import ArenaParams, scaled_params
+from cbf_marl.policies import POLICIES, Mixed, get_policy_class
+from cbf_marl.policies.spec import canonical_row, is_mix, option_accepted, parse_mix
+
+#: display names of the tables
+TABLE_NAMES = {1: "Table I", 2: "Table II"}
+
+
+@dataclass(frozen=True)
+class TableConfig:
+    """What a table run computes; everything here (and only this) determines the numbers.
+
+    Attributes:
+        trials: number of Monte Carlo trials (paper: 100).
+        seed: seed of :func:`cbf_marl.scenarios.sample_trials`.
+        policies: the rows, run in this order: registry keys (default: every registered policy)
+            and mixed populations (``"pcca:4,none:1"``, counts summing to ``n_agents``).
+        nominal: nominal controller spec, ``"lqr"`` or ``"rl:PATH"``.
+        n_agents: agents per trial (paper: 5).
+        tables: which tables to report, a subset of (1, 2); Table II implies Table I.
+        params: arena and controller parameters (``n_agents`` and ``barrier_margin`` are set
+            by the run).
+        policy_options: per policy, keyword options of its filter (e.g.
+            ``{"pcca_lpf": {"lowpass_tau": 0.1}}``).
+        max_steps: optional cap on the control steps per trial (default: the horizon).
+    """
+
+    trials: int = 100
+    seed: int = 0
+    policies: tuple[str, ...] = tuple(POLICIES)
+    nominal: str = "lqr"
+    n_agents: int = 5
+    tables: tuple[int, ...] = (1, 2)
+    params: ArenaParams = field(default_factory=ArenaParams)
+    policy_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    max_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
+            raise ValueError(f"trials must be a positive integer, got {self.trials!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if isinstance(self.n_agents, bool) or not isinstance(self.n_agents, int):
+            raise ValueError(f"n_agents must be an integer, got {self.n_agents!r}")
+        if self.n_agents < 1:
+            raise ValueError(f"n_agents must be >= 1, got {self.n_agents!r}")
+        policies = tuple(canonical_row(p) for p in self.policies)
+        if not policies:
+            raise ValueError("policies must name at least one policy")
+        for p in policies:
+            if is_mix(p):
+                Mixed(assignment=p)  # unknown or centralized policies: ValueError
+                if len(parse_mix(p)) != self.n_agents:
+                    raise ValueError(
+                        f"mix {p!r} assigns {len(parse_mix(p))} agents, but n_agents is "
+                        f"{self.n_agents}"
+                    )
+            else:
+                get_policy_class(p)  # ValueError listing the known policies
+        if len(set(policies)) != len(policies):
+            raise ValueError(f"policies must not repeat, got {', '.join(policies)}")
+        object.__setattr__(self, "policies", policies)
+        tables = tuple(sorted(set(self.tables)))
+        if not tables or any(t not in (1, 2) for t in tables):
+            raise ValueError(f"tables must be a non-empty subset of 1, 2; got {self.tables!r}")
+        object.__setattr__(self, "tables", tables)
+        opts = {canonical_row(p): dict(o) for p, o in self.policy_options.items()}
+        for p in opts:
+            if p not in policies:
+                raise ValueError(f"policy_options given for {p!r}, which is not run")
+        object.__setattr__(self, "policy_options", opts)
+        if self.max_steps is not None and self.max_steps < 0:
+            raise ValueError(f"max_steps must be >= 0, got {self.max_steps!r}")
+        if not isinstance(self.nominal, str):
+            raise ValueError(f"nominal must be a spec string, got {self.nominal!r}")
+
+    @property
+    def run_params(self) -> ArenaParams:
+        """``params`` with this run's number of agents and no margin."""
+        return replace(self.params, n_agents=self.n_agents, barrier_margin=0.0)
+
+    @property
+    def computed_tables(self) -> tuple[int, ...]:
+        """Tables that must be simulated: Table II needs Table I's h_min for its margins."""
+        return (1, 2) if 2 in self.tables else (1,)
+
+    def options(self, policy: str) -> dict[str, Any]:
+        return dict(self.policy_options.get(policy, {}))
+
+    def command(self) -> str:
+        """A ``cbf-marl table`` command line that reproduces these numbers."""
+        parts = ["cbf-marl table", f"--trials {self.trials}", f"--seed {self.seed}"]
+        plain = tuple(p for p in self.policies if not is_mix(p))
+        if plain:
+            parts.append("--policies " + ("all" if plain == tuple(POLICIES) else ",".join(plain)))
+        parts += [f"--mix {p}" for p in self.policies if is_mix(p)]
+        if self.nominal != "lqr":
+            parts.append(f"--nominal {self.nominal}")
+        parts.append(f"--n-agents {self.n_agents}")
+        parts.append("--tables " + ",".join(str(t) for t in self.tables))
+        # the CLI scales the arena with n_agents (scaled_params): name it only when it differs
+        base = scaled_params(self.n_agents)
+        prm = replace(self.params, n_agents=self.n_agents, barrier_margin=0.0)
+        if prm.arena_radius != base.arena_radius:
+            parts.append(f"--arena-radius {prm.arena_radius:g}")
+        if prm.horizon != base.horizon:
+            parts.append(f"--horizon {prm.horizon:g}")
+        extra = []
+        for f in dataclasses.fields(prm):  # every other ArenaParams field is a --param flag
+            if f.name not in ("horizon", "arena_radius", "n_agents", "barrier_margin"):
+                value = getattr(prm, f.name)
+                if value != getattr(base, f.name):
+                    parts.append(f"--param {f.name}={value!r}")
+        # options given alike to every row that takes them are --policy-option flags
+        flat: dict[str, Any] = {}
+        for o in self.policy_options.values():
+            flat.update(o)
+        uniform = all(
+            self.options(p) == {k: v for k, v in flat.items() if option_accepted(p, k)}
+            for p in self.policies
+        )
+        if flat and uniform:
+            parts += [f"--policy-option {k}={v!r}" for k, v in sorted(flat.items())]
+        elif flat:
+            extra.append("policy options (see tables.json)")
+        if self.max_steps is not None:
+            extra.append(f"max_steps={self.max_steps}")
+        cmd = " ".join(parts)
+        return cmd if not extra else f"{cmd}  # plus {', '.join(extra)} via the Python API"
+
+
+@dataclass
+class PolicyStats:
+    """Bookkeeping of one (table, policy): how many trials were reused or computed, and time."""
+
+    cached: int = 0
+    computed: int = 0
+    corrupt: int = 0
+    stale: int = 0
+    compute_seconds: float = 0.0
+    finished_at: float = 0.0
+
+
+@dataclass
+class TablesRun:
+    """Everything a table run produced (also written to the output directory).
+
+    Attributes:
+        config: the configuration.
+        rows: per table, per policy, the row (``TABLE_COLUMNS``).
+        margins: per policy, the Table II barrier margin m (0 for Table I).
+        records: one dict per (table, policy, trial) in ``TRIAL_CSV_COLUMNS`` order.
+        results: per (table, policy), the full per-trial results (``RESULT_FIELDS``).
+        stats: per (table, policy), cache and timing bookkeeping.
+        wall_seconds: per table, the wall time of its simulation phase.
+        n_workers: parallel workers used.
+        code_version: the code version the trials' cache keys were made with.
+        files: the output files written.
+        liveness, safety: per table, per row, the liveness.csv / safety.csv row.
+    """
+
+    config: TableConfig
+    rows: dict[int, dict[str, dict[str, Any]]]
+    margins: dict[str, float]
+    records: list[dict[str, Any]]
+    results: dict[tuple[int, str], list[dict[str, Any]]]
+    stats: dict[tuple[int, str], PolicyStats]
+    wall_seconds: dict[int, float]
+    n_workers: int
+    code_version: str = ""
+    files: list[Path] = field(default_factory=list)
+    liveness: dict[int, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    safety: dict[int, dict[str, dict[str, Any]]] = field(default_factory=dict)
+

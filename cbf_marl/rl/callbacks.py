@@ -1,0 +1,133 @@
+"""SB3 callbacks of training: the learning curve and a tqdm progress bar."""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+from tqdm.auto import tqdm
+
+logger = logging.getLogger(__name__)
+
+CURVE_FILE = "training_curve.csv"
+CURVE_PLOT = "training_curve.png"
+CURVE_COLUMNS = (
+    "timesteps",
+    "episodes",
+    "return_mean",
+    "return_std",
+    "length_mean",
+    "success_rate",
+    "collision_rate",
+    "infeasible_rate",
+    "h_min_mean",
+)
+
+
+class CurveCallback(BaseCallback):
+    """Records every finished arena episode; one curve row per rollout (:data:`CURVE_COLUMNS`).
+
+    A row summarises the last ``window`` finished episodes (a rollout of 8 arenas x 128 steps
+    ends only 2-3 episodes of 400 steps); ``episodes`` is the number finished so far. An
+    episode's return is the mean over its agents of their undiscounted returns. With
+    ``csv_path``, every row is appended to that CSV as soon as it exists (to watch a long run).
+    """
+
+    def __init__(self, n_agents: int, csv_path: Path | None = None, window: int = 32) -> None:
+        super().__init__()
+        self.n_agents = n_agents
+        self.csv_path = csv_path
+        self.window = window
+        self.rows: list[dict[str, float]] = []
+        self.episodes: list[dict[str, float]] = []
+        self._new = 0
+
+    def _on_training_start(self) -> None:
+        if self.csv_path is not None:
+            with self.csv_path.open("w", newline="") as fh:
+                csv.writer(fh).writerow(CURVE_COLUMNS)
+
+    def _on_step(self) -> bool:
+        infos = self.locals["infos"]
+        dones = self.locals["dones"]
+        n = self.n_agents
+        for k in range(0, len(dones), n):
+            if not dones[k]:
+                continue
+            group = infos[k : k + n]
+            ep = {
+                "timesteps": float(self.num_timesteps),
+                "return": float(np.mean([g["episode"]["r"] for g in group])),
+                "length": float(group[0]["episode"]["l"]),
+                "converged": float(not group[0]["TimeLimit.truncated"]),
+                "collided": float(any(g.get("collided", False) for g in group)),
+                "infeasible": float(any(g.get("filter_n_infeasible", 0) > 0 for g in group)),
+                "h_min": float(min(g.get("h_min", math.inf) for g in group)),
+            }
+            self.episodes.append(ep)
+            self._new += 1
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if not self._new:
+            return
+        self._new = 0
+        w = self.episodes[-self.window :]
+        ret = np.array([e["return"] for e in w])
+        self.rows.append(
+            {
+                "timesteps": self.num_timesteps,
+                "episodes": len(self.episodes),
+                "return_mean": float(ret.mean()),
+                "return_std": float(ret.std()),
+                "length_mean": float(np.mean([e["length"] for e in w])),
+                "success_rate": float(np.mean([e["converged"] for e in w])),
+                "collision_rate": float(np.mean([e["collided"] for e in w])),
+                "infeasible_rate": float(np.mean([e["infeasible"] for e in w])),
+                "h_min_mean": float(np.mean([e["h_min"] for e in w])),
+            }
+        )
+        r = self.rows[-1]
+        if self.csv_path is not None:
+            with self.csv_path.open("a", newline="") as fh:
+                csv.writer(fh).writerow([r[k] for k in CURVE_COLUMNS])
+        logger.info(
+            "%d timesteps: return %.2f, success %.2f, collisions %.2f",
+            r["timesteps"],
+            r["return_mean"],
+            r["success_rate"],
+            r["collision_rate"],
+        )
+
+
+class TqdmCallback(BaseCallback):
+    """A tqdm progress bar over timesteps (SB3's own needs ``rich``)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.bar: Any = None
+
+    def _on_training_start(self) -> None:
+        total = self.locals["total_timesteps"] - self.model.num_timesteps
+        self.bar = tqdm(total=total, unit="step", dynamic_ncols=True, disable=None)
+
+    def _on_step(self) -> bool:
+        self.bar.update(self.training_env.num_envs)
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
+def rich_available() -> bool:
+    try:  # optional: SB3's own progress bar needs rich
+        import rich  # noqa: F401
+        import tqdm.rich  # noqa: F401
+    except ImportError:
+        return False
+    return True
