@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from cbf_marl.barriers import obstacle_h
 from cbf_marl.params import ArenaParams
 
 FloatArray = NDArray[np.float64]
@@ -108,8 +109,6 @@ class Scenario:
                     f"(centre distance {dist:.3g} < 2 r0 = {d:g})"
                 )
             if self.n_obstacles:
-                from cbf_marl.barriers import obstacle_h
-
                 h = obstacle_h(pts, self.obstacles, params.agent_radius)  # type: ignore[arg-type]
                 if h.min() < 0.0:
                     a, k = np.unravel_index(int(np.argmin(h)), h.shape)
