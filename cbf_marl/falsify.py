@@ -358,7 +358,11 @@ def falsify(
     if replay:
         for f in out.worst:
             res = run_trial(
-                policy, Scenario(f.starts, f.goals), params, record=False, **(options or {})
+                policy,
+                Scenario(np.asarray(f.starts, dtype=float), np.asarray(f.goals, dtype=float)),
+                params,
+                record=False,
+                **(options or {}),
             )
             f.h_min_full, f.converge_time_full = float(res.h_min), res.converge_time
     out.wall_seconds = time.perf_counter() - t0

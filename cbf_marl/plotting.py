@@ -110,11 +110,12 @@ def fig1_snapshot(
     params = replace(params, n_agents=n_agents, barrier_margin=0.0)
     sc = sample_trials(trial + 1, seed, params, n_agents)[trial]
     res = run_trial(policy, sc, params, nominal=nominal, record=True)
-    k = int(round(at * (len(res.p) - 1)))
+    P = res.trajectory()[0]
+    k = int(round(at * (len(P) - 1)))
     fig = _new_figure((5.0, 5.0))
     ax = fig.add_subplot(111)
     draw_arena(
-        ax, params, res.p[k], sc.goals, sc.starts, trails=res.p[: k + 1], future=res.p[k:],
+        ax, params, P[k], sc.goals, sc.starts, trails=P[: k + 1], future=P[k:],
         title=f"{row_label(policy)}, trial {trial} (seed {seed}), t = {k * params.dt:.2f} s",
     )
     return fig
@@ -202,13 +203,14 @@ def _named_figure(
     params = replace(params, n_agents=sc.n_agents, barrier_margin=0.0)
     runs = {p: run_trial(p, sc, params, nominal=nominal, record=True) for p in (policy, *compare)}
     res = runs[policy]
-    h = _pair_h_traj(res.p, params.true_r_sq)  # (T, pairs)
+    P = res.trajectory()[0]
+    h = _pair_h_traj(P, params.true_r_sq)  # (T, pairs)
     k = int(np.argmin(h.min(axis=1)))
     fig = _new_figure((10.0, 4.6))
     ax = fig.add_subplot(121)
     verdict = "collision" if res.h_min < 0 else "closest approach"
     draw_arena(
-        ax, params, res.p[k], sc.goals, sc.starts, trails=res.p[: k + 1], future=res.p[k:],
+        ax, params, P[k], sc.goals, sc.starts, trails=P[: k + 1], future=P[k:],
         title=f"{row_label(policy)}: {verdict} at t = {k * params.dt:.2f} s "
         f"(h_min = {res.h_min:.2f})",
     )
@@ -216,11 +218,11 @@ def _named_figure(
         iu, ju = np.triu_indices(sc.n_agents, 1)
         pair = int(np.argmin(h[k]))
         for a in (iu[pair], ju[pair]):
-            ax.add_patch(Circle(tuple(res.p[k, a]), params.agent_radius, fill=False,
+            ax.add_patch(Circle(tuple(P[k, a]), params.agent_radius, fill=False,
                                 ec="red", lw=2.0, zorder=6))
     ax2 = fig.add_subplot(122)
     for p, r in runs.items():
-        hp = _pair_h_traj(r.p, params.true_r_sq).min(axis=1)
+        hp = _pair_h_traj(r.trajectory()[0], params.true_r_sq).min(axis=1)
         t = np.arange(len(hp)) * params.dt
         ax2.plot(t, hp, lw=1.6 if p == policy else 1.1, label=row_label(p))
     ax2.axhline(0.0, color="k", lw=0.8)
@@ -293,21 +295,20 @@ def worst_instant(
     """A trial of ``policy`` on ``scenario`` drawn at the sample of its smallest h (e.g. a
     scenario found by ``cbf-marl falsify``): paths so far solid, the rest dashed, the pair that
     comes closest ringed in red."""
-
-
     params = replace(params, n_agents=scenario.n_agents)
     res = run_trial(policy, scenario, params, nominal=nominal, record=True, max_steps=max_steps)
-    h = _pair_h_traj(res.p, params.true_r_sq)  # (T, P)
+    P = res.trajectory()[0]
+    h = _pair_h_traj(P, params.true_r_sq)  # (T, P)
     k, pair = np.unravel_index(int(np.argmin(h)), h.shape)
     fig = _new_figure((5.0, 5.0))
     ax = fig.add_subplot(111)
     if title is None:
         title = f"{policy}: h_min = {h[k, pair]:.3f} at t = {k * params.dt:.2f} s"
-    draw_arena(ax, params, res.p[k], scenario.goals, scenario.starts, trails=res.p[: k + 1],
-               future=res.p[k:], title=title)
+    draw_arena(ax, params, P[k], scenario.goals, scenario.starts, trails=P[: k + 1],
+               future=P[k:], title=title)
     iu, ju = pair_index(scenario.n_agents)
     for a in (iu[pair], ju[pair]):
-        ax.add_patch(Circle(tuple(res.p[k, a]), params.agent_radius, fill=False, ec="red",
+        ax.add_patch(Circle(tuple(P[k, a]), params.agent_radius, fill=False, ec="red",
                             lw=2.0, zorder=6))
     return fig
 

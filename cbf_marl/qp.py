@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import daqp
 import numpy as np
@@ -65,6 +66,11 @@ class Solution:
     def found(self) -> bool:
         return self.status == "optimal" and self.x is not None
 
+    @property
+    def solution(self) -> FloatArray | None:
+        """``x`` when an optimum was found, else None (one check that also narrows the type)."""
+        return self.x if self.found else None
+
 
 _UB: dict[int, FloatArray] = {}
 
@@ -86,7 +92,7 @@ def _solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> 
 
 
 #: extra settings per qpsolvers backend: high accuracy, as these are used as references
-_QPSOLVERS_SETTINGS: dict[str, dict[str, float]] = {
+_QPSOLVERS_SETTINGS: dict[str, dict[str, Any]] = {
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
 }
 
@@ -182,12 +188,12 @@ def _stage1(
     f1 = np.concatenate([-eps * Hdiag * z_ref, np.zeros(k)])
     E = np.zeros((m, k))
     E[rows, np.arange(k)] = 1.0
-    sol = backend(H1, f1, np.hstack([A, E]), lb)
-    if not sol.found:
+    x = backend(H1, f1, np.hstack([A, E]), lb).solution
+    if x is None:
         return None, np.full(m, np.inf)
     e = np.zeros(m)
-    e[rows] = np.maximum(sol.x[n:], 0.0)
-    return sol.x[:n], e
+    e[rows] = np.maximum(x[n:], 0.0)
+    return x[:n], e
 
 
 def solve_least_infeasible(
@@ -218,6 +224,7 @@ def solve_least_infeasible(
     if z1 is None:
         return Solution(None, "failed: least-infeasible stage 1"), float("inf")
     s2 = backend(H, f, A, lb - e - tol * (1.0 + np.abs(lb)))
-    x = s2.x if s2.found else z1
+    x2 = s2.solution
+    x = z1 if x2 is None else x2
     violation = float(np.max(lb - A @ x, initial=0.0))
     return Solution(x, "optimal", s2.iterations), max(violation, 0.0)

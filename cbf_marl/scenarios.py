@@ -25,6 +25,12 @@ FloatArray = NDArray[np.float64]
 _HEX_DENSITY = math.pi / (2.0 * math.sqrt(3.0))
 
 
+#: defaults of Scenario.velocities (zeros of the starts' shape) and Scenario.obstacles (none);
+#: ``None`` is accepted for either too
+_NO_VELOCITIES: FloatArray = np.zeros((0, 2))
+_NO_OBSTACLES: FloatArray = np.zeros((0, 3))
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Starts and goals of one trial.
@@ -40,9 +46,9 @@ class Scenario:
 
     starts: FloatArray
     goals: FloatArray
-    velocities: FloatArray | None = None
+    velocities: FloatArray = field(default_factory=lambda: _NO_VELOCITIES)
     name: str = ""
-    obstacles: FloatArray | None = None
+    obstacles: FloatArray = field(default_factory=lambda: _NO_OBSTACLES)
     _checked: bool = field(default=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -54,7 +60,9 @@ class Scenario:
             raise ValueError(
                 f"goals must have the same shape as starts {starts.shape}, got {goals.shape}"
             )
-        vel = np.zeros_like(starts) if self.velocities is None else np.array(self.velocities, float)
+        given = self.velocities
+        zero = given is None or given is _NO_VELOCITIES
+        vel = np.zeros_like(starts) if zero else np.array(given, dtype=float)
         if vel.shape != starts.shape:
             raise ValueError(f"velocities must have shape {starts.shape}, got {vel.shape}")
         obst = np.zeros((0, 3)) if self.obstacles is None else np.array(self.obstacles, float)
@@ -84,7 +92,7 @@ class Scenario:
 
     @property
     def n_obstacles(self) -> int:
-        return int(self.obstacles.shape[0])  # type: ignore[union-attr]
+        return int(self.obstacles.shape[0])
 
     def validate(self, params: ArenaParams) -> Scenario:
         """Check the scenario fits ``params``: every agent inside the arena, no overlaps, no
@@ -109,10 +117,10 @@ class Scenario:
                     f"(centre distance {dist:.3g} < 2 r0 = {d:g})"
                 )
             if self.n_obstacles:
-                h = obstacle_h(pts, self.obstacles, params.agent_radius)  # type: ignore[arg-type]
+                h = obstacle_h(pts, self.obstacles, params.agent_radius)
                 if h.min() < 0.0:
                     a, k = np.unravel_index(int(np.argmin(h)), h.shape)
-                    c = self.obstacles[k]  # type: ignore[index]
+                    c = self.obstacles[k]
                     dist = float(np.linalg.norm(pts[a] - c[:2]))
                     raise ValueError(
                         f"{name}: agent {a} is inside obstacle {k} (centre distance {dist:.3g} "

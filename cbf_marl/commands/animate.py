@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     res = run_trial(args.policy, sc, replace(params, barrier_margin=margin),
                     nominal=args.nominal, record=True)
     out = args.out or default_out.replace(":", "-").replace(",", "+")
-    path = save_animation(res.p, sc.goals, sc.starts, params, out, fps=args.fps,
+    path = save_animation(res.trajectory()[0], sc.goals, sc.starts, params, out, fps=args.fps,
                           stride=args.stride)
     conv = (f"converged at t = {res.converge_time:.2f} s" if res.converged
             else f"not converged within {params.horizon:g} s")

@@ -7,6 +7,7 @@ import ast
 import sys
 import warnings
 from dataclasses import replace
+from typing import Any
 
 from cbf_marl.commands import CLIError
 from cbf_marl.montecarlo.config import TableConfig
@@ -125,14 +126,14 @@ def parse_policy_options(values: list[str], rows: tuple[str, ...]) -> dict[str, 
             raise ValueError(f"--policy-option needs KEY=VALUE, got {item!r}")
         opts[key] = parse_option_value(val)
     per_row: dict[str, dict] = {}
-    for key, val in opts.items():
-        takers = [r for r in rows if option_accepted(r, key)]
+    for name, value in opts.items():
+        takers = [r for r in rows if option_accepted(r, name)]
         if not takers:
             raise ValueError(
-                f"--policy-option {key}: no row of this run accepts it ({', '.join(rows)})"
+                f"--policy-option {name}: no row of this run accepts it ({', '.join(rows)})"
             )
         for r in takers:
-            per_row.setdefault(r, {})[key] = val
+            per_row.setdefault(r, {})[name] = value
     return per_row
 
 
@@ -162,7 +163,9 @@ def run(args: argparse.Namespace) -> int:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
-    overrides = parse_param_overrides(args.param, forbidden=("n_agents", "barrier_margin"))
+    overrides: dict[str, Any] = parse_param_overrides(
+        args.param, forbidden=("n_agents", "barrier_margin")
+    )
     try:
         params = replace(params, **overrides)
     except ValueError as exc:

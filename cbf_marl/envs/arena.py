@@ -82,7 +82,7 @@ class ArenaEnv(ParallelEnv):
             ``reward_arrival``, ``reward_effort`` (:class:`RewardWeights`).
     """
 
-    metadata = {
+    metadata: dict[str, Any] = {
         "render_modes": ["human", "rgb_array"],
         "name": "arena_v0",
         "is_parallelizable": True,
@@ -395,6 +395,8 @@ class ArenaEnv(ParallelEnv):
             raise RuntimeError("the episode is over (all agents are done); call reset()")
         u = self.actions_to_array(actions)
         obs, rewards, terminated, truncated = self.step_accelerations(u)
+        if obs is None:  # pragma: no cover - observe=True always builds them
+            raise RuntimeError("step_accelerations returned no observations")
         names = self.possible_agents
         observations = dict(zip(names, obs, strict=True))
         rew = dict(zip(names, rewards.tolist(), strict=True))

@@ -145,7 +145,7 @@ def _interactive_backend() -> bool:
     except ImportError:  # matplotlib < 3.9
         from matplotlib import rcsetup  # its older list of backends
 
-        non_interactive = set(rcsetup.non_interactive_bk)
+        non_interactive = set(vars(rcsetup).get("non_interactive_bk", ()))
     return backend not in non_interactive and "inline" not in backend
 
 

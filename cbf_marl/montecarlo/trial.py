@@ -133,6 +133,12 @@ class TrialResult:
     def converged(self) -> bool:
         return self.converge_time is not None
 
+    def trajectory(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(p, v, u) of a recorded trial; ValueError when it was run with ``record=False``."""
+        if self.p is None or self.v is None or self.u is None:
+            raise ValueError("the trial was not recorded: run_trial(..., record=True)")
+        return self.p, self.v, self.u
+
     def summary(self) -> dict[str, Any]:
         """The scalar fields, for tables and records."""
         return {
@@ -237,7 +243,9 @@ def _simulate(
     r0 = params.agent_radius
     h_obs = float(obstacle_h(p, obstacles, r0).min()) if len(obstacles) else float("inf")
     h_after = float("inf")
-    ps, vs, us = ([p], [v], []) if record else (None, None, None)
+    ps: list[FloatArray] = [p]  # the trajectory, kept when ``record``
+    vs: list[FloatArray] = [v]
+    us: list[FloatArray] = []
     t_goal = np.full(n, np.nan)
     path = np.zeros(n)
     n_inf_steps = n_li = n_clip = 0

@@ -265,7 +265,7 @@ class DecentralizedFilter(SafetyFilter):
 
     def reset(self, n_agents: int) -> None:
         super().reset(n_agents)
-        self._shared_layout = None
+        self._shared_layout: JointLayout | None = None
         self.agents: list[LocalAgent] = [self.make_agent(i, n_agents) for i in range(n_agents)]
         if self.sensing is not None:
             self.sensing.reset()
@@ -455,16 +455,16 @@ class JointQP:
             sol = self._solve_working_set(f, lb, r0)
         else:
             sol = self.backend(L.H, f, L.A, lb)
-        if sol.found:
-            z = sol.x
+        z = sol.solution
+        if z is not None:
             slack[wa] = np.maximum(z[2 * n :], 0.0)
             return z[: 2 * n].reshape(n, 2), slack, QP, False, 0.0
 
         sol2, viol = least_infeasible(L.H, f, L.A, lb, self.solver, L.hard, L.obstacle_mask)
         # stage 1 may find the rows satisfiable after all (a solver's false alarm)
         infeasible = viol > 1e-6
-        if sol2.found:
-            z = sol2.x
+        z = sol2.solution
+        if z is not None:
             slack[wa] = np.maximum(z[2 * n :], 0.0)
             return z[: 2 * n].reshape(n, 2), slack, LEAST_INFEASIBLE, infeasible, viol
         return np.zeros((n, 2)), slack, BRAKE, True, float("inf")
@@ -487,10 +487,11 @@ class JointQP:
             rows = np.flatnonzero(work)
             cols = np.unique(L.row_cols[rows])
             sub = self.backend(np.diag(Hd[cols]), f[cols], A[np.ix_(rows, cols)], lb[rows])
-            if not sub.found:
+            xs = sub.solution
+            if xs is None:
                 break  # infeasible (or failed) on a subset: decide on the full problem
             x = x_full.copy()
-            x[cols] = sub.x
+            x[cols] = xs
             viol = (A @ x - lb) < -tol
             if not viol.any():
                 return Solution(x, "optimal", sub.iterations)

@@ -122,9 +122,9 @@ class HostOnlyAgent(LocalAgent):
             return u0, NOMINAL, False, 0.0, 0.0
         self.A[:, :2] = A2
         self.f[:2] = -u0
-        sol = self.backend(self.H, self.f, self.A, lb)
-        if sol.found:
-            return sol.x[:2].copy(), QP, False, 0.0, max(float(sol.x[2]), 0.0)
+        x = self.backend(self.H, self.f, self.A, lb).solution
+        if x is not None:
+            return x[:2].copy(), QP, False, 0.0, max(float(x[2]), 0.0)
         if self.fallback == "brake":  # Wang et al.'s alternative: brake when infeasible
             v_i = obs.state.v[i]
             u = -self.params.lambda1 * v_i
@@ -133,8 +133,8 @@ class HostOnlyAgent(LocalAgent):
         sol2, viol = least_infeasible(
             self.H, self.f, self.A, lb, self.solver, self.hard, self.obstacle_rows
         )
-        if sol2.found:
-            x = sol2.x
+        x = sol2.solution
+        if x is not None:
             return x[:2].copy(), LEAST_INFEASIBLE, viol > 1e-6, viol, max(float(x[2]), 0.0)
         return -self.params.lambda1 * obs.state.v[i], BRAKE, True, float("inf"), 0.0
 
@@ -166,6 +166,8 @@ class DecentralizedFollower(DecentralizedFilter):
         super().reset(n_agents)
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
+        if self._rows is None:  # pragma: no cover - reset(0) makes no agents
+            raise RuntimeError("reset(n_agents) must be called before make_agent")
         return HostOnlyAgent(
             i, n_agents, self.params, self.solver, self._rows, self.infeasible_fallback
         )

@@ -28,11 +28,14 @@ class Mixed(DecentralizedFilter):
         self,
         params: ArenaParams | None = None,
         solver: str = "daqp",
-        assignment: list[str] | str = (),
+        assignment: list[str] | str = "",
         **policy_options: Any,
     ) -> None:
         super().__init__(params, solver)
-        names = parse_mix(assignment) if isinstance(assignment, str) else list(assignment)
+        if isinstance(assignment, str):
+            names = parse_mix(assignment) if assignment else []
+        else:
+            names = list(assignment)
         if not names:
             raise ValueError("assignment must name one policy per agent, e.g. 'pcca:4,none:1'")
         for nm in names:

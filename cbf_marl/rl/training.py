@@ -168,13 +168,14 @@ class TrainConfig:
 
 def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPolicyEnv:
     """One training arena of ``config`` (PettingZoo ParallelEnv)."""
+    weights: dict[str, Any] = config.reward_weights
     return SharedPolicyEnv(
         shield=config.shield,
         spec=config.spec,
         params=params,
         n_agents=config.n_agents,
         max_cycles=config.max_cycles,
-        **config.reward_weights,
+        **weights,
     )
 
 
@@ -251,7 +252,7 @@ def evaluate(
     out: dict[str, dict[str, Any]] = {}
     for name, nominal in (("rl", RLNominal(model_path, params)), ("lqr", "lqr")):
         res = [run_trial(shield, sc, params, nominal=nominal, record=False) for sc in trials]
-        times = [r.converge_time for r in res if r.converged]
+        times = [r.converge_time for r in res if r.converge_time is not None]
         out[name] = {
             "trials": n_trials,
             "seed": seed,
