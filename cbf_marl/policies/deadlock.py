@@ -34,7 +34,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from cbf_marl.metrics import GRIDLOCK_SPEED
 
@@ -70,13 +70,14 @@ class DeadlockResolution:
                 raise ValueError(f"deadlock_resolution: {name} must be a number > 0, got {val!r}")
         if not 0.0 < self.angle <= math.pi / 2:
             raise ValueError(f"deadlock_resolution: angle must be in (0, pi/2], got {self.angle!r}")
+        self._stall_speed_sq = float(self.stall_speed) ** 2
         self._n_stall = max(1, round(self.stall_time / self.dt))
         self._n_hold = max(1, round(self.hold_time / self.dt))
         c, s = math.cos(self.angle), math.sin(self.angle)
         self._rot_T = np.array([[c, -s], [s, c]])  # u @ R(-theta)^T = R(-theta) u per row
         self.reset(0)
 
-    def reset(self, n_agents: int, enabled: NDArray[np.bool_] | None = None) -> None:
+    def reset(self, n_agents: int, enabled: ArrayLike | None = None) -> None:
         """Fresh counters for a trial; ``enabled``: the agents that have a filter (default all)."""
         self.stalled_for = np.zeros(n_agents, dtype=np.int64)
         self.active_for = np.zeros(n_agents, dtype=np.int64)
@@ -88,7 +89,7 @@ class DeadlockResolution:
         """The nominal each agent hands its filter; v, u_nom of shape (n_agents, 2)."""
         speed2 = np.add.reduce(v * v, axis=1)
         u2 = np.add.reduce(u_nom * u_nom, axis=1)
-        stalled = (speed2 < self.stall_speed**2) & (u2 > self.stall_accel**2) & self.enabled
+        stalled = (speed2 < self._stall_speed_sq) & (u2 > self.stall_accel**2) & self.enabled
         self.stalled_for = np.where(stalled, self.stalled_for + 1, 0)
         trigger = (self.stalled_for >= self._n_stall) & (self.active_for == 0)
         self.active_for[trigger] = self._n_hold
