@@ -111,12 +111,26 @@ def obstacle_terms(
     return ObstacleTerms(h, a, 2.0 * d)
 
 
-def pair_terms(p: FloatArray, v: FloatArray, r_sq: float, l0: float, l1: float) -> PairTerms:
-    """a_ij, b_ij (eq. h_constr) for all pairs i < j; p, v of shape (n_agents, 2)."""
-    n = p.shape[0]
-    iu, ju = pair_index(n)
-    X = difference_matrix(n) @ np.concatenate([p, v], axis=1)  # rows (xi_ij, v_ij)
-    xi, vij = X[:, :2], X[:, 2:]
+def pair_terms(
+    p: FloatArray,
+    v: FloatArray,
+    r_sq: float,
+    l0: float,
+    l1: float,
+    pairs: tuple[IntArray, IntArray] | None = None,
+) -> PairTerms:
+    """a_ij, b_ij (eq. h_constr) for all pairs i < j, or only ``pairs`` = (iu, ju).
+
+    p, v of shape (n_agents, 2).
+    """
+    if pairs is None:
+        n = p.shape[0]
+        iu, ju = pair_index(n)
+        X = difference_matrix(n) @ np.concatenate([p, v], axis=1)  # rows (xi_ij, v_ij)
+        xi, vij = X[:, :2], X[:, 2:]
+    else:
+        iu, ju = pairs
+        xi, vij = p[iu] - p[ju], v[iu] - v[ju]
     xx = np.add.reduce(xi * xi, axis=1)
     h = xx - r_sq  # eq. h_ij
     # eq. h_constr: a_ij = 2 v_ij.v_ij + 2 l1 xi_ij.v_ij + l0 h_ij

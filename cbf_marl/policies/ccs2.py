@@ -17,26 +17,20 @@ copies' on u_ij.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from cbf_marl.params import ArenaParams
-from cbf_marl.policies.base import (
-    BRAKE,
-    DecentralizedFilter,
-    FloatArray,
-    JointLayout,
-    JointQP,
-    LocalAgent,
-    LocalObservation,
-)
+from cbf_marl.policies.base import BRAKE, FloatArray, LocalAgent, LocalObservation
+from cbf_marl.policies.joint import JointAgent, JointHostFilter, JointLayout
 
 
-class CCS2Agent(LocalAgent):
+class CCS2Agent(JointAgent):
     def __init__(
         self, i: int, n_agents: int, params: ArenaParams, solver: str, layout: JointLayout
     ):
-        super().__init__(i, n_agents, params, solver)
-        self.qp = JointQP(layout, solver)
+        super().__init__(i, n_agents, params, solver, layout)
         self.zref = np.zeros((n_agents, 2))
         self.c = np.zeros((n_agents, 2))
         self.cw = np.zeros((n_agents, 2))
@@ -45,15 +39,13 @@ class CCS2Agent(LocalAgent):
         i, u0 = self.i, obs.u0_i
         self.c[i] = 2.0 * u0  # the "x 2" multiplier of eq. rQPccs
         self.cw[i] = u0  # the host's wall row acts on its applied u_ii + u_0i
-        z, slack, status, infeasible, viol = self.qp.solve(
-            obs.pairs, obs.wall, self.zref, self.c, self.cw, obs.obstacles
-        )
+        z, slack, status, infeasible, viol = self.solve_joint(obs, self.zref, self.c, self.cw)
         if status == BRAKE:
             return -self.params.lambda1 * obs.state.v[i], status, True, viol, 0.0
         return z[i] + u0, status, infeasible, viol, float(slack[i])
 
 
-class CCS2(DecentralizedFilter):
+class CCS2(JointHostFilter):
     """CCS2 (eq. rQPccs). Option ``others_wall`` (default True): include other agents' walls."""
 
     name = "ccs2"
@@ -61,9 +53,13 @@ class CCS2(DecentralizedFilter):
     equation = "rQPccs"
 
     def __init__(
-        self, params: ArenaParams | None = None, solver: str = "daqp", others_wall: bool = True
+        self,
+        params: ArenaParams | None = None,
+        solver: str = "daqp",
+        others_wall: bool = True,
+        sensing_radius: float = math.inf,
     ):
-        super().__init__(params, solver)
+        super().__init__(params, solver, sensing_radius)
         self.others_wall = bool(others_wall)
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:

@@ -6,21 +6,17 @@
                     a_ik + b_ik u_i >= 0                for all i, obstacles k
 
 Needs every agent's nominal control, i.e. communication; feasible in C* (Proposition 1).
+With a finite ``sensing_radius`` only the pairs within it are rows; the joint QP is then solved
+exactly by independent blocks (:mod:`cbf_marl.policies.rows`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from cbf_marl.policies.base import (
-    BRAKE,
-    FilterResult,
-    FloatArray,
-    JointLayout,
-    JointQP,
-    PublicState,
-    SafetyFilter,
-)
+from cbf_marl.policies.base import BRAKE, FilterResult, FloatArray, PublicState, SafetyFilter
+from cbf_marl.policies.joint import JointLayout, JointQP, joint_rows
+from cbf_marl.policies.rows import solve_rows
 
 
 class Centralized(SafetyFilter):
@@ -38,9 +34,18 @@ class Centralized(SafetyFilter):
     def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
         u_nom = self._check(state, u_nom)
         pairs, wall = self.terms(state)
-        z, slack, status, infeasible, viol = self.qp.solve(
-            pairs, wall, u_nom, self._zero, self._zero, self.obstacle_terms(state)
-        )
+        obst = self.obstacle_terms(state)
+        if self.local:  # the pairs within the sensing radius, solved by independent blocks
+            rows = joint_rows(
+                pairs, wall, np.arange(self.n_agents), self.params.wall_weight, obstacles=obst
+            )
+            z, slack, status, infeasible, viol = solve_rows(
+                rows, u_nom, self._zero, self._zero, self.qp.backend, self.solver
+            )
+        else:
+            z, slack, status, infeasible, viol = self.qp.solve(
+                pairs, wall, u_nom, self._zero, self._zero, obst
+            )
         n = state.n_agents
         u = -self.params.lambda1 * state.v if status == BRAKE else z
         return FilterResult(

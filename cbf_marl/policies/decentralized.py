@@ -17,6 +17,8 @@ discusses), still flagged.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from cbf_marl.barriers import ObstacleTerms, PairTerms, WallTerms, pair_index
@@ -42,17 +44,23 @@ class HostOnlyRows:
     ``b_ij u_i >= -gamma a_ij`` (b_ij = 2 xi_ij, signed for the host), the M obstacle rows
     ``b_ik u_i >= -a_ik`` (an obstacle takes no responsibility: no gamma) and, last, the wall row
     ``b_w,i u_i (+ s_i) >= -a_w,i``. Rebuilt when handed a new PairTerms object.
+
+    With a finite sensing radius (``local``) ``pairs`` holds only the pairs within it and host
+    i's block has one pair row per neighbour, in the same order (:meth:`host`).
     """
 
-    def __init__(self, n_agents: int, gamma: float) -> None:
-        iu, ju = pair_index(n_agents)
-        # K[i] = the pairs that involve i; sign +1 where i is the pair's first index
-        self.K = np.array(
-            [np.flatnonzero((iu == i) | (ju == i)) for i in range(n_agents)], dtype=np.intp
-        ).reshape(n_agents, n_agents - 1)
-        self.sign = np.where(iu[self.K] == np.arange(n_agents)[:, None], 1.0, -1.0)[:, :, None]
+    def __init__(self, n_agents: int, gamma: float, local: bool = False) -> None:
         self.gamma = gamma
         self.n_agents = n_agents
+        self.local = local
+        if not local:
+            iu, ju = pair_index(n_agents)
+            # K[i] = the pairs that involve i; sign +1 where i is the pair's first index
+            self.K = np.array(
+                [np.flatnonzero((iu == i) | (ju == i)) for i in range(n_agents)], dtype=np.intp
+            ).reshape(n_agents, n_agents - 1)
+            self.sign = np.where(iu[self.K] == np.arange(n_agents)[:, None], 1.0, -1.0)
+            self.sign = self.sign[:, :, None]
         self._allocate(0)
 
     def _allocate(self, M: int) -> None:
@@ -62,10 +70,23 @@ class HostOnlyRows:
         self.lb = np.zeros((n, n + M))
         self._for: object = None
 
+    def host(self, i: int) -> tuple[FloatArray, FloatArray]:
+        """Host i's rows (A (m, 2), lb (m,)): pair rows, obstacle rows, the wall row last."""
+        if not self.local:
+            return self.A[i], self.lb[i]
+        s, e = self.start[i], self.start[i + 1]
+        return (
+            np.concatenate([self.A_loc[s:e], self.obst_b[i], self.wall_b[i : i + 1]]),
+            np.concatenate([self.lb_loc[s:e], self.obst_lb[i], self.wall_lb[i : i + 1]]),
+        )
+
     def update(
         self, pairs: PairTerms, wall: WallTerms, obstacles: ObstacleTerms | None = None
     ) -> None:
         if self._for is pairs:
+            return
+        if self.local:
+            self._update_local(pairs, wall, obstacles)
             return
         m = self.K.shape[1]
         M = 0 if obstacles is None else obstacles.a.shape[1]
@@ -79,6 +100,25 @@ class HostOnlyRows:
             self.lb[:, m : m + M] = -obstacles.a
         self.A[:, -1] = wall.b
         self.lb[:, -1] = -wall.a
+        self._for = pairs
+
+    def _update_local(
+        self, pairs: PairTerms, wall: WallTerms, obstacles: ObstacleTerms | None
+    ) -> None:
+        n, E = self.n_agents, pairs.iu.size
+        host = np.concatenate([pairs.iu, pairs.ju])
+        k = np.concatenate([np.arange(E), np.arange(E)])
+        sign = np.concatenate([np.ones(E), -np.ones(E)])
+        order = np.argsort(host, kind="stable")  # by host, then by pair: the all-pairs order
+        host, k, sign = host[order], k[order], sign[order]
+        self.start = np.searchsorted(host, np.arange(n + 1))
+        self.A_loc = pairs.b[k] * sign[:, None]
+        self.lb_loc = -self.gamma * pairs.a[k]
+        if obstacles is None:
+            self.obst_b, self.obst_lb = np.zeros((n, 0, 2)), np.zeros((n, 0))
+        else:
+            self.obst_b, self.obst_lb = obstacles.b, -obstacles.a
+        self.wall_b, self.wall_lb = wall.b, -wall.a
         self._for = pairs
 
 
@@ -102,21 +142,23 @@ class HostOnlyAgent(LocalAgent):
         self.backend = get_backend(solver)
         self._allocate(n_agents)
 
-    def _allocate(self, n_rows: int) -> None:
-        """Row arrays for n_rows = (N - 1) pair rows + M obstacle rows + the wall row (last)."""
+    def _allocate(self, n_rows: int, n_obstacles: int = 0) -> None:
+        """Row arrays for n_rows = pair rows (N - 1, or one per neighbour) + n_obstacles
+        obstacle rows + the wall row (last)."""
         self.A = np.zeros((n_rows, 3))
         self.A[-1, 2] = 1.0  # the wall slack
         self.hard = np.ones(n_rows, dtype=bool)
         self.hard[-1] = False
         self.obstacle_rows = np.zeros(n_rows, dtype=bool)
-        self.obstacle_rows[self.n_agents - 1 : -1] = True  # after the N - 1 pair rows
+        self.obstacle_rows[n_rows - 1 - n_obstacles : -1] = True  # after the pair rows
 
     def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
         i, u0 = self.i, obs.u0_i
         self.rows.update(obs.pairs, obs.wall, obs.obstacles)
-        A2, lb = self.rows.A[i], self.rows.lb[i]
-        if A2.shape[0] != self.A.shape[0]:
-            self._allocate(A2.shape[0])
+        A2, lb = self.rows.host(i)
+        if A2.shape[0] != self.A.shape[0]:  # obstacles, or a sensing radius (neighbour count)
+            n_obst = 0 if obs.obstacles is None else obs.obstacles.a.shape[1]
+            self._allocate(A2.shape[0], n_obst)
         # every row holds at u_i = u_0i (no slack): the nominal is the QP's solution
         if (A2 @ u0 - lb).min() >= 0.0:
             return u0, NOMINAL, False, 0.0, 0.0
@@ -152,8 +194,9 @@ class DecentralizedFollower(DecentralizedFilter):
         params: ArenaParams | None = None,
         solver: str = "daqp",
         infeasible_fallback: str = "least_infeasible",
+        sensing_radius: float = math.inf,
     ) -> None:
-        super().__init__(params, solver)
+        super().__init__(params, solver, sensing_radius)
         if infeasible_fallback not in ("least_infeasible", "brake"):
             raise ValueError(
                 "infeasible_fallback must be 'least_infeasible' (the paper's) or 'brake' "
@@ -162,7 +205,7 @@ class DecentralizedFollower(DecentralizedFilter):
         self.infeasible_fallback = infeasible_fallback
 
     def reset(self, n_agents: int) -> None:
-        self._rows = HostOnlyRows(n_agents, self.gamma) if n_agents > 0 else None
+        self._rows = HostOnlyRows(n_agents, self.gamma, self.local) if n_agents > 0 else None
         super().reset(n_agents)
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:

@@ -7,6 +7,7 @@ agent knows (its own state and goal for LQR; its own observation for a learned p
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -37,8 +38,15 @@ def lqr_gain(q: float = 0.2, r: float = 1.0) -> FloatArray:
     """Continuous-time LQR gain K (shape (2, 4)) of one double-integrator agent, Q = q I4, R = r I2.
 
     Solved from the continuous algebraic Riccati equation. Closed form per axis:
-    K = [sqrt(q/r), sqrt(q/r + 2 sqrt(q/r))].
+    K = [sqrt(q/r), sqrt(q/r + 2 sqrt(q/r))]. Cached per (q, r): the solve cost ~5-25 ms, once
+    per trial before (measured with ``cbf-marl table``: a fifth of its CPU time); a copy is
+    returned so the cache cannot be modified.
     """
+    return _lqr_gain(float(q), float(r)).copy()
+
+
+@lru_cache(maxsize=32)
+def _lqr_gain(q: float, r: float) -> FloatArray:
     A, B = continuous_matrices()
     Q = q * np.eye(4)
     R = r * np.eye(2)
@@ -47,7 +55,12 @@ def lqr_gain(q: float = 0.2, r: float = 1.0) -> FloatArray:
 
 
 def dlqr_gain(q: float, r: float, dt: float) -> FloatArray:
-    """Discrete-time LQR gain (shape (2, 4)) for the exact ZOH model at sample time dt."""
+    """Discrete-time LQR gain (shape (2, 4)) for the exact ZOH model at sample time dt (cached)."""
+    return _dlqr_gain(float(q), float(r), float(dt)).copy()
+
+
+@lru_cache(maxsize=32)
+def _dlqr_gain(q: float, r: float, dt: float) -> FloatArray:
     Ad, Bd = discrete_matrices(dt)
     Q, R = q * np.eye(4), r * np.eye(2)
     P = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R)

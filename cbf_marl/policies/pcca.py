@@ -38,18 +38,11 @@ import math
 import numpy as np
 
 from cbf_marl.params import ArenaParams
-from cbf_marl.policies.base import (
-    BRAKE,
-    DecentralizedFilter,
-    FloatArray,
-    JointLayout,
-    JointQP,
-    LocalAgent,
-    LocalObservation,
-)
+from cbf_marl.policies.base import BRAKE, FloatArray, LocalAgent, LocalObservation
+from cbf_marl.policies.joint import JointAgent, JointHostFilter, JointLayout
 
 
-class PCCAAgent(LocalAgent):
+class PCCAAgent(JointAgent):
     def __init__(
         self,
         i: int,
@@ -62,12 +55,11 @@ class PCCAAgent(LocalAgent):
         accel_source: str = "measured",
         accel_tau: float | None = None,
     ):
-        super().__init__(i, n_agents, params, solver)
+        super().__init__(i, n_agents, params, solver, layout)
         self.accel_source = accel_source
         self.beta = None if accel_tau is None else 1.0 - math.exp(-params.dt / accel_tau)
         self.v_prev: FloatArray | None = None
         self.a_est = np.zeros((n_agents, 2))
-        self.qp = JointQP(layout, solver)
         self.alpha = None if lowpass_tau is None else 1.0 - math.exp(-params.dt / lowpass_tau)
         self.lowpass_init = lowpass_init
         self.zref = np.zeros((n_agents, 2))
@@ -99,8 +91,8 @@ class PCCAAgent(LocalAgent):
             self.w_hat[i] = 0.0
         self.k += 1
         self.zref[i] = obs.u0_i
-        z, slack, status, infeasible, viol = self.qp.solve(
-            obs.pairs, obs.wall, self.zref, self.w_hat, self.w_hat, obs.obstacles
+        z, slack, status, infeasible, viol = self.solve_joint(
+            obs, self.zref, self.w_hat, self.w_hat
         )
         if status == BRAKE:
             self.u_star[:] = -self.lambda1 * obs.state.v
@@ -109,7 +101,7 @@ class PCCAAgent(LocalAgent):
         return z[i].copy(), status, infeasible, viol, float(slack[i])
 
 
-class PCCA(DecentralizedFilter):
+class PCCA(JointHostFilter):
     """PCCA with a one-sample delay (``lowpass_tau=None``) or a low-pass filter."""
 
     name = "pcca"
@@ -126,8 +118,9 @@ class PCCA(DecentralizedFilter):
         others_wall: bool = True,
         accel_source: str = "measured",
         accel_tau: float | None = None,
+        sensing_radius: float = math.inf,
     ):
-        super().__init__(params, solver)
+        super().__init__(params, solver, sensing_radius)
         if accel_source not in ("measured", "velocity_diff"):
             raise ValueError(
                 f"accel_source must be 'measured' or 'velocity_diff', got {accel_source!r}"

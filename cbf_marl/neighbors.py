@@ -1,0 +1,54 @@
+"""Local sensing: which agents (and pairs) are within an agent's sensing radius.
+
+``sensing_radius`` (default infinity, the paper's all-to-all semantics) limits what agent i's
+QP contains to the agents whose centre is within that distance of its own. Neighbours are found
+with a k-d tree (:class:`scipy.spatial.cKDTree`) in O(N log N); with an infinite radius every
+function here returns the all-pairs index of :func:`cbf_marl.barriers.pair_index`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from cbf_marl.barriers import pair_index
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+def check_sensing_radius(value: object) -> float:
+    """``value`` as a float > 0 (``inf`` allowed); a one-line ValueError otherwise."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"sensing_radius must be a number > 0 (or inf), got {value!r}")
+    r = float(value)
+    if math.isnan(r) or r <= 0.0:
+        raise ValueError(f"sensing_radius must be > 0 (or inf), got {value!r}")
+    return r
+
+
+def radius_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
+    """Pairs (i, j), i < j, with centre distance <= radius, sorted as :func:`pair_index`."""
+    n = p.shape[0]
+    if math.isinf(radius):
+        return pair_index(n)
+    pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")
+    if pairs.size == 0:
+        empty = np.zeros(0, dtype=np.intp)
+        return empty, empty.copy()
+    pairs = np.sort(pairs.astype(np.intp), axis=1)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    return pairs[order, 0], pairs[order, 1]
+
+
+def neighbour_lists(p: FloatArray, radius: float) -> list[IntArray]:
+    """For every agent i, the sorted agents within ``radius`` of it, i itself included."""
+    n = p.shape[0]
+    if math.isinf(radius):
+        everyone = np.arange(n)
+        return [everyone] * n
+    lists = cKDTree(p).query_ball_point(p, radius, return_sorted=True)
+    return [np.asarray(nb, dtype=np.intp) for nb in lists]

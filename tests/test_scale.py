@@ -1,0 +1,166 @@
+"""Scale: exact shortcuts (blocks, constraint generation, screening) and the sensing radius."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cbf_marl.barriers import pair_index, pair_terms, wall_terms
+from cbf_marl.neighbors import check_sensing_radius, neighbour_lists, radius_pairs
+from cbf_marl.params import ArenaParams
+from cbf_marl.params import scaled_arena_radius as _scaled
+from cbf_marl.policies import POLICIES, PublicState, make_policy
+from cbf_marl.policies import rows as rows_mod
+from cbf_marl.policies.base import NOMINAL, QP
+from cbf_marl.policies.joint import joint_rows
+from cbf_marl.policies.rows import _block_qp, solve_rows
+from cbf_marl.qp import get_backend
+
+DAQP = get_backend("daqp")
+BLOCK_MIN = rows_mod.BLOCK_MIN_AGENTS
+
+
+def crowd(seed: int, n: int, vscale: float = 3.0, spread: float = 1.0):
+    """n agents at the paper's density (scaled arena), random velocities; overlaps allowed."""
+    rng = np.random.default_rng(seed)
+    prm = ArenaParams(n_agents=n, arena_radius=_scaled(n))
+    R = prm.wall_radius * spread
+    rad = R * np.sqrt(rng.random(n))
+    th = 2 * np.pi * rng.random(n)
+    p = np.stack([rad * np.cos(th), rad * np.sin(th)], 1)
+    v = rng.normal(0, vscale, (n, 2))
+    return prm, PublicState(p, v, rng.normal(0, 3, (n, 2)), 1), rng.normal(0, 6, (n, 2))
+
+
+def monolithic(rows, zref, c, cw):
+    """The whole joint QP as one dense DAQP problem (the reference for blocks)."""
+    lbp = -rows.pair_a - np.sum(rows.pair_b * (c[rows.pair_i] - c[rows.pair_j]), 1)
+    lba = -rows.agent_a - np.sum(rows.agent_b * cw[rows.agent_j], 1)
+    H, f, A, lb, _, _ = _block_qp(
+        rows,
+        np.arange(rows.n),
+        np.arange(rows.pair_i.size),
+        np.arange(rows.agent_j.size),
+        zref,
+        lbp,
+        lba,
+    )
+    sol = DAQP(H, f, A, lb)
+    return None if not sol.found else sol.x[: 2 * rows.n].reshape(-1, 2)
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 10**6),
+    n=st.integers(6, 30),
+    radius=st.sampled_from([8.0, 15.0, math.inf]),
+)
+def test_blocks_and_constraint_generation_match_the_monolithic_qp(seed, n, radius):
+    rows_mod.BLOCK_MIN_AGENTS = 2  # split every reduced QP into its blocks
+    prm, s, u0 = crowd(seed, n)
+    sel = None if math.isinf(radius) else radius_pairs(s.p, radius)
+    pairs = pair_terms(s.p, s.v, prm.r_sq, prm.l0, prm.l1, sel)
+    wall = wall_terms(s.p, s.v, prm.wall_radius, prm.l0, prm.l1)
+    rows = joint_rows(pairs, wall, np.arange(n), prm.wall_weight)
+    c = np.random.default_rng(seed + 1).normal(0, 1, (n, 2))
+    z, _, status, _, _ = solve_rows(rows, u0, c, c, DAQP, "daqp")
+    ref = monolithic(rows, u0, c, c)
+    if ref is None:  # infeasible: nothing to compare (least-infeasible tested elsewhere)
+        return
+    assert status in (NOMINAL, QP)
+    np.testing.assert_allclose(z, ref, atol=1e-6)
+    rows_mod.BLOCK_MIN_AGENTS = BLOCK_MIN
+
+
+def test_blocks_split_far_apart_groups(monkeypatch):
+    """Two far-apart crowds give (at least) two blocks, and the answer is the monolithic one."""
+    calls = []
+    backend = get_backend("daqp")
+    monkeypatch.setattr(rows_mod, "BLOCK_MIN_AGENTS", 2)
+    prm, s1, u1 = crowd(1, 8)
+    _, s2, u2 = crowd(2, 8)
+    p = np.concatenate([s1.p, s2.p + 500.0])
+    v = np.concatenate([s1.v, s2.v])
+    u0 = np.concatenate([u1, u2])
+    pairs = pair_terms(p, v, prm.r_sq, prm.l0, prm.l1, radius_pairs(p, 20.0))
+    assert not np.any((pairs.iu < 8) & (pairs.ju >= 8))
+    wall = wall_terms(p, v, 1e4, prm.l0, prm.l1)
+    rows = joint_rows(pairs, wall, np.arange(16), prm.wall_weight)
+
+    def counting(H, f, A, lb):
+        calls.append(A.shape)
+        return backend(H, f, A, lb)
+
+    z, _, status, _, _ = solve_rows(rows, u0, 0 * u0, 0 * u0, counting, "daqp")
+    assert status == QP
+    assert max(c[1] for c in calls) < 2 * 16  # no block holds every agent
+    np.testing.assert_allclose(z, monolithic(rows, u0, 0 * u0, 0 * u0), atol=1e-6)
+
+
+def test_radius_pairs_match_brute_force():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-50, 50, (300, 2))
+    iu, ju = radius_pairs(p, 9.0)
+    ia, ja = pair_index(300)
+    d = np.linalg.norm(p[ia] - p[ja], axis=1)
+    np.testing.assert_array_equal(iu, ia[d <= 9.0])
+    np.testing.assert_array_equal(ju, ja[d <= 9.0])
+    nb = neighbour_lists(p, 9.0)
+    for i in (0, 17, 299):
+        want = np.flatnonzero(np.linalg.norm(p - p[i], axis=1) <= 9.0)
+        np.testing.assert_array_equal(nb[i], want)
+    assert radius_pairs(p, math.inf)[0] is pair_index(300)[0]
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), "5", True, None])
+def test_bad_sensing_radius_rejected(bad):
+    with pytest.raises(ValueError, match="sensing_radius"):
+        check_sensing_radius(bad)
+    with pytest.raises(ValueError, match="sensing_radius"):
+        make_policy("pcca", sensing_radius=bad)
+
+
+@pytest.mark.parametrize("obstacles", [False, True])
+@pytest.mark.parametrize("policy", list(POLICIES))
+def test_radius_covering_everyone_changes_nothing(policy, obstacles):
+    """A finite radius larger than the arena takes the local code path yet gives the same
+    controls as the paper's infinite radius (same rows, solved by blocks), obstacles too."""
+    prm, s, u0 = crowd(3, 12, vscale=2.0, spread=0.6)
+    if obstacles:
+        s = s._replace(obstacles=np.array([[0.0, 0.0, 1.5], [5.0, -3.0, 1.0]]))
+    out = []
+    for r in (math.inf, 1e6):
+        f = make_policy(policy, prm, sensing_radius=r)
+        f.reset(12)
+        f(s._replace(step=0), 0.5 * u0)  # PCCA: a first sample, so its memory is non-trivial
+        out.append(f(s, u0))
+    np.testing.assert_allclose(out[0].u, out[1].u, atol=1e-6)
+    np.testing.assert_array_equal(out[0].infeasible, out[1].infeasible)
+
+
+@pytest.mark.parametrize("policy", ["df", "dr", "ccs2", "pcca", "centralized"])
+def test_agents_outside_the_radius_do_not_matter(policy):
+    """Agent 0's control ignores an agent beyond its sensing radius (and, for the
+    centralized filter, one that shares no row with agent 0's block)."""
+    prm = ArenaParams(n_agents=4, arena_radius=200.0)
+    p = np.array([[0.0, 0.0], [0.0, 7.0], [0.0, -7.0], [60.0, 0.0]])
+    v = np.array([[2.0, 0.0], [0.0, -1.0], [0.0, 1.0], [-3.0, 0.0]])
+    u0 = np.array([[2.0, 0.0], [0.0, -2.0], [0.0, 2.0], [-1.0, 0.0]])
+    res = []
+    for far in ([60.0, 0.0], [40.0, 3.0]):  # both beyond 10 of agent 0 (and of 1, 2)
+        q = p.copy()
+        q[3] = far
+        f = make_policy(policy, prm, sensing_radius=10.0)
+        f.reset(4)
+        res.append(f(PublicState(q, v, np.zeros((4, 2)), 0), u0).u[0])
+    np.testing.assert_array_equal(res[0], res[1])
+    # control: with the infinite radius the far agent at (40, 3) is a row of agent 0
+    f = make_policy(policy, prm)
+    f.reset(4)
+    q = p.copy()
+    q[3] = [5.0, 0.5]
+    assert not np.allclose(f(PublicState(q, v, np.zeros((4, 2)), 0), u0).u[0], res[0])
