@@ -184,20 +184,68 @@ def _sample_positions(
             "use method='sequential' for crowded arenas"
         )
     if method == "sequential":
-        pts = np.empty((n, 2))
-        for k in range(n):
-            for _ in range(max_attempts):
-                cand = _uniform_disc(rng, (), R)
-                if k == 0 or np.min(np.sum((pts[:k] - cand) ** 2, axis=1)) >= d2:
-                    pts[k] = cand
+        return _sequential(rng, n, params, max_attempts)
+    raise ValueError(f"method must be 'joint' or 'sequential', got {method!r}")
+
+
+def _sequential(
+    rng: np.random.Generator, n: int, params: ArenaParams, max_attempts: int
+) -> FloatArray:
+    """Random sequential placement: agent k's candidates are drawn uniformly in the disc until
+    one overlaps none of agents 0..k-1.
+
+    The same draws and the same result as one candidate at a time (two uniforms per
+    candidate: radius, angle), but fast at N = 1000: candidates are drawn in batches (the
+    generator is then rewound to just after the last candidate used) and overlaps are looked up
+    in a grid of cells of side 2 r0 (only the 3 x 3 cells around a candidate can hold an agent
+    closer than 2 r0).
+    """
+    R = params.wall_radius
+    d = 2.0 * params.agent_radius
+    d2 = d * d
+    pts = np.empty((n, 2))
+    grid: dict[tuple[int, int], list[int]] = {}
+    bitgen = rng.bit_generator
+    k = attempts = 0
+    while k < n:
+        batch = max(16, 2 * (n - k))
+        state = bitgen.state
+        u = rng.random(2 * batch).reshape(batch, 2)  # per candidate: radius, angle uniforms
+        rad = R * np.sqrt(u[:, 0])
+        th = 2.0 * np.pi * u[:, 1]
+        xs, ys = (rad * np.cos(th)).tolist(), (rad * np.sin(th)).tolist()
+        used = 0
+        for x, y in zip(xs, ys, strict=True):
+            used += 1
+            attempts += 1
+            cx, cy = math.floor(x / d), math.floor(y / d)
+            ok = True
+            for gx in (cx - 1, cx, cx + 1):
+                for gy in (cy - 1, cy, cy + 1):
+                    for j in grid.get((gx, gy), ()):
+                        dx, dy = pts[j, 0] - x, pts[j, 1] - y
+                        if dx * dx + dy * dy < d2:
+                            ok = False
+                            break
+                    if not ok:
+                        break
+                if not ok:
                     break
-            else:
+            if ok:
+                pts[k] = x, y
+                grid.setdefault((cx, cy), []).append(k)
+                k += 1
+                attempts = 0
+                if k == n:
+                    break
+            elif attempts >= max_attempts:
                 raise ValueError(
                     f"could not place agent {k} of {n} (radius {params.agent_radius:g}) in an "
                     f"arena of radius {params.arena_radius:g} after {max_attempts} attempts"
                 )
-        return pts
-    raise ValueError(f"method must be 'joint' or 'sequential', got {method!r}")
+        bitgen.state = state
+        bitgen.advance(2 * used)  # as if exactly the candidates used had been drawn
+    return pts
 
 
 def sample_scenario(

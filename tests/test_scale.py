@@ -164,3 +164,34 @@ def test_agents_outside_the_radius_do_not_matter(policy):
     q = p.copy()
     q[3] = [5.0, 0.5]
     assert not np.allclose(f(PublicState(q, v, np.zeros((4, 2)), 0), u0).u[0], res[0])
+
+
+def _one_at_a_time(rng, n, params):
+    """The sequential sampler as first written: one candidate at a time (the reference)."""
+    from cbf_marl.scenarios import _uniform_disc
+
+    d2 = (2.0 * params.agent_radius) ** 2
+    pts = np.empty((n, 2))
+    for k in range(n):
+        while True:
+            cand = _uniform_disc(rng, (), params.wall_radius)
+            if k == 0 or np.min(np.sum((pts[:k] - cand) ** 2, axis=1)) >= d2:
+                pts[k] = cand
+                break
+    return pts
+
+
+@pytest.mark.parametrize("n", [9, 50, 300])
+def test_fast_sequential_sampler_draws_exactly_the_same(n):
+    """Batched draws + grid lookup give the same starts and goals, and leave the generator in
+    the same state, as placing one candidate at a time."""
+    from cbf_marl.scenarios import _sequential
+
+    prm = ArenaParams(n_agents=n, arena_radius=_scaled(n))
+    for seed in range(2):
+        r_ref, r_new = np.random.default_rng(seed), np.random.default_rng(seed)
+        for _ in range(2):  # starts, then goals from the same generator
+            want = _one_at_a_time(r_ref, n, prm)
+            got = _sequential(r_new, n, prm, 100_000)
+            np.testing.assert_array_equal(got, want)
+        assert r_ref.random() == r_new.random()
