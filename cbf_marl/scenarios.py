@@ -244,7 +244,7 @@ def _sequential(
                     f"arena of radius {params.arena_radius:g} after {max_attempts} attempts"
                 )
         bitgen.state = state
-        bitgen.advance(2 * used)  # as if exactly the candidates used had been drawn
+        rng.random(2 * used)  # as if exactly the candidates used had been drawn
     return pts
 
 
