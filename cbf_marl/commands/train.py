@@ -45,16 +45,114 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=20,
         help="trials of the final evaluation written to train_config.json (default 20, 0: none)",
     )
+    p.add_argument(
+        "--eval-shield",
+        default=None,
+        metavar="NAMES",
+        help="comma-separated filters of the final evaluation, each for RL and LQR (default: "
+        "the training shield; 'none' evaluates unshielded)",
+    )
+    g = p.add_argument_group("residual policy (u_0 = u_LQR + gate * scale * pi(o))")
+    g.add_argument(
+        "--residual",
+        action="store_true",
+        help="the policy is a residual on the LQR: the free-space approach and the parking at "
+        "the goal are the LQR's; the residual is scaled by min(1, |e|^2 / gate^2)",
+    )
+    g.add_argument("--residual-q", type=float, default=5.0, help="base LQR: Q = q I4 (default 5)")
+    g.add_argument(
+        "--residual-scale", type=float, default=3.0, help="residual of a unit action, m/s^2 (3)"
+    )
+    g.add_argument(
+        "--residual-gate", type=float, default=0.3, help="gate radius around the goal, m (0.3)"
+    )
+    p.add_argument(
+        "--accel-scale",
+        type=float,
+        default=None,
+        help="plain policy: nominal acceleration of a unit action, m/s^2 (default 5)",
+    )
+    safe = p.add_argument_group("safe RL without a shield (or on top of one)")
+    safe.add_argument(
+        "--cost-penalty",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="reward r_i - W c_i, c_i the env's safety cost per step (default 0)",
+    )
+    safe.add_argument(
+        "--lagrangian",
+        action="store_true",
+        help="PPO-Lagrangian: the cost weight is a multiplier learned by dual ascent on the "
+        "episode cost against --cost-limit",
+    )
+    safe.add_argument(
+        "--cost-limit",
+        type=float,
+        default=None,
+        metavar="C",
+        help="budget of episode cost (sum over steps and agents) for --lagrangian",
+    )
+    safe.add_argument(
+        "--lagrange-lr", type=float, default=0.01, help="dual ascent step size (default 0.01)"
+    )
+    p.add_argument(
+        "--reward",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a reward weight, e.g. reward_overlap=-1 (repeatable; see docs/rl.md)",
+    )
+    p.add_argument(
+        "--max-accel",
+        type=float,
+        default=None,
+        help="per-component bound on the applied acceleration in training (default: the env's "
+        "10 m/s^2; 1e6: the Monte Carlo's, unbounded in effect)",
+    )
+    p.add_argument(
+        "--log-std-init", type=float, default=None, help="initial log std of the Gaussian policy"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
+def _rewards(items: list[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        key, eq, val = item.partition("=")
+        try:
+            out[key.strip()] = float(val)
+        except ValueError:
+            raise ValueError(f"--reward needs KEY=NUMBER, got {item!r}") from None
+        if not eq:
+            raise ValueError(f"--reward needs KEY=NUMBER, got {item!r}")
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     try:  # torch and stable-baselines3 (the rl extra)
-        from cbf_marl.rl.training import TrainConfig, train
+        from cbf_marl.rl.training import DEFAULT_REWARDS, TrainConfig, train
     except ImportError as exc:
         raise ValueError(f"training needs the rl extra: pip install -e '.[rl]' ({exc})") from None
 
+    from cbf_marl.rl.algos import ALGOS
+    from cbf_marl.rl.features import RLSpec
+
+    if args.residual:
+        spec = RLSpec(
+            accel_scale=args.residual_scale,
+            residual_q=args.residual_q,
+            residual_gate=args.residual_gate,
+        )
+    else:
+        spec = RLSpec() if args.accel_scale is None else RLSpec(accel_scale=args.accel_scale)
+    hp = {}
+    if args.log_std_init is not None:
+        base = ALGOS[args.algo].hyperparameters if args.algo in ALGOS else {}
+        pk = dict(base.get("policy_kwargs", {}))
+        hp["policy_kwargs"] = {**pk, "log_std_init": args.log_std_init}
+    eval_shields = tuple(s.strip() for s in (args.eval_shield or "").split(",") if s.strip())
     config = TrainConfig(
         algo=args.algo,
         shield=args.shield,
@@ -64,6 +162,15 @@ def run(args: argparse.Namespace) -> int:
         n_envs=args.n_envs,
         max_cycles=args.max_cycles,
         eval_trials=args.eval_trials,
+        spec=spec,
+        rewards={**DEFAULT_REWARDS, **_rewards(args.reward)},
+        hyperparameters=hp,
+        cost_penalty=args.cost_penalty,
+        lagrangian=args.lagrangian,
+        cost_limit=args.cost_limit,
+        lagrange_lr=args.lagrange_lr,
+        eval_shields=eval_shields,
+        max_accel=args.max_accel,
     )
     out = args.out or f"runs/rl_{args.shield}_s{args.seed}"
     res = train(config, out, progress=not args.no_progress)
@@ -76,15 +183,15 @@ def run(args: argparse.Namespace) -> int:
             f"last rollout: return {final['return_mean']:.2f} per agent, "
             f"success {final['success_rate']:.0%}, collisions {final['collision_rate']:.0%}"
         )
-    ev = rec.get("eval")
-    if ev:
+    for shield, ev in (rec.get("eval") or {}).items():
         for name in ("rl", "lqr"):
             e = ev[name]
             t = e["converge_time_mean"]
             print(
-                f"eval {name.upper():3s} under {args.shield}: {e['success_rate']:.0%} converged"
+                f"eval {name.upper():3s} under {shield}: {e['success_rate']:.0%} converged"
                 f" of {e['trials']}, mean time {'-' if t is None else f'{t:.2f} s'}, "
-                f"h_min {e['h_min']:.3f}, {e['collisions']} collisions"
+                f"h_min {e['h_min']:.3f}, {e['collisions']} collision trials, "
+                f"episode cost {e['episode_cost_mean']:.1f}"
             )
     print(f"use it: run_trial(policy, scenario, nominal='rl:{res.model_path}')")
     return 0

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from cbf_marl.params import ArenaParams
 from cbf_marl.rl.algos import ALGOS
-from cbf_marl.rl.features import RLSpec, actions_to_accel, rl_features
+from cbf_marl.rl.features import RLSpec, actions_to_accel, nominal_accel, rl_features
 
 FloatArray = NDArray[np.float64]
 
@@ -181,7 +181,8 @@ class RLNominal:
         if a_prev is None:
             a_prev = np.zeros_like(p)
         obs = rl_features(p, v, self.goals, a_prev, self.params, self.spec)
-        return actions_to_accel(predict_deterministic(self._policy, obs), self.spec)
+        actions = predict_deterministic(self._policy, obs)
+        return nominal_accel(actions, p, v, self.goals, self.spec)  # residual: + the LQR
 
 
 def predict_deterministic(policy: Any, obs: NDArray[np.float32]) -> NDArray[np.float32]:

@@ -1,4 +1,5 @@
-"""SB3 callbacks of training: the learning curve and a tqdm progress bar."""
+"""SB3 callbacks of training: the learning curve (with the safety cost paid while training), the
+PPO-Lagrangian multiplier update, and a tqdm progress bar."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from tqdm.auto import tqdm
+
+from cbf_marl.rl.safe import LagrangeMultiplier
 
 logger = logging.getLogger(__name__)
 
@@ -26,6 +29,9 @@ CURVE_COLUMNS = (
     "collision_rate",
     "infeasible_rate",
     "h_min_mean",
+    "cost_mean",
+    "training_cost",
+    "cost_weight",
 )
 
 
@@ -36,6 +42,11 @@ class CurveCallback(BaseCallback):
     ends only 2-3 episodes of 400 steps); ``episodes`` is the number finished so far. An
     episode's return is the mean over its agents of their undiscounted returns. With
     ``csv_path``, every row is appended to that CSV as soon as it exists (to watch a long run).
+
+    Cost: an episode's cost is the sum of ``infos[agent]["cost"]`` over its steps and agents
+    (``cost_mean``: over the window); ``training_cost`` is the cost of every agent-step trained
+    on so far, finished episode or not (the safety price paid for learning); ``cost_weight``
+    is the reward's cost weight during the rollout (``-lambda`` under PPO-Lagrangian).
     """
 
     def __init__(self, n_agents: int, csv_path: Path | None = None, window: int = 32) -> None:
@@ -46,6 +57,9 @@ class CurveCallback(BaseCallback):
         self.rows: list[dict[str, float]] = []
         self.episodes: list[dict[str, float]] = []
         self._new = 0
+        self.training_cost = 0.0
+        self.cost_weight = 0.0  # set by the trainer / LagrangianCallback
+        self._episode_cost: np.ndarray | None = None
 
     def _on_training_start(self) -> None:
         if self.csv_path is not None:
@@ -56,10 +70,16 @@ class CurveCallback(BaseCallback):
         infos = self.locals["infos"]
         dones = self.locals["dones"]
         n = self.n_agents
+        step_cost = np.array([float(g.get("cost", 0.0)) for g in infos]).reshape(-1, n).sum(1)
+        if self._episode_cost is None:
+            self._episode_cost = np.zeros_like(step_cost)
+        self._episode_cost += step_cost
+        self.training_cost += float(step_cost.sum())
         for k in range(0, len(dones), n):
             if not dones[k]:
                 continue
             group = infos[k : k + n]
+            cost, self._episode_cost[k // n] = float(self._episode_cost[k // n]), 0.0
             ep = {
                 "timesteps": float(self.num_timesteps),
                 "return": float(np.mean([g["episode"]["r"] for g in group])),
@@ -68,6 +88,7 @@ class CurveCallback(BaseCallback):
                 "collided": float(any(g.get("collided", False) for g in group)),
                 "infeasible": float(any(g.get("filter_n_infeasible", 0) > 0 for g in group)),
                 "h_min": float(min(g.get("h_min", math.inf) for g in group)),
+                "cost": cost,
             }
             self.episodes.append(ep)
             self._new += 1
@@ -90,6 +111,9 @@ class CurveCallback(BaseCallback):
                 "collision_rate": float(np.mean([e["collided"] for e in w])),
                 "infeasible_rate": float(np.mean([e["infeasible"] for e in w])),
                 "h_min_mean": float(np.mean([e["h_min"] for e in w])),
+                "cost_mean": float(np.mean([e["cost"] for e in w])),
+                "training_cost": self.training_cost,
+                "cost_weight": self.cost_weight,
             }
         )
         r = self.rows[-1]
@@ -103,6 +127,41 @@ class CurveCallback(BaseCallback):
             r["success_rate"],
             r["collision_rate"],
         )
+
+
+class LagrangianCallback(BaseCallback):
+    """PPO-Lagrangian's dual step: after every rollout, lambda <- max(0, lambda + lr (mean J_c -
+    C)) on the episodes the rollout finished (:class:`cbf_marl.rl.safe.LagrangeMultiplier`),
+    and the envs' reward cost weight becomes ``-lambda`` for the next rollout.
+
+    Args:
+        multiplier: the multiplier (its ``value`` is the initial lambda).
+        curve: the run's :class:`CurveCallback` (listed before this one), whose episodes carry
+            their cost.
+    """
+
+    def __init__(self, multiplier: LagrangeMultiplier, curve: CurveCallback) -> None:
+        super().__init__()
+        self.multiplier = multiplier
+        self.curve = curve
+        self._seen = 0
+
+    def _set_weight(self) -> None:
+        self.curve.cost_weight = -self.multiplier.value
+        self.training_env.set_attr("reward_cost", -self.multiplier.value)
+
+    def _on_training_start(self) -> None:
+        self._seen = len(self.curve.episodes)
+        self._set_weight()
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        new = self.curve.episodes[self._seen :]
+        self._seen = len(self.curve.episodes)
+        self.multiplier.update([e["cost"] for e in new])
+        self._set_weight()
 
 
 class TqdmCallback(BaseCallback):

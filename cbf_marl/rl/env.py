@@ -25,6 +25,12 @@ shared-policy task, added to every agent i:
 |              |                                 | the shield (and the env's clip) changed u_0i |
 | proximity    | ``reward_proximity`` (0.0)      | ``max(0, 1 - gap_i / proximity_margin)``,    |
 |              |                                 | gap_i = min_j |xi_ij| - 2 r0 (at the new state)|
+| time         | ``reward_time`` (0.0)           | 1 on every step (a team clock: the episode,   |
+|              |                                 | and the clock, stop when all have converged)  |
+| overlap      | ``reward_overlap`` (0.0)        | ``max(0, -h_i)``, the depth of agent i's worst |
+|              |                                 | overlap in barrier units (m^2), the h_min metric|
+| cost         | ``reward_cost`` (0.0)           | ``c_i = infos[agent]["cost"]``, the safety cost |
+|              |                                 | (fixed: cost penalty; -lambda: PPO-Lagrangian)  |
 
 The success term is a team reward: an agent alone at its goal earns the arena's one-off arrival
 bonus, but the episode (and the paper's success criterion) needs all of them there at once. The
@@ -56,7 +62,7 @@ from pettingzoo import ParallelEnv
 
 from cbf_marl.envs.arena import ArenaEnv
 from cbf_marl.params import ArenaParams
-from cbf_marl.rl.features import RLSpec, actions_to_accel, rl_features
+from cbf_marl.rl.features import RLSpec, nominal_accel, rl_features
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import SafetyShield
 
@@ -80,6 +86,10 @@ class SharedPolicyEnv(ParallelEnv):
         reward_intervention: weight of the shield-intervention term (module docstring).
         reward_proximity: weight of the proximity term (module docstring).
         proximity_margin: the gap (m) below which the proximity term starts.
+        reward_overlap: weight of the overlap-depth term (module docstring).
+        reward_cost: weight of the safety cost c_i (module docstring).
+        reward_time: weight of the per-step team clock (module docstring).
+        max_accel: the arena's per-component action bound (None: its default).
         **reward_weights: the arena's ``reward_progress``, ``reward_collision``, ...
     """
 
@@ -104,6 +114,10 @@ class SharedPolicyEnv(ParallelEnv):
         reward_intervention: float = 0.0,
         reward_proximity: float = 0.0,
         proximity_margin: float = 1.0,
+        reward_overlap: float = 0.0,
+        reward_cost: float = 0.0,
+        reward_time: float = 0.0,
+        max_accel: float | None = None,
         **reward_weights: float,
     ) -> None:
         self.spec = spec or RLSpec()
@@ -115,6 +129,7 @@ class SharedPolicyEnv(ParallelEnv):
             max_cycles=max_cycles,
             render_mode=render_mode,
             scenario=scenario,
+            max_accel=max_accel,
             **reward_weights,
         )
         weights = {
@@ -122,6 +137,9 @@ class SharedPolicyEnv(ParallelEnv):
             "reward_intervention": reward_intervention,
             "reward_proximity": reward_proximity,
             "proximity_margin": proximity_margin,
+            "reward_overlap": reward_overlap,
+            "reward_cost": reward_cost,
+            "reward_time": reward_time,
         }
         for name, w in weights.items():
             if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w):
@@ -132,6 +150,9 @@ class SharedPolicyEnv(ParallelEnv):
         self.reward_intervention = float(reward_intervention)
         self.reward_proximity = float(reward_proximity)
         self.proximity_margin = float(proximity_margin)
+        self.reward_overlap = float(reward_overlap)
+        self.reward_cost = float(reward_cost)  # written by LagrangianCallback every rollout
+        self.reward_time = float(reward_time)
         self.shield_name = shield
         self.shield = SafetyShield(self.arena, shield, **(policy_options or {}))
         self.params = self.arena.params
@@ -172,12 +193,22 @@ class SharedPolicyEnv(ParallelEnv):
         if not a.agents:
             raise RuntimeError("the episode is over (all agents are done); call reset()")
         names = self.possible_agents
-        u_nom = actions_to_accel(a.actions_to_array(actions), self.spec)
+        u_nom = nominal_accel(a.actions_to_array(actions), a.p, a.v, a.goals, self.spec)
         _, rew, term, trunc, infos = self.shield.step(dict(zip(names, u_nom, strict=True)))
         self.agents = list(a.agents)
-        if self.reward_success or self.reward_intervention or self.reward_proximity:
+        cost = np.array([infos[name]["cost"] for name in names], dtype=np.float64)
+        if (
+            self.reward_success
+            or self.reward_intervention
+            or self.reward_proximity
+            or self.reward_overlap
+            or self.reward_cost
+            or self.reward_time
+        ):
             du = (a.a_prev - u_nom) / self.spec.accel_scale  # a_prev: what was applied
             extra = self.reward_intervention * np.einsum("ij,ij->i", du, du)
+            extra = extra + self.reward_overlap * np.maximum(-a.h_agents, 0.0)
+            extra = extra + self.reward_cost * cost + self.reward_time
             if self.reward_proximity and a.n > 1:
                 gap = a.min_distance - 2.0 * a.params.agent_radius
                 extra = extra + self.reward_proximity * np.clip(

@@ -57,8 +57,14 @@ class RLSpec:
         vel_scale: velocities are divided by this (m/s).
         fine_pos: length scale of the fine goal-offset feature (m).
         fine_vel: speed scale of the fine velocity feature (m/s).
-        accel_scale: nominal acceleration of a unit action (m/s^2), per component.
+        accel_scale: nominal acceleration of a unit action (m/s^2), per component (of the
+            residual when ``residual_q`` is set).
         clip: every feature is clipped to [-clip, clip].
+        residual_q: None for a plain policy; else the policy is a *residual* on the LQR with
+            Q = residual_q I4, R = I2: u_0i = u_LQR,i + gate_i accel_scale a_i
+            (:func:`nominal_accel`).
+        residual_gate: the residual is scaled by gate_i = min(1, |e_i|^2 / residual_gate^2),
+            so it vanishes near the goal, where the parking is the LQR's (m).
     """
 
     k_neighbors: int = 4
@@ -68,13 +74,15 @@ class RLSpec:
     fine_vel: float = 0.1
     accel_scale: float = 5.0
     clip: float = 10.0
+    residual_q: float | None = None
+    residual_gate: float = 0.3
 
     def __post_init__(self) -> None:
         k = self.k_neighbors
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
             raise ValueError(f"k_neighbors must be an integer >= 0, got {k!r}")
         for f in dataclasses.fields(self):
-            if f.name == "k_neighbors":
+            if f.name == "k_neighbors" or (f.name == "residual_q" and self.residual_q is None):
                 continue
             x = getattr(self, f.name)
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
@@ -171,3 +179,31 @@ def rl_features(
 def actions_to_accel(actions: NDArray[Any], spec: RLSpec) -> FloatArray:
     """Normalized actions (N, 2) -> nominal accelerations ``accel_scale * clip(a, -1, 1)``."""
     return spec.accel_scale * np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+
+
+def lqr_axis_gains(q: float) -> tuple[float, float]:
+    """(k_p, k_v) of the LQR with Q = q I4, R = I2 on the double integrator, per axis: the
+    closed form of :func:`cbf_marl.policies.nominal.lqr_gain`, k_p = sqrt(q),
+    k_v = sqrt(q + 2 sqrt(q)) (imported there would be a cycle through policies.rl)."""
+    kp = math.sqrt(q)
+    return kp, math.sqrt(q + 2.0 * kp)
+
+
+def nominal_accel(
+    actions: NDArray[Any], p: FloatArray, v: FloatArray, goals: FloatArray, spec: RLSpec
+) -> FloatArray:
+    """The nominal accelerations u_0 (N, 2) of normalized actions (N, 2): the one place that
+    turns the policy's output into u_0, for the training env and :class:`RLNominal` alike.
+
+    Plain: ``accel_scale * clip(a_i, -1, 1)``. Residual (``spec.residual_q``): the LQR's
+    ``k_p e_i - k_v v_i`` (e_i = g_i - p_i) plus ``gate_i * accel_scale * clip(a_i, -1, 1)``
+    with ``gate_i = min(1, |e_i|^2 / residual_gate^2)``: quadratic in e_i near the goal, so
+    the LQR's linear parking dominates there and the goal stays the resting point.
+    """
+    u = actions_to_accel(actions, spec)
+    if spec.residual_q is None:
+        return u
+    kp, kv = lqr_axis_gains(spec.residual_q)
+    e = np.asarray(goals, dtype=np.float64) - np.asarray(p, dtype=np.float64)
+    gate = np.minimum(np.einsum("ij,ij->i", e, e) / spec.residual_gate**2, 1.0)[:, None]
+    return kp * e - kv * np.asarray(v, dtype=np.float64) + gate * u

@@ -44,7 +44,6 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 import cbf_marl
-from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import EXTRA_FILTERS, POLICIES
 from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR, RLNominal
@@ -54,11 +53,14 @@ from cbf_marl.rl.callbacks import (
     CURVE_FILE,
     CURVE_PLOT,
     CurveCallback,
+    LagrangianCallback,
     TqdmCallback,
     rich_available,
 )
 from cbf_marl.rl.env import DEFAULT_MAX_CYCLES, SharedPolicyEnv
+from cbf_marl.rl.evaluation import evaluate_nominal
 from cbf_marl.rl.features import RLSpec
+from cbf_marl.rl.safe import LagrangeMultiplier
 from cbf_marl.rl.vec_env import SuperSuitVecEnv
 from cbf_marl.scenarios import sample_trials
 
@@ -81,7 +83,10 @@ DEFAULT_REWARDS: dict[str, float] = {
     "reward_success": 10.0,
     "reward_intervention": -0.1,
     "reward_proximity": -0.1,
+    "reward_overlap": 0.0,
+    "reward_time": 0.0,
 }
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -100,6 +105,14 @@ class TrainConfig:
         hyperparameters: overrides of the algorithm's defaults.
         eval_trials: trials of the final deterministic evaluation (0: none).
         torch_threads: torch CPU threads (1 is fastest for a 64x64 MLP and spares the cores).
+        cost_penalty: W >= 0, the fixed weight of the safety cost in the reward (r_i - W c_i).
+        lagrangian: PPO-Lagrangian: the cost weight is a multiplier learned by dual ascent
+            against ``cost_limit`` (:mod:`cbf_marl.rl.safe`).
+        cost_limit: C, the budget of episode cost (sum over steps and agents) of PPO-Lagrangian.
+        lagrange_lr: step size of the multiplier's dual ascent.
+        eval_shields: the filters of the final evaluation (default: the training shield).
+        max_accel: the env's per-component action bound (None: the env's default, 10 m/s^2;
+            1e6 is the Monte Carlo's ``ArenaParams.max_accel``, unbounded in effect).
     """
 
     algo: str = "ppo"
@@ -114,6 +127,12 @@ class TrainConfig:
     hyperparameters: dict[str, Any] = field(default_factory=dict)
     eval_trials: int = 20
     torch_threads: int = 1
+    cost_penalty: float = 0.0
+    lagrangian: bool = False
+    cost_limit: float | None = None
+    lagrange_lr: float = 0.01
+    eval_shields: tuple[str, ...] = ()
+    max_accel: float | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -129,6 +148,20 @@ class TrainConfig:
         unknown = sorted(set(self.rewards) - set(DEFAULT_REWARDS))
         if unknown:
             raise ValueError(f"unknown reward weights {unknown}; known: {list(DEFAULT_REWARDS)}")
+        for s in self.eval_shields:
+            if s not in SHIELDS:
+                raise ValueError(f"unknown eval shield {s!r}; known: {', '.join(SHIELDS)}")
+        w = self.cost_penalty
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not w >= 0:
+            raise ValueError(f"cost_penalty must be a number >= 0, got {w!r}")
+        if self.lagrangian:
+            if w:
+                raise ValueError("cost_penalty and lagrangian exclude each other")
+            if self.cost_limit is None or not self.cost_limit >= 0:
+                raise ValueError(f"lagrangian needs cost_limit >= 0, got {self.cost_limit!r}")
+            LagrangeMultiplier(self.cost_limit, self.lagrange_lr)  # checks both
+        elif self.cost_limit is not None:
+            raise ValueError("cost_limit is only used with lagrangian")
 
     @property
     def algo_hyperparameters(self) -> dict[str, Any]:
@@ -137,6 +170,10 @@ class TrainConfig:
     @property
     def reward_weights(self) -> dict[str, float]:
         return {**DEFAULT_REWARDS, **self.rewards}
+
+    @property
+    def shields_evaluated(self) -> tuple[str, ...]:
+        return self.eval_shields or (self.shield,)
 
     def command(self, out: str | Path) -> str:
         """The ``cbf-marl train`` command line of this configuration."""
@@ -155,6 +192,29 @@ class TrainConfig:
             parts.append(f"--max-cycles {self.max_cycles}")
         if self.eval_trials != default.eval_trials:
             parts.append(f"--eval-trials {self.eval_trials}")
+        if self.max_accel is not None:
+            parts.append(f"--max-accel {self.max_accel:g}")
+        if self.eval_shields:
+            parts.append(f"--eval-shield {','.join(self.eval_shields)}")
+        sp = self.spec
+        if sp.residual_q is not None:
+            parts.append(f"--residual --residual-q {sp.residual_q:g}")
+            parts.append(f"--residual-scale {sp.accel_scale:g}")
+            parts.append(f"--residual-gate {sp.residual_gate:g}")
+        elif sp.accel_scale != RLSpec().accel_scale:
+            parts.append(f"--accel-scale {sp.accel_scale:g}")
+        if self.cost_penalty:
+            parts.append(f"--cost-penalty {self.cost_penalty:g}")
+        if self.lagrangian:
+            parts.append(f"--lagrangian --cost-limit {self.cost_limit:g}")
+            if self.lagrange_lr != default.lagrange_lr:
+                parts.append(f"--lagrange-lr {self.lagrange_lr:g}")
+        for k, v in sorted(self.rewards.items()):
+            if v != DEFAULT_REWARDS[k]:
+                parts.append(f"--reward {k}={v:g}")
+        lsi = self.hyperparameters.get("policy_kwargs", {}).get("log_std_init")
+        if lsi is not None:
+            parts.append(f"--log-std-init {lsi:g}")
         parts.append(f"--out {out}")
         return " ".join(parts)
 
@@ -175,6 +235,8 @@ def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPo
         params=params,
         n_agents=config.n_agents,
         max_cycles=config.max_cycles,
+        reward_cost=-config.cost_penalty,
+        max_accel=config.max_accel,
         **weights,
     )
 
@@ -240,29 +302,24 @@ def write_curve(rows: Sequence[dict[str, float]], out_dir: Path) -> tuple[Path, 
 
 def evaluate(
     model_path: str | Path,
-    shield: str,
+    shields: Sequence[str],
     n_trials: int,
     seed: int = 10_000,
     n_agents: int = 5,
-) -> dict[str, dict[str, Any]]:
-    """Deterministic RL and LQR nominals under ``shield`` on ``sample_trials(n_trials, seed)``,
-    over the paper's full horizon."""
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Deterministic RL and LQR nominals under each of ``shields`` on
+    ``sample_trials(n_trials, seed)``, over the paper's full horizon:
+    ``{shield: {"rl": summary, "lqr": summary}}`` (see :func:`evaluate_nominal`)."""
     params = ArenaParams(n_agents=n_agents)
     trials = sample_trials(n_trials, seed, params)
-    out: dict[str, dict[str, Any]] = {}
-    for name, nominal in (("rl", RLNominal(model_path, params)), ("lqr", "lqr")):
-        res = [run_trial(shield, sc, params, nominal=nominal, record=False) for sc in trials]
-        times = [r.converge_time for r in res if r.converge_time is not None]
-        out[name] = {
-            "trials": n_trials,
-            "seed": seed,
-            "success_rate": len(times) / max(n_trials, 1),
-            "converge_time_mean": float(np.mean(times)) if times else None,
-            "h_min": float(min(r.h_min for r in res)) if res else None,
-            "collisions": sum(r.collided for r in res),
-            "infeasible": sum(r.infeasible for r in res),
+    rl = RLNominal(model_path, params)
+    return {
+        shield: {
+            "rl": {"seed": seed, **evaluate_nominal(rl, shield, trials, params)},
+            "lqr": {"seed": seed, **evaluate_nominal("lqr", shield, trials, params)},
         }
-    return out
+        for shield in shields
+    }
 
 
 def fit_batch_size(hp: dict[str, Any], n_slots: int) -> dict[str, Any]:
@@ -304,7 +361,13 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
     )
     setattr(model, SPEC_ATTR, config.spec.to_dict())  # saved in model.zip's data
     curve = CurveCallback(config.n_agents, out_dir / CURVE_FILE)
+    curve.cost_weight = -config.cost_penalty
     callbacks: list[BaseCallback] = [curve]
+    multiplier = None
+    if config.lagrangian:
+        assert config.cost_limit is not None  # checked by TrainConfig
+        multiplier = LagrangeMultiplier(config.cost_limit, config.lagrange_lr)
+        callbacks.append(LagrangianCallback(multiplier, curve))
     rich = progress and rich_available()
     if progress and not rich:
         callbacks.append(TqdmCallback())
@@ -328,13 +391,15 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
         "versions": versions(),
         "wall_seconds": round(wall, 1),
         "episodes": len(curve.episodes),
+        "training_cost": curve.training_cost,
+        "lagrange_multiplier": None if multiplier is None else multiplier.value,
         "final_rollout": curve.rows[-1] if curve.rows else None,
     }
     config_path = out_dir / CONFIG_FILE
     config_path.write_text(json.dumps(record, indent=2) + "\n")
     if config.eval_trials:
         record["eval"] = evaluate(
-            model_path, config.shield, config.eval_trials, 10_000, config.n_agents
+            model_path, config.shields_evaluated, config.eval_trials, 10_000, config.n_agents
         )
         config_path.write_text(json.dumps(record, indent=2) + "\n")
     return TrainResult(model_path, config_path, csv_path, png_path, curve.rows, record)

@@ -1,0 +1,192 @@
+"""Residual policies, the cost penalty and PPO-Lagrangian (cbf-marl train --residual,
+--cost-penalty, --lagrangian), the training cost in the curve, evaluation with any filter."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies.nominal import LQR, lqr_gain
+from cbf_marl.rl.features import RLSpec, lqr_axis_gains, nominal_accel
+from cbf_marl.rl.safe import LagrangeMultiplier
+
+
+# ----- the multiplier (pure numpy) -------------------------------------------------------------
+def test_multiplier_rises_above_the_limit_and_falls_below_it_projected_at_zero():
+    m = LagrangeMultiplier(cost_limit=10.0, lr=0.1)
+    assert m.update([30.0, 10.0]) == pytest.approx(1.0)  # mean 20: +0.1 * 10
+    assert m.update([20.0]) == pytest.approx(2.0)
+    assert m.update([5.0]) == pytest.approx(1.5)  # below the budget: falls
+    assert m.update([]) == pytest.approx(1.5)  # no finished episode: unchanged
+    assert m.update([0.0, 0.0]) == pytest.approx(0.5)
+    assert m.update([0.0]) == 0.0  # projected onto lambda >= 0, never negative
+    assert m.update([0.0]) == 0.0
+
+
+@pytest.mark.parametrize(
+    "kwargs, needle",
+    [
+        ({"cost_limit": -1.0}, "cost_limit"),
+        ({"cost_limit": 1.0, "lr": 0.0}, "lr"),
+        ({"cost_limit": float("nan")}, "cost_limit"),
+    ],
+)
+def test_multiplier_rejects_bad_settings(kwargs, needle):
+    with pytest.raises(ValueError, match=needle):
+        LagrangeMultiplier(**kwargs)
+
+
+# ----- the residual ----------------------------------------------------------------------------
+def test_lqr_axis_gains_are_the_care_solution():
+    for q in (0.2, 1.0, 5.0, 20.0):
+        kp, kv = lqr_axis_gains(q)
+        K = lqr_gain(q, 1.0)
+        np.testing.assert_allclose(K, [[kp, 0, kv, 0], [0, kp, 0, kv]], atol=1e-9)
+
+
+def test_residual_adds_to_the_lqr():
+    rng = np.random.default_rng(0)
+    p, v, g = rng.uniform(-8, 8, (5, 2)), rng.normal(0, 2, (5, 2)), rng.uniform(-8, 8, (5, 2))
+    g[0] = p[0] + [0.1, 0.0]  # agent 0 inside the gate (0.3 m): residual scaled by 1/9
+    a = rng.uniform(-1, 1, (5, 2))
+    spec = RLSpec(accel_scale=3.0, residual_q=5.0, residual_gate=0.3)
+    lqr = LQR(ArenaParams(lqr_q=5.0))
+    lqr.reset(g)
+    u_lqr = lqr(p, v)
+    np.testing.assert_allclose(nominal_accel(np.zeros((5, 2)), p, v, g, spec), u_lqr)
+    gate = np.ones((5, 1))
+    gate[0] = (0.1 / 0.3) ** 2
+    np.testing.assert_allclose(nominal_accel(a, p, v, g, spec), u_lqr + gate * 3.0 * a)
+    # at the goal at rest the residual vanishes: the goal stays the LQR's resting point
+    np.testing.assert_allclose(nominal_accel(a, g, 0 * v, g, spec), 0.0, atol=1e-12)
+    # a plain policy is just the scaled action
+    np.testing.assert_allclose(nominal_accel(2 * a, p, v, g, RLSpec()), 5.0 * np.clip(2 * a, -1, 1))
+
+
+def test_residual_spec_round_trips_and_validates():
+    spec = RLSpec(residual_q=2.0, residual_gate=0.5)
+    assert RLSpec.from_dict(spec.to_dict()) == spec
+    assert RLSpec.from_dict({"accel_scale": 5.0}).residual_q is None  # models without it
+    with pytest.raises(ValueError, match="residual_q"):
+        RLSpec(residual_q=-1.0)
+    with pytest.raises(ValueError, match="residual_gate"):
+        RLSpec(residual_q=1.0, residual_gate=0.0)
+
+
+# ----- the env and training (need the rl extra) ------------------------------------------------
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("supersuit")
+
+from cbf_marl.cli import main  # noqa: E402
+from cbf_marl.policies.rl import RLNominal, load_policy  # noqa: E402
+from cbf_marl.rl.env import SharedPolicyEnv  # noqa: E402
+from cbf_marl.rl.features import rl_features  # noqa: E402
+from cbf_marl.rl.training import TrainConfig  # noqa: E402
+from cbf_marl.scenarios import Scenario  # noqa: E402
+
+#: two agents 0.2 m from contact closing at 6 m/s: unshielded, they overlap after one step
+_OVERLAP = Scenario(
+    starts=np.array([[-2.1, 0.0], [2.1, 0.0]]),
+    goals=np.array([[6.0, 0.0], [-6.0, 0.0]]),
+    velocities=np.array([[3.0, 0.0], [-3.0, 0.0]]),
+)
+
+
+def test_cost_penalty_subtracts_w_times_the_cost():
+    acts = {"agent_0": np.zeros(2, np.float32), "agent_1": np.zeros(2, np.float32)}
+    rewards = {}
+    for w in (0.0, 3.0):
+        env = SharedPolicyEnv(shield="none", n_agents=2, scenario=_OVERLAP, reward_cost=-w)
+        env.reset(seed=0)
+        _, rew, _, _, infos = env.step(acts)
+        rewards[w] = rew
+    for name in acts:
+        assert infos[name]["cost"] >= 1.0  # in contact
+        assert rewards[3.0][name] == pytest.approx(rewards[0.0][name] - 3.0 * infos[name]["cost"])
+
+
+def test_train_config_rejects_inconsistent_safe_rl_settings():
+    with pytest.raises(ValueError, match="cost_limit"):
+        TrainConfig(lagrangian=True)
+    with pytest.raises(ValueError, match="exclude"):
+        TrainConfig(lagrangian=True, cost_limit=1.0, cost_penalty=1.0)
+    with pytest.raises(ValueError, match="cost_penalty"):
+        TrainConfig(cost_penalty=-1.0)
+    with pytest.raises(ValueError, match="only used with lagrangian"):
+        TrainConfig(cost_limit=1.0)
+    with pytest.raises(ValueError, match="eval shield"):
+        TrainConfig(eval_shields=("warp",))
+
+
+TINY = [
+    "--timesteps",
+    "2560",
+    "--n-envs",
+    "2",
+    "--max-cycles",
+    "40",
+    "--no-progress",
+    "--seed",
+    "1",
+]
+
+
+def _curve(out):
+    with (out / "training_curve.csv").open() as fh:
+        return list(csv.DictReader(fh))
+
+
+@pytest.mark.parametrize(
+    "method",
+    [
+        ["--shield", "pcca", "--residual", "--residual-q", "5"],
+        ["--shield", "none", "--cost-penalty", "2"],
+        ["--shield", "none", "--lagrangian", "--cost-limit", "0", "--lagrange-lr", "0.5"],
+    ],
+    ids=["residual", "cost_penalty", "lagrangian"],
+)
+def test_each_method_trains_end_to_end(method, tmp_path):
+    out = tmp_path / "run"
+    argv = ["train", *method, *TINY, "--eval-trials", "1", "--eval-shield", "none,centralized"]
+    assert main([*argv, "--out", str(out)]) == 0
+    cfg = json.loads((out / "train_config.json").read_text())
+    rows = _curve(out)
+    assert rows and {"cost_mean", "training_cost", "cost_weight"} <= set(rows[0])
+    total = [float(r["training_cost"]) for r in rows]
+    assert total == sorted(total) and cfg["training_cost"] >= total[-1]
+    assert set(cfg["eval"]) == {"none", "centralized"}
+    assert set(cfg["eval"]["none"]) == {"rl", "lqr"}
+    assert "episode_cost_mean" in cfg["eval"]["none"]["rl"]
+    for flag in method[2:]:
+        if flag.startswith("--"):
+            assert flag in cfg["command"]
+    if "--lagrangian" in method:
+        # cost limit 0: every costly rollout raises lambda, so the weight only decreases
+        weights = [float(r["cost_weight"]) for r in rows]
+        assert weights[0] <= 0.0 and weights == sorted(weights, reverse=True)
+        assert cfg["lagrange_multiplier"] == pytest.approx(-weights[-1], abs=1.0) or (
+            cfg["lagrange_multiplier"] >= -weights[-1]
+        )
+        if cfg["training_cost"] > 0:
+            assert cfg["lagrange_multiplier"] > 0
+    if "--cost-penalty" in method:
+        assert all(float(r["cost_weight"]) == -2.0 for r in rows)
+    if "--residual" in method:
+        assert cfg["spec"]["residual_q"] == 5.0
+        nom = RLNominal(out / "model.zip", ArenaParams())
+        rng = np.random.default_rng(2)
+        p, v, g = rng.uniform(-8, 8, (5, 2)), rng.normal(0, 1, (5, 2)), rng.uniform(-8, 8, (5, 2))
+        nom.reset(g)
+        policy, spec = load_policy(out / "model.zip")
+        act, _ = policy.predict(
+            rl_features(p, v, g, np.zeros((5, 2)), ArenaParams(), spec), deterministic=True
+        )
+        lqr = LQR(ArenaParams(lqr_q=5.0))
+        lqr.reset(g)
+        np.testing.assert_allclose(
+            nom(p, v), lqr(p, v) + 3.0 * np.clip(act, -1, 1), rtol=1e-5, atol=1e-5
+        )
