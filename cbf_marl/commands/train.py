@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 
 from cbf_marl.policies import EXTRA_FILTERS, POLICIES
+from cbf_marl.rl.algos import ALGOS
+from cbf_marl.rl.features import RLSpec
 
 _SHIELDS = [*EXTRA_FILTERS, *POLICIES]
 
@@ -135,9 +137,6 @@ def run(args: argparse.Namespace) -> int:
         from cbf_marl.rl.training import DEFAULT_REWARDS, TrainConfig, train
     except ImportError as exc:
         raise ValueError(f"training needs the rl extra: pip install -e '.[rl]' ({exc})") from None
-
-    from cbf_marl.rl.algos import ALGOS
-    from cbf_marl.rl.features import RLSpec
 
     if args.residual:
         spec = RLSpec(
