@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+import cbf_marl
 import cbf_marl.montecarlo.tables as tables
 from cbf_marl.cli import main
 from cbf_marl.montecarlo import TableConfig, run_trial
@@ -347,13 +348,52 @@ def test_missing_dist_extra_names_the_extra(tmp_path, capsys):
 def test_code_version_covers_the_trial_code_only():
     from cbf_marl.montecarlo.cache import result_sources
 
-    names = {p.relative_to(p.parents[1] if p.parent.name == "policies" else p.parent).as_posix()
-             for p in result_sources()}
-    for must in ("trial.py", "params.py", "scenarios.py", "qp.py", "barriers.py",
-                 "tables.py", "policies/pcca.py", "policies/base.py"):
+    root = Path(cbf_marl.__file__).resolve().parent
+    names = {p.relative_to(root).as_posix() for p in result_sources()}
+    for must in ("montecarlo/trial.py", "params.py", "scenarios.py", "qp.py", "barriers.py",
+                 "policies/pcca.py", "policies/base.py", "policies/nominal.py", "rl/features.py"):
         assert must in names
-    for never in ("cli.py", "plotting.py"):
+    for never in ("cli.py", "plotting.py", "montecarlo/report.py", "envs/arena.py",
+                  "rl/training.py", "commands/table.py"):
         assert never not in names
+
+
+@pytest.fixture
+def package_copy(tmp_path):
+    """A copy of the cbf_marl sources (for edits that must or must not change the version)."""
+    root = Path(cbf_marl.__file__).resolve().parent
+    dst = tmp_path / "cbf_marl"
+    shutil.copytree(root, dst, ignore=shutil.ignore_patterns("__pycache__", "data"))
+    return dst
+
+
+def test_unrelated_or_documentation_edits_keep_the_code_version(package_copy):
+    before = code_version(package_copy)
+    assert before == code_version()  # the copy hashes like the package
+    plot = package_copy / "plotting.py"  # not a result module at all
+    plot.write_text(plot.read_text().replace('"""Figures 1-5', '"""Edited: figures 1-5', 1))
+    pcca = package_copy / "policies" / "pcca.py"  # a result module: docstring and comment only
+    body = pcca.read_text().split('"""', 2)[2]
+    pcca.write_text('"""An edited docstring."""\n# a comment\n' + body)
+    assert code_version(package_copy) == before
+
+
+def test_loaded_code_version_is_marked_stale_after_a_source_change(monkeypatch):
+    from cbf_marl.montecarlo import cache
+
+    monkeypatch.setattr(cache, "_LOADED", [])
+    assert cache.loaded_code_version() == code_version()  # nothing changed since import
+    monkeypatch.setattr(cache, "_LOADED", [])
+    monkeypatch.setattr(cache, "_IMPORTED_STATS", (("pcca.py", 0, 0),))
+    assert cache.loaded_code_version() == code_version() + "+stale"
+
+
+def test_editing_a_policy_changes_the_code_version(package_copy):
+    before = code_version(package_copy)
+    pcca = package_copy / "policies" / "pcca.py"
+    text = pcca.read_text()
+    pcca.write_text(text + "\n\nDEBUG_CONSTANT = 1\n")
+    assert code_version(package_copy) != before
 
 
 def _square_all(batch):
@@ -372,7 +412,7 @@ def test_backends_without_result_generators_fall_back_to_rounds():
 
 def test_stale_loaded_code_is_refused(tmp_path, monkeypatch, capsys):
     """A process whose loaded code differs from the source on disk must not fill the cache."""
-    monkeypatch.setattr(tables, "LOADED_CODE_VERSION", "0.0.0+stale")
+    monkeypatch.setattr(tables, "loaded_code_version", lambda: "0.0.0+stale")
     assert table_cli(tmp_path / "stale") == 2
     err = capsys.readouterr().err
     assert "source on disk" in err and len(err.strip().splitlines()) == 1

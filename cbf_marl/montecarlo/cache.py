@@ -11,10 +11,10 @@ An entry is reused only when its stored key equals the key of the trial about to
                  the scenario arrays, the nominal spec (an RL model by its file hash),
                  max_steps, code version)
 
-with code version = ``cbf_marl.__version__`` + a hash of the source of the modules that affect
-results: every ``cbf_marl/policies/*.py`` and the ``cbf_marl/*.py`` modules that the trial code
-imports at module level (see :func:`result_sources`). An unparseable entry ("corrupt") or
-one whose key or fields do not match ("stale") is reported and recomputed, never reused.
+with code version = ``cbf_marl.__version__`` + a hash of the code (docstrings and comments
+stripped) of the modules that affect a trial's result, an explicit list (:data:`RESULT_MODULES`).
+An unparseable entry ("corrupt") or one whose key or fields do not match ("stale") is reported
+and recomputed, never reused.
 """
 
 from __future__ import annotations
@@ -41,83 +41,99 @@ from cbf_marl.scenarios import Scenario
 #: 3: h_min_after_start)
 CACHE_FORMAT = 3
 
-#: the candidate source files of the code version (relative to the package directory)
-RESULT_MODULE_GLOBS: tuple[str, ...] = ("*.py", "policies/*.py", "montecarlo/*.py", "rl/*.py")
+#: the modules a trial's result depends on (paths relative to the package directory, globs
+#: allowed): the trial loop and its reduction to the cached fields, the core (parameters,
+#: dynamics, barriers, convergence, scenarios), the QP layer, every policy and nominal, and
+#: the RL nominal's features and algorithm registry. Nothing else (the CLI, the env, plotting,
+#: training, the table bookkeeping and output files) changes a trial's numbers, so editing it
+#: never invalidates the cache. Add a module here when trial results start to depend on it.
+RESULT_MODULES: tuple[str, ...] = (
+    "__init__.py",  # __version__
+    "params.py",
+    "dynamics.py",
+    "barriers.py",
+    "metrics.py",
+    "scenarios.py",
+    "qp.py",
+    "policies/*.py",
+    "montecarlo/trial.py",
+    "montecarlo/outcomes.py",
+    "rl/features.py",
+    "rl/algos.py",
+)
 
-#: modules the trial results are computed by: their module-level imports are followed
-RESULT_ROOTS: tuple[str, ...] = ("cbf_marl.montecarlo.tables",)
+_ROOT = Path(cbf_marl.__file__).resolve().parent
+
 
 # ----- code version and keys ------------------------------------------------------------------
-def _module_level_imports(tree: ast.Module) -> set[str]:
-    """Names of the modules imported at module level (not inside functions or classes)."""
-    names: set[str] = set()
-    stack: list[ast.stmt] = list(tree.body)
-    while stack:
-        node = stack.pop()
-        if isinstance(node, ast.Import):
-            names.update(a.name for a in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and not node.level:
-            names.add(node.module)
-            names.update(f"{node.module}.{a.name}" for a in node.names)
-        elif isinstance(node, (ast.If, ast.Try, ast.With)):
-            for block in ("body", "orelse", "finalbody", "handlers"):
-                for child in getattr(node, block, []):
-                    stack.extend(child.body if isinstance(child, ast.ExceptHandler) else [child])
-    return names
+def result_sources(root: Path | None = None) -> list[Path]:
+    """The source files of :data:`RESULT_MODULES` under ``root`` (this package), sorted."""
+    root = _ROOT if root is None else Path(root)
+    files = {f.resolve() for pattern in RESULT_MODULES for f in root.glob(pattern)}
+    return sorted(files)
 
 
-def result_sources() -> list[Path]:
-    """The source files whose content makes up the code version.
-
-    Every ``cbf_marl/policies/*.py``, plus the ``cbf_marl/*.py`` modules reachable from
-    ``RESULT_ROOTS`` through module-level imports (montecarlo, params, barriers, dynamics, qp,
-    scenarios, ...). Modules only imported lazily by other commands (training, plotting, the
-    CLI) do not change the numbers and so do not invalidate the cache.
-    """
-    root = Path(cbf_marl.__file__).resolve().parent
-    allowed = {f.resolve() for pattern in RESULT_MODULE_GLOBS for f in root.glob(pattern)}
-
-    def path_of(module: str) -> Path | None:
-        if module != "cbf_marl" and not module.startswith("cbf_marl."):
-            return None
-        parts = module.split(".")[1:]
-        if not parts:
-            cands = [root / "__init__.py"]
-        else:
-            cands = [root.joinpath(*parts[:-1], parts[-1] + ".py"),
-                     root.joinpath(*parts, "__init__.py")]
-        for cand in cands:
-            if cand.resolve() in allowed:
-                return cand.resolve()
-        return None
-
-    seen: set[Path] = {f.resolve() for f in root.glob("policies/*.py")}
-    todo = [p for m in ("cbf_marl", *RESULT_ROOTS) if (p := path_of(m)) is not None]
-    todo += sorted(seen)
-    while todo:
-        f = todo.pop()
-        seen.add(f)
-        for name in _module_level_imports(ast.parse(f.read_bytes(), filename=str(f))):
-            p = path_of(name)
-            if p is not None and p not in seen:
-                todo.append(p)
-    return sorted(seen)
+def _normalized_source(path: Path) -> str:
+    """The module's code without docstrings and comments (``ast.unparse``), so that editing
+    documentation never changes the code version."""
+    tree = ast.parse(path.read_bytes(), filename=str(path))
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (
+            isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))
+            and isinstance(body, list)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.unparse(tree)
 
 
-def code_version() -> str:
-    """``__version__`` + sha256 (first 16 hex digits) of :func:`result_sources`, as on disk now.
+def _source_stats() -> tuple[tuple[str, int, int], ...]:
+    """(path, mtime, size) of every result source: a cheap fingerprint (no reading)."""
+    out = []
+    for f in result_sources():
+        st = f.stat()
+        out.append((str(f), st.st_mtime_ns, st.st_size))
+    return tuple(out)
+
+
+#: the result sources as this process imported them (stat only: nothing is hashed at import)
+_IMPORTED_STATS = _source_stats()
+_LOADED: list[str] = []
+
+
+def code_version(root: Path | None = None) -> str:
+    """``__version__`` + sha256 (first 16 hex digits) of the code of :func:`result_sources`
+    (docstrings and comments stripped), as on disk now (``root``: another copy of the package).
 
     Not cached: a long-lived process (a notebook, a reused worker) may have loaded older code
-    than what is on disk; :mod:`cbf_marl.montecarlo.tables` compares the two.
+    than what is on disk; :func:`loaded_code_version` is the version of the loaded code and
+    :mod:`cbf_marl.montecarlo.tables` compares the two.
     """
-    root = Path(cbf_marl.__file__).resolve().parent
+    root = (_ROOT if root is None else Path(root)).resolve()
     h = hashlib.sha256()
-    for f in result_sources():
+    for f in result_sources(root):
         h.update(f.relative_to(root).as_posix().encode())
         h.update(b"\0")
-        h.update(f.read_bytes())
+        h.update(_normalized_source(f).encode())
         h.update(b"\0")
     return f"{cbf_marl.__version__}+{h.hexdigest()[:16]}"
+
+
+def loaded_code_version() -> str:
+    """The code version of the modules this process has loaded, computed on first use.
+
+    When a result source changed on disk since this process imported cbf_marl (its size or
+    modification time differ), the loaded code is not what :func:`code_version` hashes: the
+    version is then marked ``+stale`` and never equals a fresh one.
+    """
+    if not _LOADED:
+        fresh = code_version()
+        _LOADED.append(fresh if _source_stats() == _IMPORTED_STATS else f"{fresh}+stale")
+    return _LOADED[0]
 
 
 def nominal_fingerprint(nominal: str) -> str:

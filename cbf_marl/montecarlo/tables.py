@@ -48,6 +48,7 @@ from cbf_marl.montecarlo import parallel
 from cbf_marl.montecarlo.cache import (
     TrialCache,
     code_version,
+    loaded_code_version,
     nominal_fingerprint,
     trial_key,
 )
@@ -74,8 +75,6 @@ class CodeVersionMismatchError(RuntimeError):
     """A worker computed with other code than the source the cache keys were made from."""
 
 
-#: the code version of the modules this process has loaded (``code_version()`` reads the disk)
-LOADED_CODE_VERSION = code_version()
 
 
 # ----- running trials -------------------------------------------------------------------------
@@ -115,7 +114,7 @@ def _run_batch(batch: list[tuple[int, TrialSpec]]) -> tuple[str, list[tuple[int,
         t0 = time.perf_counter()
         rd = run_spec(spec)
         out.append((idx, rd, time.perf_counter() - t0))
-    return LOADED_CODE_VERSION, out
+    return loaded_code_version(), out
 
 
 def iter_trials(
