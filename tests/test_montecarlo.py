@@ -331,6 +331,38 @@ def test_bad_arguments_one_line_error(argv, needle, tmp_path, capsys):
     assert needle in err
 
 
+def _closed_port() -> int:
+    """A local TCP port with nothing listening (bound once, then released)."""
+    import socket
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        return sk.getsockname()[1]
+
+
+@pytest.mark.parametrize("backend, scheme", [("dask", "tcp://"), ("ray", ""), ("ray", "ray://")])
+def test_unreachable_cluster_address_is_one_line(backend, scheme, tmp_path, capsys):
+    """Nothing listens at --address: one line naming it, before any client retries."""
+    address = f"{scheme}127.0.0.1:{_closed_port()}"
+    rc = table_cli(tmp_path / "x", "--backend", backend, "--address", address)
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert address in err and "cannot connect" in err and "Traceback" not in err
+    assert not (tmp_path / "x" / "cache").exists() or not list((tmp_path / "x").rglob("*.json"))
+
+
+def test_cluster_address_parsing():
+    from cbf_marl.montecarlo.parallel import _host_port
+
+    assert _host_port("dask", "tcp://10.0.0.5:8786") == ("10.0.0.5", 8786)
+    assert _host_port("dask", "10.0.0.5") == ("10.0.0.5", 8786)
+    assert _host_port("ray", "ray://head:10002") == ("head", 10002)
+    assert _host_port("ray", "head") == ("head", 6379)
+    assert _host_port("ray", "auto") is None
+    with pytest.raises(ValueError, match="port must be a number"):
+        _host_port("dask", "tcp://host:abc")
+
+
 def test_missing_dist_extra_names_the_extra(tmp_path, capsys):
     pytest.importorskip("joblib")
     try:

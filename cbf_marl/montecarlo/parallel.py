@@ -8,6 +8,7 @@ comparison, the scripts) goes through :func:`backend_context` and :func:`paralle
 from __future__ import annotations
 
 import contextlib
+import socket
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
@@ -64,6 +65,54 @@ def _missing_extra(backend: str, exc: ImportError) -> BackendUnavailableError:
     )
 
 
+#: seconds to wait for a TCP connection to a cluster address before giving up
+CONNECT_TIMEOUT = 3.0
+#: default ports: Dask's scheduler, Ray's GCS and its client server (``ray://``)
+_DEFAULT_PORTS = {"dask": 8786, "ray": 6379, "ray://": 10001}
+
+
+def _host_port(backend: str, address: str) -> tuple[str, int] | None:
+    """(host, port) of a cluster address, or None for a non-network one (Ray's ``auto``)."""
+    text = address.strip()
+    scheme, sep, rest = text.partition("://")
+    if not sep:
+        scheme, rest = "", text
+    if backend == "ray" and not scheme and rest in ("auto", "local"):
+        return None
+    if scheme not in ("", "tcp", "tls", "ray"):
+        raise ValueError(
+            f"--address {address!r}: unsupported scheme {scheme!r} for backend {backend!r}"
+        )
+    host, colon, port = rest.rstrip("/").rpartition(":")
+    if not colon:
+        host, port = rest.rstrip("/"), ""
+    default = _DEFAULT_PORTS["ray://" if scheme == "ray" else backend]
+    try:
+        port_no = int(port) if port else default
+    except ValueError:
+        raise ValueError(f"--address {address!r}: the port must be a number") from None
+    return host.strip("[]") or "127.0.0.1", port_no
+
+
+def check_reachable(backend: str, address: str, timeout: float = CONNECT_TIMEOUT) -> None:
+    """Fail fast, with one line naming the address, when nothing listens there.
+
+    Ray's and Dask's clients otherwise retry for 30 s or more and end in a traceback.
+    Raises BackendUnavailableError.
+    """
+    target = _host_port(backend, address)
+    if target is None:
+        return
+    try:
+        socket.create_connection(target, timeout=timeout).close()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise BackendUnavailableError(
+            f"backend {backend!r}: cannot connect to the cluster at {address} "
+            f"({reason}); start the scheduler there or omit --address for a local cluster"
+        ) from None
+
+
 @contextlib.contextmanager
 def backend_context(backend: str, n_jobs: int, address: str | None = None) -> Iterator[None]:
     """joblib's backend for the run: loky (local processes), or Ray / Dask for a cluster.
@@ -77,6 +126,8 @@ def backend_context(backend: str, n_jobs: int, address: str | None = None) -> It
         with joblib.parallel_config(backend="loky", n_jobs=n_jobs):
             yield
         return
+    if address:
+        check_reachable(backend, address)
     if backend == "ray":
         try:  # the optional 'dist' extra
             import ray  # the optional 'dist' extra
@@ -85,7 +136,12 @@ def backend_context(backend: str, n_jobs: int, address: str | None = None) -> It
             raise _missing_extra(backend, exc) from None
         started = False
         if not ray.is_initialized():
-            ray.init(address=address, log_to_driver=False)
+            try:
+                ray.init(address=address, log_to_driver=False)
+            except ConnectionError as exc:
+                raise BackendUnavailableError(
+                    f"backend 'ray': cannot connect to the cluster at {address} ({exc})"
+                ) from None
             started = True
         register_ray()
         try:
@@ -96,12 +152,17 @@ def backend_context(backend: str, n_jobs: int, address: str | None = None) -> It
                 ray.shutdown()
         return
     try:  # the optional 'dist' extra
-        from dask.distributed import Client
+        from dask.distributed import Client  # the optional 'dist' extra
     except ImportError as exc:
         raise _missing_extra(backend, exc) from None
-    with Client(address) if address else Client() as _client:  # noqa: F841
-        with joblib.parallel_config(backend="dask", n_jobs=n_jobs):
-            yield
+    try:
+        client = Client(address, timeout=f"{CONNECT_TIMEOUT:g}s") if address else Client()
+    except OSError as exc:  # TimeoutError / CommClosedError: a listener that is not Dask
+        raise BackendUnavailableError(
+            f"backend 'dask': cannot connect to a scheduler at {address} ({exc})"
+        ) from None
+    with client, joblib.parallel_config(backend="dask", n_jobs=n_jobs):
+        yield
 
 
 def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], n_jobs: int) -> Iterator[Any]:
