@@ -292,8 +292,9 @@ def test_summarize_times_over_converged_only():
     assert margin_from_h_min(-0.25) == 0.25 and margin_from_h_min(0.3) == 0.0
 
 
-def test_paper_tables_cover_the_registry():
-    assert set(PAPER_TABLE_I) == set(POLICIES) == set(PAPER_TABLE_II)
+def test_paper_tables_are_registry_keys():
+    """The paper's rows are registry keys; a policy beyond the paper needs no entry."""
+    assert set(PAPER_TABLE_I) == set(PAPER_TABLE_II) <= set(POLICIES)
     assert PAPER_TABLE_I["df"]["n_infeasible"] == 27
     assert math.isclose(PAPER_TABLE_II["dr"]["t_mean"], 19.91)
 

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from cbf_marl.barriers import pair_constraint_values, pair_terms
 from cbf_marl.montecarlo import run_trial
 from cbf_marl.params import ArenaParams
-from cbf_marl.policies import POLICIES, PublicState, make_policy
+from cbf_marl.policies import EXTRA_FILTERS, POLICIES, DecentralizedFilter, PublicState, make_policy
 from cbf_marl.policies.base import LEAST_INFEASIBLE, NOMINAL, QP
 from cbf_marl.scenarios import sample_trials
 from cbf_marl.scenes import named_scenario
@@ -33,11 +33,14 @@ def random_cstar_state(seed: int, n: int, vscale: float) -> PublicState | None:
 
 
 def test_registry_keys_and_names():
-    assert list(POLICIES) == ["centralized", "df", "dr", "ccs2", "pcca", "pcca_lpf"]
-    names = [POLICIES[k].display_name for k in POLICIES]
+    paper = ["centralized", "df", "dr", "ccs2", "pcca", "pcca_lpf"]  # the paper's six, in order
+    assert [k for k in POLICIES if k in paper] == paper
+    names = [POLICIES[k].display_name for k in paper]
     assert names == ["Central", "DF", "DR", "CCS2", "PCCA", "PCCA_0.2"]
-    for k, cls in POLICIES.items():
-        assert cls.name == k and cls.equation
+    for k, cls in {**POLICIES, **EXTRA_FILTERS}.items():
+        assert cls.name == k and cls.display_name  # the key comes from the registry
+        assert make_policy(k).name == k
+    assert len({cls.display_name for cls in POLICIES.values()}) == len(POLICIES)
 
 
 def test_unknown_policy_lists_known():
@@ -187,7 +190,9 @@ def test_overlap_never_crashes(policy):
     assert np.all(np.isfinite(res.u))
 
 
-@pytest.mark.parametrize("policy", ["df", "dr", "ccs2", "pcca", "pcca_lpf"])
+@pytest.mark.parametrize(
+    "policy", [k for k, c in POLICIES.items() if issubclass(c, DecentralizedFilter)]
+)
 def test_decentralized_never_reads_others_nominal(policy):
     """Changing agent j's nominal never changes agent i's control at that sample."""
     rng = np.random.default_rng(3)

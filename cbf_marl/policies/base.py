@@ -154,7 +154,8 @@ def least_infeasible(
 class SafetyFilter(abc.ABC):
     """Maps every agent's nominal control u_0 to safe controls.
 
-    Subclasses set ``name`` (registry key), ``display_name`` (table label) and ``decentralized``.
+    Subclasses set ``display_name`` (table label) and ``decentralized``; ``name`` (the registry
+    key) is set by :mod:`cbf_marl.policies.registry`.
     Usage: ``f.reset(n_agents)`` at the start of a trial, then ``f(state, u_nom)`` each sample.
 
     ``sensing_radius`` (default inf, the paper's): an agent's QP contains only the agents whose

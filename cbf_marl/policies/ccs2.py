@@ -48,7 +48,6 @@ class CCS2Agent(JointAgent):
 class CCS2(JointHostFilter):
     """CCS2 (eq. rQPccs). Option ``others_wall`` (default True): include other agents' walls."""
 
-    name = "ccs2"
     display_name = "CCS2"
     equation = "rQPccs"
 

@@ -20,7 +20,6 @@ from cbf_marl.policies.rows import solve_rows
 
 
 class Centralized(SafetyFilter):
-    name = "centralized"
     display_name = "Central"
     decentralized = False
     equation = "rQPc"

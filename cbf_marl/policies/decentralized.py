@@ -184,7 +184,6 @@ class HostOnlyAgent(LocalAgent):
 class DecentralizedFollower(DecentralizedFilter):
     """DF (eq. rQPd): each agent takes full responsibility for every pair."""
 
-    name = "df"
     display_name = "DF"
     equation = "rQPd"
     gamma = 1.0
@@ -219,7 +218,6 @@ class DecentralizedFollower(DecentralizedFilter):
 class DecentralizedReciprocal(DecentralizedFollower):
     """DR (eq. rQPr): each agent takes half the responsibility (1/2 a_ij)."""
 
-    name = "dr"
     display_name = "DR"
     equation = "rQPr"
     gamma = 0.5

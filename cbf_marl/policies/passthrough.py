@@ -20,7 +20,6 @@ class _NominalAgent(LocalAgent):
 class Passthrough(DecentralizedFilter):
     """Follows the nominal, ignores everyone (a non-cooperating agent in a mixed population)."""
 
-    name = "none"
     display_name = "none"
     equation = ""
 

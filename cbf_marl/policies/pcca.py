@@ -104,7 +104,6 @@ class PCCAAgent(JointAgent):
 class PCCA(JointHostFilter):
     """PCCA with a one-sample delay (``lowpass_tau=None``) or a low-pass filter."""
 
-    name = "pcca"
     display_name = "PCCA"
     equation = "rQPp"
     default_tau: float | None = None
@@ -155,6 +154,5 @@ class PCCA(JointHostFilter):
 class PCCALowPass(PCCA):
     """PCCA_0.2: w_hat low-pass filtered with time constant 0.2 s."""
 
-    name = "pcca_lpf"
     display_name = "PCCA_0.2"
     default_tau = 0.2

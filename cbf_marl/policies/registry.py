@@ -2,7 +2,9 @@
 
 ``POLICIES`` holds the paper's policies (the tables' default rows, the CLI's choices, the tests'
 parametrisation all iterate over it); ``EXTRA_FILTERS`` the filters accepted wherever a policy
-name is but that are not rows of the paper. Adding a policy is one module and one line here.
+name is but that are not rows of the paper. Adding a policy is one module and one line here:
+the class takes its key (``name``) from the registry, and an entry in :mod:`cbf_marl.paper` is
+optional (only the paper's own policies have one).
 """
 
 from __future__ import annotations
@@ -28,6 +30,12 @@ POLICIES: dict[str, type[SafetyFilter]] = {
 
 #: filters that are not policies of the paper but are accepted wherever a policy name is
 EXTRA_FILTERS: dict[str, type[SafetyFilter]] = {"none": Passthrough}
+
+# every filter class takes its key (``name``: results, cache directories, errors) from here
+for _key, _cls in (*POLICIES.items(), *EXTRA_FILTERS.items()):
+    if "name" in vars(_cls) and vars(_cls)["name"] != _key:
+        raise RuntimeError(f"{_cls.__name__} is registered as {_key!r} but names itself")
+    _cls.name = _key
 
 
 def get_policy_class(policy: str) -> type[SafetyFilter]:
