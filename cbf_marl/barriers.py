@@ -111,6 +111,23 @@ def obstacle_terms(
     return ObstacleTerms(h, a, 2.0 * d)
 
 
+def nearest_obstacles(p: FloatArray, obstacles: FloatArray, k: int) -> FloatArray:
+    """Per agent, its k nearest obstacles (by surface distance |p_i - c| - rho) as rows
+    (c_x - p_x, c_y - p_y, rho), nearest first; zero rows where there are fewer. (N, k, 3)."""
+    n, m = p.shape[0], obstacles.shape[0]
+    out = np.zeros((n, k, 3))
+    if m == 0 or k == 0:
+        return out
+    rel = obstacles[None, :, :2] - p[:, None, :]  # (N, M, 2)
+    surface = np.sqrt(np.add.reduce(rel * rel, axis=2)) - obstacles[:, 2]
+    order = np.argsort(surface, axis=1, kind="stable")[:, :k]  # (N, min(k, M))
+    rows = np.arange(n)[:, None]
+    kk = order.shape[1]
+    out[:, :kk, :2] = rel[rows, order]
+    out[:, :kk, 2] = obstacles[order, 2]
+    return out
+
+
 def pair_terms(
     p: FloatArray,
     v: FloatArray,

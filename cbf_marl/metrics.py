@@ -41,19 +41,27 @@ class SafetyViolations(NamedTuple):
         n_contacts: number of other agents j with h_ij < 0 against the true size,
             ``|p_i - p_j| < 2 r0`` (eq. h_ij with m = 0), shape (N,) int.
         outside: the agent's centre is outside the arena, ``|p_i| > R0 - r0``, (N,) bool.
-        cost: the safety cost c_i, one per violated constraint: ``n_contacts + outside``, (N,).
+        cost: the safety cost c_i, one per violated constraint:
+            ``n_contacts + outside + n_obstacle_contacts``, (N,).
         depth: the continuous variant, metres of violation summed over the violated
-            constraints: ``sum_j max(0, 2 r0 - |xi_ij|) + max(0, |p_i| - (R0 - r0))``, (N,).
+            constraints: ``sum_j max(0, 2 r0 - |xi_ij|) + max(0, |p_i| - (R0 - r0))
+            + sum_k max(0, r0 + rho_k - |p_i - c_k|)``, (N,).
+        n_obstacle_contacts: number of static obstacles k the agent touches,
+            ``|p_i - c_k| < r0 + rho_k`` (h_ik < 0), shape (N,) int (0 without obstacles).
     """
 
     n_contacts: NDArray[np.int64]
     outside: NDArray[np.bool_]
     cost: FloatArray
     depth: FloatArray
+    n_obstacle_contacts: NDArray[np.int64]
 
 
 def safety_violations(
-    p: FloatArray, params: ArenaParams, d2: FloatArray | None = None
+    p: FloatArray,
+    params: ArenaParams,
+    d2: FloatArray | None = None,
+    obstacles: FloatArray | None = None,
 ) -> SafetyViolations:
     """The safety constraints every agent violates at positions ``p`` (N, 2).
 
@@ -65,6 +73,7 @@ def safety_violations(
         p: positions, shape (N, 2).
         params: the arena (``agent_radius``, ``arena_radius``).
         d2: optional precomputed squared centre distances, shape (N, N) (diagonal ignored).
+        obstacles: static obstacles, shape (M, 3) rows [x, y, radius] (None: none).
     """
     p = np.asarray(p, dtype=np.float64)
     if d2 is None:
@@ -79,7 +88,15 @@ def safety_violations(
     outside = excess > 0.0
     cost = n_contacts + outside.astype(np.float64)
     depth = gap.sum(axis=1) + np.maximum(excess, 0.0)
-    return SafetyViolations(n_contacts.astype(np.int64), outside, cost, depth)
+    n_obst = np.zeros(p.shape[0], dtype=np.int64)
+    if obstacles is not None and len(obstacles):  # static obstacles: h_ik < 0
+        dc = p[:, None, :] - obstacles[None, :, :2]
+        dist = np.sqrt(np.einsum("nmk,nmk->nm", dc, dc))  # |p_i - c_k|
+        inside = np.maximum(params.agent_radius + obstacles[:, 2] - dist, 0.0)
+        n_obst = np.count_nonzero(inside > 0.0, axis=1).astype(np.int64)
+        cost = cost + n_obst
+        depth = depth + inside.sum(axis=1)
+    return SafetyViolations(n_contacts.astype(np.int64), outside, cost, depth, n_obst)
 
 
 def safety_cost(p: FloatArray, params: ArenaParams) -> FloatArray:

@@ -67,6 +67,7 @@ class SafetyShield(BaseParallelWrapper):
             self.filter = make_policy(policy, base.params, **policy_options)
         self.last_result: FilterResult | None = None
         self._n_inf = np.zeros(base.n, dtype=int)
+        base.render_label = self.filter.display_name or self.filter.name  # render() titles
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):  # type: ignore[override]
         obs, infos = self.env.reset(seed=seed, options=options)
@@ -78,7 +79,8 @@ class SafetyShield(BaseParallelWrapper):
     def filter_actions(self, u_nom: np.ndarray) -> FilterResult:
         """The filter's answer for nominal accelerations ``u_nom`` (N, 2) at the current state."""
         a = self.arena
-        return self.filter(PublicState(a.p, a.v, a.a_prev, a.num_steps), u_nom)
+        state = PublicState(a.p, a.v, a.a_prev, a.num_steps, a.scenario.obstacles)
+        return self.filter(state, u_nom)
 
     def step(self, actions: dict[str, Any]):  # type: ignore[override]
         a = self.arena

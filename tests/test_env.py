@@ -306,6 +306,7 @@ INFO_KEYS = {
     "cost",
     "cost_depth",
     "episode_cost",
+    "n_obstacle_contacts",
 }
 
 

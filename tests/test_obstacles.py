@@ -106,3 +106,43 @@ def test_scenario_json_round_trip_keeps_obstacles(tmp_path):
     plain = load_scenario(save_scenario(tmp_path / "p.json", Scenario([[0, 0]], [[1, 1]])))
     assert plain.obstacles.shape == (0, 3)
     assert "obstacles" not in (tmp_path / "p.json").read_text()
+
+
+def test_env_observes_nearest_obstacles_and_counts_contacts():
+    from cbf_marl.envs.arena import ArenaEnv
+
+    sc = Scenario([[-6.0, 0.0], [6.0, 0.0]], [[6.0, 0.5], [-6.0, 0.5]],
+                  obstacles=[[0.0, 0.0, 1.5], [-6.0, 5.0, 1.0], [6.0, 6.0, 0.5]])
+    env = ArenaEnv(scenario=sc, observed_obstacles=2)
+    obs, infos = env.reset(seed=0)
+    assert env.obs_dim == 6 + 6 + 3 * 2
+    o0 = obs["agent_0"][12:].reshape(2, 3)
+    # agent 0 at (-6, 0): obstacle 1 (surface 4 away) before obstacle 0 (surface 4.5 away)
+    np.testing.assert_allclose(o0, [[0.0, 5.0, 1.0], [6.0, 0.0, 1.5]])
+    assert infos["agent_0"]["n_obstacle_contacts"] == 0
+    assert ArenaEnv(scenario=sc).obs_dim == 12 + 9  # default: the fixed scene's obstacles
+    assert ArenaEnv().obs_dim == 6 + 6 * 4  # the paper's observation without obstacles
+    # drive agent 0 into obstacle 0 without a filter: it is counted in the cost
+    for _ in range(60):
+        env.step_accelerations(np.array([[2.0, 0.0], [0.0, 0.0]]))
+        if env.violations.n_obstacle_contacts[0]:
+            break
+    assert env.violations.n_obstacle_contacts[0] == 1
+    assert env.violations.cost[0] >= 1.0 and env.violations.depth[0] > 0.0
+
+
+def test_shield_passes_obstacles_to_its_filter():
+    from cbf_marl.shield import shielded_env
+
+    sc = Scenario([[-6.0, 0.0], [6.0, 3.0]], [[6.0, 0.0], [-6.0, 3.0]], obstacles=[[0.0, 0.0, 1.5]])
+    env = shielded_env("pcca", scenario=sc)
+    env.reset(seed=0)
+    arena = env.unwrapped
+    touched, h = 0, np.inf
+    for _ in range(100):
+        u = np.array([[2.0, 0.0], [-2.0, 0.0]])  # agent 0 straight at the obstacle
+        env.step(dict(zip(arena.possible_agents, u, strict=True)))
+        touched += int(arena.violations.n_obstacle_contacts.sum())
+        h = min(h, obstacle_h(arena.p, sc.obstacles, 2.0).min())
+    assert h < 1.0  # it was pushed right up to the obstacle
+    assert touched == 0 and h > -0.05

@@ -67,7 +67,8 @@ def test_draw_arena_with_paths():
     fig = Figure()
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(111)
-    draw_arena(ax, params, traj[10], traj[-1], traj[0], traj[:11], traj[10:], title="snap")
+    draw_arena(ax, params, traj[10], traj[-1], traj[0], traj[:11], traj[10:], title="snap",
+               rings=False)
     assert ax.get_title() == "snap"
     assert len(ax.lines) == 5 * 4  # trail, future, start, goal per agent
     assert len(ax.patches) == 1 + 5  # arena + agents
@@ -112,3 +113,47 @@ def test_demo_command_writes_gif(tmp_path, capsys):
     text = capsys.readouterr().out
     assert str(out) in text and "h_min" in text and "not converged after 0.60 s" in text
     assert main(["demo", "--out", str(tmp_path / "x.gif"), "--stride", "0"]) == 2
+
+
+def _red_rings(ax):
+    return [pt for pt in ax.patches if not pt.get_fill() and pt.get_edgecolor()[:3] == (1, 0, 0)]
+
+
+def test_draw_arena_rings_contacts_and_touched_obstacles():
+    params = ArenaParams()
+    fig = Figure()
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(111)
+    p = np.array([[0.0, 0.0], [3.0, 0.0], [-6.0, 6.0], [6.0, -6.0]])  # 0-1 overlap (3 < 4)
+    obst = np.array([[-6.0, 3.5, 1.0], [0.0, 8.0, 1.0]])  # agent 2 touches obstacle 0
+    draw_arena(ax, params, p, p, obstacles=obst)
+    rings = _red_rings(ax)
+    assert len(rings) == 3 + 1  # agents 0, 1, 2 and obstacle 0
+    assert any("in contact" in t.get_text() for t in ax.texts)
+    draw_arena(ax, params, np.array([[-5.0, 0.0], [5.0, 0.0]]), np.zeros((2, 2)), obstacles=obst)
+    assert not _red_rings(ax)  # apart: no rings, no legend line
+    assert not any("in contact" in t.get_text() for t in ax.texts)
+    assert sum(pt.radius == 1.0 and pt.get_fill() for pt in ax.patches) == 2  # the obstacles
+
+
+def test_animation_and_render_titles_name_policy_time_and_speed(tmp_path, monkeypatch):
+    from cbf_marl.shield import shielded_env
+
+    titles = []
+    real = rendering.draw_arena
+
+    def spy(ax, *a, **k):
+        out = real(ax, *a, **k)
+        titles.append(ax.get_title())
+        return out
+
+    monkeypatch.setattr(rendering, "draw_arena", spy)
+    params = ArenaParams()
+    traj = np.zeros((9, 2, 2)) + np.array([[-5.0, 0.0], [5.0, 0.0]])
+    save_animation(traj, traj[0], None, params, tmp_path / "a.gif", fps=10, stride=4,
+                   policy="PCCA")
+    assert titles[0] == "PCCA: t = 0.00 s (playback 2x)"  # 4 steps of 0.05 s per frame, 10 fps
+    env = shielded_env("pcca", render_mode="rgb_array")
+    env.reset(seed=0)
+    env.unwrapped.render()
+    assert titles[-1] == "PCCA: t = 0.00 s (playback 1x at 20 fps)"

@@ -11,7 +11,7 @@ from cbf_marl.montecarlo.report import load_tables_json
 from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import scaled_params
 from cbf_marl.policies import make_policy
-from cbf_marl.policies.spec import canonical_row
+from cbf_marl.policies.spec import canonical_row, row_label
 from cbf_marl.scenarios import sample_trials
 
 
@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
                     nominal=args.nominal, record=True)
     out = args.out or default_out.replace(":", "-").replace(",", "+")
     path = save_animation(res.trajectory()[0], sc.goals, sc.starts, params, out, fps=args.fps,
-                          stride=args.stride)
+                          stride=args.stride, policy=row_label(args.policy),
+                          obstacles=sc.obstacles)
     conv = (f"converged at t = {res.converge_time:.2f} s" if res.converged
             else f"not converged within {params.horizon:g} s")
     print(f"wrote {path}: {args.policy}, {what}; {conv}; h_min = {res.h_min:.3f}, "

@@ -45,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
         _, _, terminated, truncated = env.step_accelerations(u, observe=False)
         traj.append(env.p)
     path = save_animation(
-        np.stack(traj), env.goals, env.starts, params, args.out, stride=args.stride
+        np.stack(traj), env.goals, env.starts, params, args.out, stride=args.stride,
+        policy="LQR nominal, no filter",
     )
     print(f"wrote {path} ({len(traj)} states, every {args.stride}th drawn)")
     n = params.n_agents

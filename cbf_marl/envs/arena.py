@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
+from cbf_marl.barriers import nearest_obstacles
 from cbf_marl.dynamics import step as zoh_step
 from cbf_marl.envs.infos import arena_infos
 from cbf_marl.envs.rewards import RewardWeights
@@ -51,8 +52,12 @@ class ArenaEnv(ParallelEnv):
       are clipped (counted in ``infos[agent]["accel_clipped"]``); NaN/inf, a wrong shape, an
       unknown agent name or a missing live agent raise ``ValueError``.
     * **Observations**: float32 ``(p_i, v_i, g_i, p_j - p_i, v_j - v_i, a_j)`` over the others j
-      in ascending order, size ``6 + 6 (N - 1)``; ``state()`` is ``(p_i, v_i, g_i, a_i)`` over
-      all agents, ``(8 N,)``.
+      in ascending order, size ``6 + 6 (N - 1)``, then, with ``observed_obstacles`` = K > 0,
+      ``(c_k - p_i, rho_k)`` of agent i's K nearest static obstacles (nearest surface first;
+      zeros, i.e. radius 0, where the scene has fewer): size ``6 + 6 (N - 1) + 3 K``;
+      ``state()`` is ``(p_i, v_i, g_i, a_i)`` over all agents, ``(8 N,)``.
+    * **Obstacles**: the scenario's static circular obstacles (``Scenario.obstacles``), drawn
+      by ``render()``, part of the cost, passed to a shield's filter.
     * **Rewards**: :class:`cbf_marl.envs.rewards.RewardWeights` (``reward_*`` kwargs).
     * **Cost**: ``infos[agent]["cost"]``, 1.0 per violated safety constraint
       (:func:`cbf_marl.metrics.safety_violations`); ``episode_cost`` sums it over the episode.
@@ -78,6 +83,8 @@ class ArenaEnv(ParallelEnv):
         scenario: a fixed :class:`Scenario` for every reset.
         arena_radius: R0, overrides the (scaled) arena radius.
         max_accel: the per-component action bound (default :data:`DEFAULT_MAX_ACCEL`).
+        observed_obstacles: K, the nearest obstacles in each observation (default: those of a
+            fixed ``scenario``, at most 4; 0 without one, the paper's observation).
         **reward weights: ``reward_progress``, ``reward_collision``, ``reward_wall``,
             ``reward_arrival``, ``reward_effort`` (:class:`RewardWeights`).
     """
@@ -98,6 +105,7 @@ class ArenaEnv(ParallelEnv):
         scenario: Scenario | None = None,
         arena_radius: float | None = None,
         max_accel: float | None = None,
+        observed_obstacles: int | None = None,
         **reward_weights: float,
     ) -> None:
         unknown = sorted(set(reward_weights) - set(RewardWeights.names()))
@@ -120,6 +128,19 @@ class ArenaEnv(ParallelEnv):
         self.params = params
         self.render_mode = render_mode
         self.fixed_scenario = scenario
+        if observed_obstacles is None:
+            observed_obstacles = 0 if scenario is None else min(scenario.n_obstacles, 4)
+        if (
+            isinstance(observed_obstacles, bool)
+            or not isinstance(observed_obstacles, int)
+            or (observed_obstacles < 0)
+        ):
+            raise ValueError(
+                f"observed_obstacles must be an integer >= 0, got {observed_obstacles!r}"
+            )
+        self.observed_obstacles = observed_obstacles
+        #: the label render() puts in front of the time (a shield sets its filter's name)
+        self.render_label = "no filter"
 
         n = params.n_agents
         self.n = n
@@ -129,7 +150,7 @@ class ArenaEnv(ParallelEnv):
 
         # spaces, built once
         m = n - 1
-        obs_dim = 6 + 6 * m
+        obs_dim = 6 + 6 * m + 3 * observed_obstacles
         self.obs_dim = obs_dim
         a_max = np.float32(self.max_accel)
         # float32 rounding is monotone: float32(g) <= float32(R0 - r0 + tol) for valid goals
@@ -137,7 +158,8 @@ class ArenaEnv(ParallelEnv):
         low = np.full(obs_dim, -np.inf, dtype=np.float32)
         high = np.full(obs_dim, np.inf, dtype=np.float32)
         low[4:6], high[4:6] = -g_max, g_max
-        low[6 + 4 * m :], high[6 + 4 * m :] = -a_max, a_max
+        low[6 + 4 * m : 6 + 6 * m], high[6 + 4 * m : 6 + 6 * m] = -a_max, a_max
+        low[6 + 6 * m + 2 :: 3] = 0.0  # the observed obstacles' radii
         # one space object per agent (each agent's space seeds independently)
         self.observation_spaces = {
             a: spaces.Box(low, high, (obs_dim,), np.float32) for a in self.possible_agents
@@ -201,7 +223,7 @@ class ArenaEnv(ParallelEnv):
         D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
         self._D = D
         d2 = np.einsum("ijk,ijk->ij", D, D)
-        self.violations = safety_violations(p, self.params, d2)
+        self.violations = safety_violations(p, self.params, d2, self.scenario.obstacles)
         d2 = d2.ravel()
         d2[self._diag] = np.inf
         d2_min = d2.reshape(n, n).min(axis=1)
@@ -226,6 +248,10 @@ class ArenaEnv(ParallelEnv):
             V = self.v[None, :, :] - self.v[:, None, :]
             obs[:, self._sl_rv] = V.reshape(n * n, 2)[idx].reshape(n, -1)
             obs[:, self._sl_a] = self.a_prev[self._others].reshape(n, -1)
+        if self.observed_obstacles:
+            obs[:, 6 + 6 * (n - 1) :] = nearest_obstacles(
+                self.p, self.scenario.obstacles, self.observed_obstacles
+            ).reshape(n, -1)
         return obs
 
     def _infos(self) -> dict[str, dict[str, Any]]:
@@ -430,11 +456,15 @@ class ArenaEnv(ParallelEnv):
 
         if self._renderer is None:
             self._renderer = ArenaRenderer(self.params, human=self.render_mode == "human")
-        title = f"t = {self.time:.2f} s"
-        if self.render_mode == "rgb_array":
-            return self._renderer.frame(self.p, self.goals, self.starts, self._history, title)
         fps = self.metadata["render_fps"]
-        shown = self._renderer.show(self.p, self.goals, self.starts, self._history, title, fps)
+        speed = fps * self.params.dt  # one frame per step, played at render_fps
+        title = f"{self.render_label}: t = {self.time:.2f} s (playback {speed:g}x at {fps} fps)"
+        obst = self.scenario.obstacles
+        if self.render_mode == "rgb_array":
+            return self._renderer.frame(self.p, self.goals, self.starts, self._history, title, obst)
+        shown = self._renderer.show(
+            self.p, self.goals, self.starts, self._history, title, fps, obst
+        )
         if not shown and not self._warned_headless:
             self._warned_headless = True
             warnings.warn(

@@ -27,6 +27,7 @@ ARENA_INFO_KEYS = (
     "cost",
     "cost_depth",
     "episode_cost",
+    "n_obstacle_contacts",
 )
 
 #: ``filter_status`` before the shield's first step (reset)
@@ -66,6 +67,7 @@ def arena_infos(env: Any) -> dict[str, dict[str, Any]]:
         env.violations.cost.tolist(),
         env.violations.depth.tolist(),
         env.episode_cost.tolist(),
+        env.violations.n_obstacle_contacts.tolist(),
     )
     return {
         name: dict(zip(ARENA_INFO_KEYS, row, strict=True))

@@ -62,8 +62,12 @@ def draw_arena(
     trails: ArrayLike | None = None,
     future: ArrayLike | None = None,
     title: str | None = None,
+    obstacles: ArrayLike | None = None,
+    rings: bool = True,
 ) -> Axes:
-    """Draw the arena circle, the agents to scale, their goals, starts and paths on ``ax``.
+    """Draw the arena circle, the agents to scale, their goals, starts and paths on ``ax``,
+    the static obstacles (grey discs), and red rings around agents in contact (centre distance
+    < 2 r0) and obstacles being touched (|p_i - c_k| < r0 + rho_k), with a legend line.
 
     Args:
         ax: matplotlib axes (cleared first).
@@ -74,6 +78,8 @@ def draw_arena(
         trails: past paths, solid lines: shape (T, N, 2) or a list of T (N, 2) snapshots.
         future: future paths, dashed, same format.
         title: axes title.
+        obstacles: static obstacles, shape (M, 3) rows [x, y, radius] (None: none).
+        rings: draw the red contact rings.
 
     Returns:
         ax.
@@ -112,6 +118,11 @@ def draw_arena(
             edge = p[i] * (0.97 * lim / np.abs(p[i]).max())
             ang = np.degrees(np.arctan2(p[i, 1], p[i, 0])) - 90.0
             ax.plot(*edge, marker=(3, 0, ang), color=c, ms=10, zorder=5, ls="none")
+    obst = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, float).reshape(-1, 3)
+    for x, y, rho in obst:
+        ax.add_patch(Circle((x, y), rho, fc="0.6", ec="0.3", lw=1.0, zorder=3))
+    if rings:
+        _contact_rings(ax, p, r0, obst)
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
     ax.set_aspect("equal")
@@ -120,6 +131,28 @@ def draw_arena(
     if title:
         ax.set_title(title)
     return ax
+
+
+def _contact_rings(ax: Axes, p: FloatArray, r0: float, obstacles: FloatArray) -> int:
+    """Red rings around agents in contact and obstacles being touched; returns how many."""
+    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+    np.fill_diagonal(d, np.inf)
+    agents = np.flatnonzero((d < 2.0 * r0).any(axis=1))
+    touched = np.zeros(0, dtype=np.intp)
+    if len(obstacles):
+        dc = np.linalg.norm(p[:, None, :] - obstacles[None, :, :2], axis=2)
+        hit = dc < r0 + obstacles[:, 2]
+        touched = np.flatnonzero(hit.any(axis=0))
+        agents = np.union1d(agents, np.flatnonzero(hit.any(axis=1)))
+    for i in agents:
+        ax.add_patch(Circle(tuple(p[i]), r0 * 1.12, fill=False, ec="red", lw=2.0, zorder=6))
+    for k in touched:
+        x, y, rho = obstacles[k]
+        ax.add_patch(Circle((x, y), rho * 1.15 + 0.1, fill=False, ec="red", lw=2.0, zorder=6))
+    if agents.size:
+        ax.text(0.01, 0.01, "red rings: in contact", transform=ax.transAxes, fontsize=7,
+                color="red", va="bottom", zorder=7)
+    return int(agents.size + touched.size)
 
 
 def _new_agg_figure() -> tuple[Figure, FigureCanvasAgg]:
@@ -161,18 +194,22 @@ class ArenaRenderer:
         self._plt: Any = None
         self._headless = False
 
-    def _draw(self, p, goals, starts, trails, title) -> None:
-        draw_arena(self._ax, self.params, p, goals, starts, trails or None, None, title)
+    def _draw(self, p, goals, starts, trails, title, obstacles=None) -> None:
+        draw_arena(
+            self._ax, self.params, p, goals, starts, trails or None, None, title, obstacles
+        )
 
-    def frame(self, p, goals, starts, trails, title=None) -> NDArray[np.uint8]:
+    def frame(self, p, goals, starts, trails, title=None, obstacles=None) -> NDArray[np.uint8]:
         """Draw and return a uint8 (H, W, 3) RGB frame."""
         if self._fig is None:
             self._fig, self._canvas = _new_agg_figure()
             self._ax = self._fig.add_subplot(111)
-        self._draw(p, goals, starts, trails, title)
+        self._draw(p, goals, starts, trails, title, obstacles)
         return _canvas_rgb(self._canvas)
 
-    def show(self, p, goals, starts, trails, title=None, fps: float = 20.0) -> bool:
+    def show(
+        self, p, goals, starts, trails, title=None, fps: float = 20.0, obstacles=None
+    ) -> bool:
         """Draw in a pyplot window; False (and no drawing) when there is no display."""
         if self._headless:
             return False
@@ -186,7 +223,7 @@ class ArenaRenderer:
             self._fig = plt.figure(figsize=_FIGSIZE, dpi=_DPI)
             self._ax = self._fig.add_subplot(111)
             plt.ion()
-        self._draw(p, goals, starts, trails, title)
+        self._draw(p, goals, starts, trails, title, obstacles)
         self._fig.canvas.draw_idle()
         self._plt.pause(1.0 / fps)
         return True
@@ -206,6 +243,8 @@ def save_animation(
     fps: int = 20,
     stride: int = 1,
     show_future: bool = True,
+    policy: str | None = None,
+    obstacles: ArrayLike | None = None,
 ) -> Path:
     """Write an animation of a trajectory: a GIF (PillowWriter), or an MP4 when ``path`` ends
     in ``.mp4`` and ffmpeg is installed.
@@ -219,6 +258,11 @@ def save_animation(
         fps: frames per second of the file.
         stride: draw every ``stride``-th step (the last step is always drawn).
         show_future: also draw each agent's future path dashed (the paper's Fig. 1).
+        policy: the label every frame's title starts with (the policy's name).
+        obstacles: static obstacles, shape (M, 3) rows [x, y, radius].
+
+    Every frame's title reads ``"POLICY: t = 4.40 s (playback 4x)"``, with playback speed
+    ``stride dt fps`` times real time; agents in contact and touched obstacles are ringed red.
 
     Returns:
         The path written.
@@ -253,6 +297,8 @@ def save_animation(
     fig, _canvas = _new_agg_figure()
     ax = fig.add_subplot(111)
     path.parent.mkdir(parents=True, exist_ok=True)
+    speed = stride * params.dt * fps
+    label = f"{policy}: " if policy else ""
     with writer.saving(fig, str(path), dpi=_DPI):
         for k in frames:
             draw_arena(
@@ -263,7 +309,8 @@ def save_animation(
                 starts,
                 trails=traj[: k + 1],
                 future=traj[k:] if show_future else None,
-                title=f"t = {k * params.dt:.2f} s",
+                title=f"{label}t = {k * params.dt:.2f} s (playback {speed:g}x)",
+                obstacles=obstacles,
             )
             writer.grab_frame()
     return path
