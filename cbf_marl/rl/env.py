@@ -130,6 +130,7 @@ class SharedPolicyEnv(ParallelEnv):
             render_mode=render_mode,
             scenario=scenario,
             max_accel=max_accel,
+            observed_obstacles=None,  # the default: a fixed scenario's obstacles
             **reward_weights,
         )
         weights = {
