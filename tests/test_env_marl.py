@@ -164,3 +164,33 @@ def test_arena_radius_argument():
     assert arena_v0.parallel_env(arena_radius=13.0).params.arena_radius == 13.0
     with pytest.raises(ValueError, match=r"^arena_radius=11 is too small .* >= 12\.25"):
         arena_v0.parallel_env(n_agents=15, arena_radius=11.0)
+
+
+# ----- the RL-ready variant -----------------------------------------------------------------------
+def test_arena_rl_v0_pettingzoo_api_and_bounded_spaces():
+    from pettingzoo.test import parallel_api_test
+
+    from cbf_marl import arena_rl_v0
+
+    parallel_api_test(arena_rl_v0.parallel_env(shield="pcca", n_agents=3), num_cycles=50)
+    small, big = arena_rl_v0.parallel_env(n_agents=5), arena_rl_v0.parallel_env(n_agents=30)
+    assert small.observation_space("agent_0") == big.observation_space("agent_0")
+    assert np.isfinite(big.observation_space("agent_0").high).all()
+    assert big.action_space("agent_0").high.tolist() == [1.0, 1.0]
+
+
+@pytest.mark.parametrize("shield", ["none", "pcca"])
+def test_arena_rl_v0_reset_infos_match_step_infos(shield):
+    from cbf_marl import arena_rl_v0
+
+    env = arena_rl_v0.parallel_env(shield=shield, n_agents=4)
+    _, reset_infos = env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: np.ones(2, np.float32) for a in env.agents})
+    assert set(reset_infos) == set(env.possible_agents)
+    assert set(reset_infos["agent_0"]) == set(infos["agent_0"])
+    assert set(infos["agent_0"]) == set(ARENA_INFO_KEYS) | set(SHIELD_INFO_KEYS)
+    _check_flat(reset_infos)
+    _check_flat(infos)
+    aec = arena_rl_v0.env(shield=shield, n_agents=4)
+    aec.reset(seed=0)
+    assert set(aec.infos["agent_0"]) == set(infos["agent_0"])

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from cbf_marl.params import ArenaParams, scaled_arena_radius
+from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.scenarios import Scenario, check_fits
 
 #: The env's default per-component acceleration bound a_max (m/s^2), measured by
@@ -26,6 +26,16 @@ DEFAULT_MAX_ACCEL = 10.0
 MAX_RANDOM_DENSITY = 0.4
 
 
+def _check_radius(arena_radius: object) -> float:
+    if (
+        isinstance(arena_radius, bool)
+        or not isinstance(arena_radius, (int, float, np.integer, np.floating))
+        or not math.isfinite(arena_radius)
+    ):
+        raise ValueError(f"arena_radius must be a finite number, got {arena_radius!r}")
+    return float(arena_radius)
+
+
 def _check_type(value: object, kind: type, name: str) -> None:
     if value is not None and not isinstance(value, kind):
         raise ValueError(f"{name} must be a {kind.__name__} or None, got {type(value).__name__}")
@@ -40,8 +50,8 @@ def env_params(
     """The env's :class:`ArenaParams` from its constructor arguments (see ArenaEnv's docstring).
 
     ``n_agents`` different from ``params.n_agents`` scales the arena to the paper's density
-    (:func:`scaled_arena_radius`); ``arena_radius`` overrides the radius; without ``params`` and
-    ``n_agents`` a fixed ``scenario`` sets the number of agents.
+    (:func:`cbf_marl.params.scaled_params`); ``arena_radius`` overrides the radius; without
+    ``params`` and ``n_agents`` a fixed ``scenario`` sets the number of agents.
     """
     _check_type(params, ArenaParams, "params")
     _check_type(scenario, Scenario, "scenario")
@@ -49,22 +59,16 @@ def env_params(
         n_agents = scenario.n_agents
     base = params or ArenaParams()
     prm = base
+    radius = None if arena_radius is None else _check_radius(arena_radius)
     if n_agents is not None:
         if isinstance(n_agents, bool) or not isinstance(n_agents, (int, np.integer)):
             raise ValueError(f"n_agents must be an integer, got {n_agents!r}")
         if n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {n_agents!r}")
         if int(n_agents) != base.n_agents:
-            radius = scaled_arena_radius(int(n_agents), base)
-            prm = dataclasses.replace(base, n_agents=int(n_agents), arena_radius=radius)
-    if arena_radius is not None:
-        if (
-            isinstance(arena_radius, bool)
-            or not isinstance(arena_radius, (int, float, np.integer, np.floating))
-            or not math.isfinite(arena_radius)
-        ):
-            raise ValueError(f"arena_radius must be a finite number, got {arena_radius!r}")
-        prm = dataclasses.replace(prm, arena_radius=float(arena_radius))
+            prm = scaled_params(int(n_agents), base, radius)
+    if radius is not None:
+        prm = dataclasses.replace(prm, arena_radius=radius)
     check_fits(prm.n_agents, prm)
     return prm
 

@@ -11,8 +11,8 @@ policy can drive all of them (parameter sharing):
   ``accel_scale * clip(a_i, -1, 1)``. The shield filters the nominal with the chosen CBF policy
   (``shield="none"``: no filter) and the arena steps with the *filtered* accelerations;
 * terminations (all agents converged at once), truncations (``max_cycles``) and infos: those
-  of the arena (see its docstring), ``infos[agent]["filter"]`` those of the shield. Agents
-  never leave mid-episode.
+  of the arena and the shield's flat ``filter_*`` keys (docs/env.md), the safety cost
+  included. Agents never leave mid-episode.
 
 Rewards: the arena's terms (progress, collision, wall, arrival, effort; weights
 ``reward_progress`` ... ``reward_effort``, see :class:`ArenaEnv`) plus two terms of the
@@ -39,9 +39,10 @@ keeps the pair at h ~ 0, where discrete-time filters let |xi| dip just below 2 r
 proximity term, graded over the last ``proximity_margin`` (1 m) before contact, does the same
 before the shield even acts, where the binary collision term gives no gradient.
 
-``reset`` returns *empty* infos: SuperSuit's vector env merges the reset infos of the next
-episode into the final step's infos, and the arena's reset infos would overwrite the final
-``h_min``, ``collided`` and ``converged`` that the training curve reads.
+``reset`` returns the same flat infos as ``step`` (the arena's and the shield's ``filter_*``
+keys, docs/env.md), the cost included. ``reset_infos=False`` returns empty ones instead, for
+SuperSuit's vector env, which merges the reset infos of the next episode into the final step's
+infos (they would overwrite the final ``h_min``, ``collided``, ``episode_cost`` ...).
 
 Example::
 
@@ -90,12 +91,14 @@ class SharedPolicyEnv(ParallelEnv):
         reward_cost: weight of the safety cost c_i (module docstring).
         reward_time: weight of the per-step team clock (module docstring).
         max_accel: the arena's per-component action bound (None: its default).
+        reset_infos: return the infos at reset too (module docstring).
+        arena_radius: R0 (default: the paper's, scaled with ``n_agents``; see ArenaEnv).
         **reward_weights: the arena's ``reward_progress``, ``reward_collision``, ...
     """
 
     metadata = {
         "render_modes": ["human", "rgb_array"],
-        "name": "arena_shared_policy_v0",
+        "name": "arena_rl_v0",
         "is_parallelizable": True,
         "render_fps": 20,
     }
@@ -117,6 +120,8 @@ class SharedPolicyEnv(ParallelEnv):
         reward_overlap: float = 0.0,
         reward_cost: float = 0.0,
         reward_time: float = 0.0,
+        reset_infos: bool = True,
+        arena_radius: float | None = None,
         max_accel: float | None = None,
         **reward_weights: float,
     ) -> None:
@@ -129,10 +134,12 @@ class SharedPolicyEnv(ParallelEnv):
             max_cycles=max_cycles,
             render_mode=render_mode,
             scenario=scenario,
+            arena_radius=arena_radius,
             max_accel=max_accel,
             observed_obstacles=None,  # the default: a fixed scenario's obstacles
             **reward_weights,
         )
+        self.reset_infos = bool(reset_infos)
         weights = {
             "reward_success": reward_success,
             "reward_intervention": reward_intervention,
@@ -185,9 +192,9 @@ class SharedPolicyEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, NDArray[np.float32]], dict[str, dict[str, Any]]]:
-        self.shield.reset(seed=seed, options=options)
+        _, infos = self.shield.reset(seed=seed, options=options)
         self.agents = list(self.arena.agents)
-        return self._obs_dict(), {a: {} for a in self.agents}
+        return self._obs_dict(), infos if self.reset_infos else {a: {} for a in self.agents}
 
     def step(self, actions: dict[str, Any]):  # type: ignore[override]
         a = self.arena

@@ -237,6 +237,7 @@ def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPo
         max_cycles=config.max_cycles,
         reward_cost=-config.cost_penalty,
         max_accel=config.max_accel,
+        reset_infos=False,  # SuperSuit merges reset infos into the final step's (see env)
         **weights,
     )
 

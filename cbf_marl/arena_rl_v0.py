@@ -1,0 +1,31 @@
+"""The RL-ready arena, version 0: normalized actions, K-nearest observations, optional shield.
+
+``parallel_env(shield="pcca", **kw)`` is a :class:`~cbf_marl.rl.env.SharedPolicyEnv`
+(every agent: ``Box(-1, 1, (2,))`` actions scaled by ``accel_scale``, observations of the
+K nearest others whose size does not grow with N, the same flat infos and cost as ``arena_v0``);
+``shield="none"`` (the default) runs it unfiltered. ``env(**kw)`` is the AEC version.
+"""
+
+from typing import Any
+
+from pettingzoo import AECEnv
+from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
+
+from cbf_marl.rl.env import SharedPolicyEnv
+
+__all__ = ["env", "parallel_env", "raw_env"]
+
+
+def parallel_env(shield: str = "none", **kwargs: Any) -> SharedPolicyEnv:
+    """The RL-ready arena as a ParallelEnv (keyword arguments of :class:`SharedPolicyEnv`)."""
+    return SharedPolicyEnv(shield=shield, **kwargs)
+
+
+def raw_env(shield: str = "none", **kwargs: Any) -> AECEnv:
+    """The RL-ready arena as an AEC env, without wrappers."""
+    return parallel_to_aec_wrapper(SharedPolicyEnv(shield=shield, **kwargs))
+
+
+def env(shield: str = "none", **kwargs: Any) -> AECEnv:
+    """The RL-ready arena as an AEC env with PettingZoo's OrderEnforcingWrapper."""
+    return parallel_to_aec(SharedPolicyEnv(shield=shield, **kwargs))
