@@ -140,14 +140,12 @@ def pair_terms(
 
     p, v of shape (n_agents, 2).
     """
-    if pairs is None:
-        n = p.shape[0]
-        iu, ju = pair_index(n)
-        X = difference_matrix(n) @ np.concatenate([p, v], axis=1)  # rows (xi_ij, v_ij)
-        xi, vij = X[:, :2], X[:, 2:]
-    else:
-        iu, ju = pairs
-        xi, vij = p[iu] - p[ju], v[iu] - v[ju]
+    iu, ju = pair_index(p.shape[0]) if pairs is None else pairs
+    # p_i - p_j by gathering: bit for bit D @ p (one rounding either way), without the
+    # (P, N) matrix D that would take 4 GB at N = 1000
+    X = np.concatenate([p, v], axis=1)
+    X = X[iu] - X[ju]  # rows (xi_ij, v_ij)
+    xi, vij = X[:, :2], X[:, 2:]
     xx = np.add.reduce(xi * xi, axis=1)
     h = xx - r_sq  # eq. h_ij
     # eq. h_constr: a_ij = 2 v_ij.v_ij + 2 l1 xi_ij.v_ij + l0 h_ij
@@ -165,7 +163,8 @@ def wall_terms(p: FloatArray, v: FloatArray, wall_radius: float, l0: float, l1: 
 
 def pair_h(p: FloatArray, r_sq: float) -> FloatArray:
     """h_ij = |p_i - p_j|^2 - r^2 for all pairs i < j, shape (P,)."""
-    xi = difference_matrix(p.shape[0]) @ p
+    iu, ju = pair_index(p.shape[0])
+    xi = p[iu] - p[ju]  # bit for bit D @ p (see pair_terms)
     return np.add.reduce(xi * xi, axis=1) - r_sq
 
 

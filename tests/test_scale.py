@@ -195,3 +195,51 @@ def test_fast_sequential_sampler_draws_exactly_the_same(n):
             got = _sequential(r_new, n, prm, 100_000)
             np.testing.assert_array_equal(got, want)
         assert r_ref.random() == r_new.random()
+
+
+@pytest.mark.parametrize("n", [2, 5, 17, 60])
+def test_pair_differences_by_gather_are_bit_for_bit_the_matrix_product(n):
+    """pair_terms/pair_h gather p_i - p_j instead of multiplying by the difference matrix D:
+    the same floats (one rounding either way), so the paper's tables cannot move."""
+    from cbf_marl.barriers import difference_matrix, pair_h
+
+    rng = np.random.default_rng(n)
+    p, v = rng.normal(0, 30, (n, 2)), rng.normal(0, 3, (n, 2))
+    X = difference_matrix(n) @ np.concatenate([p, v], axis=1)
+    t = pair_terms(p, v, 16.0, 6.0, 5.0)
+    np.testing.assert_array_equal(t.b, 2.0 * X[:, :2])
+    xx = np.add.reduce(X[:, :2] * X[:, :2], axis=1)
+    np.testing.assert_array_equal(t.h, xx - 16.0)
+    np.testing.assert_array_equal(pair_h(p, 16.0), xx - 16.0)
+
+
+@pytest.mark.parametrize("radius", [math.inf, 9.0])
+@pytest.mark.parametrize("policy", ["df", "dr"])
+def test_vectorised_nominal_shortcut_is_bit_for_bit(policy, radius, monkeypatch):
+    """The all-hosts "nominal already feasible" screen changes no output bit: same controls,
+    statuses and flags as asking every agent, and it does skip agents (so it can matter)."""
+    from cbf_marl.policies.decentralized import DecentralizedFollower
+
+    skipped = []
+    screen = DecentralizedFollower.certain_nominal
+
+    def counting(self, *args):
+        out = screen(self, *args)
+        skipped.append(int(out.sum()))
+        return out
+
+    for seed in range(4):
+        prm, s, u0 = crowd(seed, 40, vscale=1.0)
+        u0 *= 0.3
+        outs = []
+        for fast in (True, False):
+            monkeypatch.setattr(
+                DecentralizedFollower, "certain_nominal", counting if fast else lambda *a: None
+            )
+            f = make_policy(policy, prm, sensing_radius=radius)
+            f.reset(40)
+            outs.append(f(s, u0))
+        np.testing.assert_array_equal(outs[0].u, outs[1].u)
+        np.testing.assert_array_equal(outs[0].status, outs[1].status)
+        np.testing.assert_array_equal(outs[0].wall_slack, outs[1].wall_slack)
+    assert sum(skipped) > 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 from cbf_marl.bench import bench_step
 from cbf_marl.montecarlo.report import atomic_write_text
@@ -37,6 +38,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="comma-separated agent counts (default: 5,20,50)",
     )
     p.add_argument("--steps", type=int, default=200, help="timed steps per case (default 200)")
+    p.add_argument(
+        "--sensing-radius",
+        type=float,
+        default=math.inf,
+        help="each agent's QP holds only the agents within this centre distance (default inf: "
+        "the paper's all pairs); needed for N in the hundreds",
+    )
     p.add_argument("--solver", default="daqp", help="QP solver (default daqp)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="write the results as a JSON list here")
@@ -51,15 +59,21 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
     if any(n < 1 for n in args.n_agents):
         raise ValueError(f"--n-agents must be positive, got {args.n_agents}")
+    if not args.sensing_radius > 0:  # NaN too
+        raise ValueError(f"--sensing-radius must be > 0 (or inf), got {args.sensing_radius}")
     rows = []
-    print(f"{'policy':<12} {'N':>4} {'solver':<9} {'median':>10} {'p99':>10}  real-time margin")
+    radius = args.sensing_radius
+    print(
+        f"{'policy':<12} {'N':>4} {'radius':>6} {'solver':<9} {'median':>10} {'p99':>10}  "
+        "real-time margin"
+    )
     for name in policies:
         for n in args.n_agents:
-            r = bench_step(name, n, args.steps, args.solver, args.seed)
+            r = bench_step(name, n, args.steps, args.solver, args.seed, radius)
             rows.append(r)
             margin = 0.05 / r["median_s"]
             print(
-                f"{name:<12} {n:>4} {args.solver:<9} {r['median_s'] * 1e6:>8.0f}us "
+                f"{name:<12} {n:>4} {radius:>6g} {args.solver:<9} {r['median_s'] * 1e6:>8.0f}us "
                 f"{r['p99_s'] * 1e6:>8.0f}us  {margin:8.1f}x (dt = 50 ms)",
                 flush=True,
             )

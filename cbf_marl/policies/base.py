@@ -286,6 +286,8 @@ class DecentralizedFilter(SafetyFilter):
     decentralized = True
     #: measurement noise model of the agents' views of the others (None: exact, the paper's)
     sensing: Sensing | None = None
+    #: whether the agents need their neighbour lists (a finite sensing radius; CCS2, PCCA)
+    uses_neighbours: ClassVar[bool] = True
 
     def reset(self, n_agents: int) -> None:
         super().reset(n_agents)
@@ -297,21 +299,42 @@ class DecentralizedFilter(SafetyFilter):
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
         """A fresh on-board controller for agent i."""
 
+    def certain_nominal(
+        self,
+        u_nom: FloatArray,
+        pairs: PairTerms,
+        wall: WallTerms,
+        obstacles: ObstacleTerms | None,
+    ) -> NDArray[np.bool_] | None:
+        """Optional exact shortcut: the agents whose own QP is, for certain, solved by their own
+        nominal (every row holds at u_0i by a margin far above round-off), so that ``act``
+        would return it with status NOMINAL; they are not asked. Row i may depend on u_nom[i]
+        and public data only. Default None: ask every agent."""
+        return None
+
     def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
         u_nom = self._check(state, u_nom)
         sensing = self.sensing
+        res = FilterResult.empty(state.n_agents)
+        skip = None
         if sensing is None:
             pairs, wall = self.terms(state)
             obst = self.obstacle_terms(state)
-        nbrs = neighbour_lists(state.p, self.sensing_radius) if self.local else None
-        res = FilterResult.empty(state.n_agents)
+            skip = self.certain_nominal(u_nom, pairs, wall, obst)
+            if skip is not None:
+                res.u[skip] = u_nom[skip]
+        nbrs = None
+        if self.local and self.uses_neighbours:
+            nbrs = neighbour_lists(state.p, self.sensing_radius)
         for i, agent in enumerate(self.agents):
+            if skip is not None and skip[i]:
+                continue
             nb = None if nbrs is None else nbrs[i]
             if sensing is not None:  # agent i's own noisy measurement of the others
                 view = sensing.view(i, state)
                 pairs, wall = self.terms(view)
                 obst = self.obstacle_terms(view)
-                if nbrs is not None:
+                if self.local and self.uses_neighbours:
                     nb = neighbour_lists(view.p, self.sensing_radius)[i]
                 obs = LocalObservation(i, view, pairs, wall, u_nom[i].copy(), obst, nb)
             else:  # u_0i only

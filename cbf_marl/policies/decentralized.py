@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
 from cbf_marl.barriers import ObstacleTerms, PairTerms, WallTerms, pair_index
 from cbf_marl.params import ArenaParams
@@ -35,6 +36,18 @@ from cbf_marl.policies.base import (
     least_infeasible,
 )
 from cbf_marl.qp import get_backend
+
+#: relative margin of :meth:`HostOnlyRows.certain_nominal` (round-off is ~1e-16 relative)
+_MARGIN = 1e-9
+
+
+def _rows_hold(
+    B: FloatArray, lb: FloatArray, u: FloatArray, axis: int | None = -1
+) -> NDArray[np.bool_]:
+    """b.u - lb > margin for rows B (..., 2), lb (...), u broadcast to B; all over ``axis``."""
+    b0, b1 = B[..., 0] * u[..., 0], B[..., 1] * u[..., 1]
+    ok = b0 + b1 - lb > _MARGIN * (np.abs(b0) + np.abs(b1) + np.abs(lb))
+    return ok if axis is None else np.all(ok, axis=axis)
 
 
 class HostOnlyRows:
@@ -69,6 +82,23 @@ class HostOnlyRows:
         self.A = np.zeros((n, n + M, 2))
         self.lb = np.zeros((n, n + M))
         self._for: object = None
+
+    def certain_nominal(self, u0: FloatArray) -> NDArray[np.bool_]:
+        """Hosts whose every row holds at their own nominal by a margin far above round-off.
+
+        Row values b u_0i - lb of all hosts at once; host i's depend on u0[i] only. A host
+        within 1e-9 of its scale is left to :meth:`HostOnlyAgent.act`, which decides
+        ``(A u_0i - lb).min() >= 0`` exactly as before (so results are unchanged bit for bit).
+        """
+        if not self.local:
+            return _rows_hold(self.A, self.lb, u0[:, None, :])
+        ok = np.ones(self.n_agents, dtype=bool)
+        h = self.host_of_row
+        if h.size:
+            ok[h[~_rows_hold(self.A_loc, self.lb_loc, u0[h], axis=None)]] = False
+        ok &= _rows_hold(self.obst_b, self.obst_lb, u0[:, None, :])
+        ok &= _rows_hold(self.wall_b[:, None], self.wall_lb[:, None], u0[:, None, :])
+        return ok
 
     def host(self, i: int) -> tuple[FloatArray, FloatArray]:
         """Host i's rows (A (m, 2), lb (m,)): pair rows, obstacle rows, the wall row last."""
@@ -112,6 +142,7 @@ class HostOnlyRows:
         order = np.argsort(host, kind="stable")  # by host, then by pair: the all-pairs order
         host, k, sign = host[order], k[order], sign[order]
         self.start = np.searchsorted(host, np.arange(n + 1))
+        self.host_of_row = host
         self.A_loc = pairs.b[k] * sign[:, None]
         self.lb_loc = -self.gamma * pairs.a[k]
         if obstacles is None:
@@ -187,6 +218,7 @@ class DecentralizedFollower(DecentralizedFilter):
     display_name = "DF"
     equation = "rQPd"
     gamma = 1.0
+    uses_neighbours = False  # its rows come from the pairs within the radius
 
     def __init__(
         self,
@@ -206,6 +238,18 @@ class DecentralizedFollower(DecentralizedFilter):
     def reset(self, n_agents: int) -> None:
         self._rows = HostOnlyRows(n_agents, self.gamma, self.local) if n_agents > 0 else None
         super().reset(n_agents)
+
+    def certain_nominal(
+        self,
+        u_nom: FloatArray,
+        pairs: PairTerms,
+        wall: WallTerms,
+        obstacles: ObstacleTerms | None,
+    ) -> NDArray[np.bool_] | None:
+        if self._rows is None:
+            return None
+        self._rows.update(pairs, wall, obstacles)
+        return self._rows.certain_nominal(u_nom)
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
         if self._rows is None:  # pragma: no cover - reset(0) makes no agents
