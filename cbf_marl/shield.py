@@ -31,6 +31,7 @@ Example::
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -64,6 +65,8 @@ class SafetyShield(BaseParallelWrapper):
                 raise ValueError("policy_options are only accepted with a policy name")
             self.filter = policy
         else:
+            if math.isfinite(base.sensing_radius):  # the env's sensing radius, unless given
+                policy_options.setdefault("sensing_radius", base.sensing_radius)
             self.filter = make_policy(policy, base.params, **policy_options)
         self.last_result: FilterResult | None = None
         self._n_inf = np.zeros(base.n, dtype=int)

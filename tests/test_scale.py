@@ -243,3 +243,71 @@ def test_vectorised_nominal_shortcut_is_bit_for_bit(policy, radius, monkeypatch)
         np.testing.assert_array_equal(outs[0].status, outs[1].status)
         np.testing.assert_array_equal(outs[0].wall_slack, outs[1].wall_slack)
     assert sum(skipped) > 0
+
+
+def test_cli_sensing_radius_flags(tmp_path):
+    """``cbf-marl bench/table --sensing-radius R`` reach the filters; bad values are one-line
+    errors naming the flag."""
+    import json
+
+    from cbf_marl.cli import main
+
+    out = tmp_path / "b.json"
+    assert (
+        main(
+            [
+                "bench",
+                "--policies",
+                "df",
+                "--n-agents",
+                "30",
+                "--steps",
+                "3",
+                "--sensing-radius",
+                "9",
+                "--json",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    (row,) = json.loads(out.read_text())
+    assert row["sensing_radius"] == 9.0 and row["n_agents"] == 30
+    assert (
+        main(
+            [
+                "table",
+                "--trials",
+                "1",
+                "--policies",
+                "df",
+                "--horizon",
+                "1",
+                "--jobs",
+                "1",
+                "--sensing-radius",
+                "8",
+                "--out",
+                str(tmp_path / "t"),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    cfg = json.loads((tmp_path / "t" / "tables.json").read_text())
+    assert "sensing_radius" in json.dumps(cfg)
+    for cmd in (["bench", "--steps", "1"], ["table", "--trials", "1", "--out", str(tmp_path)]):
+        assert main([*cmd, "--sensing-radius", "-1"]) == 2
+
+
+def test_env_sensing_radius_is_the_shield_default():
+    from cbf_marl.arena_v0 import parallel_env
+    from cbf_marl.shield import SafetyShield
+
+    env = parallel_env(n_agents=6, sensing_radius=7.5)
+    assert env.sensing_radius == 7.5
+    assert SafetyShield(env, "pcca").filter.sensing_radius == 7.5
+    assert SafetyShield(env, "pcca", sensing_radius=3.0).filter.sensing_radius == 3.0
+    assert math.isinf(SafetyShield(parallel_env(n_agents=6), "df").filter.sensing_radius)
+    with pytest.raises(ValueError, match="sensing_radius"):
+        parallel_env(n_agents=6, sensing_radius=0.0)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import math
 import sys
 import warnings
 from dataclasses import replace
@@ -60,7 +61,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=5,
         help="agents per trial (default 5); the arena is scaled to keep the paper's density "
-        "(cbf_marl.params.scaled_params: R0 = 11 for N <= 5, (R0 - r0) ~ sqrt(N) beyond)",
+        "(cbf_marl.params.scaled_params: R0 = 11 for N <= 5, (R0 - r0) ~ sqrt(N) beyond); "
+        "up to 1000 (fast exact sequential sampler; add --sensing-radius beyond ~50)",
+    )
+    p.add_argument(
+        "--sensing-radius",
+        type=float,
+        default=None,
+        help="every row's filter option sensing_radius: an agent's QP holds only the agents "
+        "within this centre distance (default: inf, the paper's all pairs)",
     )
     p.add_argument(
         "--arena-radius",
@@ -147,6 +156,15 @@ def parse_tables(spec: str) -> tuple[int, ...]:
     return tables
 
 
+def sensing_option(radius: float | None) -> list[str]:
+    """``--sensing-radius R`` as the filter option of every row (none: the paper's inf)."""
+    if radius is None or math.isinf(radius):
+        return []
+    if not radius > 0:  # NaN too
+        raise ValueError(f"--sensing-radius must be > 0 (or inf), got {radius}")
+    return [f"sensing_radius={radius!r}"]
+
+
 def run(args: argparse.Namespace) -> int:
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
@@ -177,7 +195,9 @@ def run(args: argparse.Namespace) -> int:
         trials=args.trials,
         seed=args.seed,
         policies=rows,
-        policy_options=parse_policy_options(args.policy_option, rows),
+        policy_options=parse_policy_options(
+            [*args.policy_option, *sensing_option(args.sensing_radius)], rows
+        ),
         nominal=args.nominal,
         n_agents=args.n_agents,
         tables=parse_tables(args.tables),

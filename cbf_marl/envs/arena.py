@@ -6,6 +6,7 @@ PettingZoo's ``OrderEnforcingWrapper``; ``raw_env(**kw)`` is the AEC conversion 
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import Any
 
@@ -28,6 +29,7 @@ from cbf_marl.envs.setup import (
     env_params,
 )
 from cbf_marl.metrics import safety_violations
+from cbf_marl.neighbors import check_sensing_radius
 from cbf_marl.params import ArenaParams
 from cbf_marl.scenarios import Scenario, sample_scenario
 
@@ -85,6 +87,9 @@ class ArenaEnv(ParallelEnv):
         max_accel: the per-component action bound (default :data:`DEFAULT_MAX_ACCEL`).
         observed_obstacles: K, the nearest obstacles in each observation (default: those of a
             fixed ``scenario``, at most 4; 0 without one, the paper's observation).
+        sensing_radius: how far an agent senses the others (default inf, the paper's); the
+            default ``sensing_radius`` of a safety filter wrapped around this env
+            (:class:`cbf_marl.shield.SafetyShield`), see :mod:`cbf_marl.neighbors`.
         **reward weights: ``reward_progress``, ``reward_collision``, ``reward_wall``,
             ``reward_arrival``, ``reward_effort`` (:class:`RewardWeights`).
     """
@@ -106,6 +111,7 @@ class ArenaEnv(ParallelEnv):
         arena_radius: float | None = None,
         max_accel: float | None = None,
         observed_obstacles: int | None = None,
+        sensing_radius: float = math.inf,
         **reward_weights: float,
     ) -> None:
         unknown = sorted(set(reward_weights) - set(RewardWeights.names()))
@@ -120,6 +126,7 @@ class ArenaEnv(ParallelEnv):
             )
         self.max_cycles = check_max_cycles(params.max_cycles if max_cycles is None else max_cycles)
         self.max_accel = check_max_accel(max_accel)
+        self.sensing_radius = check_sensing_radius(sensing_radius)
         if scenario is not None:
             self._check_scenario(scenario, params, "scenario")
         elif params.n_agents > 1:
