@@ -107,3 +107,35 @@ def test_deadlock_resolution_option_errors():
         make_policy("pcca", deadlock_resolution={"angle": 120})
     with pytest.raises(ValueError, match="deadlock_resolution must be True, False or a dict"):
         make_policy("pcca", deadlock_resolution="yes")
+
+
+def test_scene_table_adds_h_obs_min_only_with_obstacles(tmp_path):
+    import csv
+    from dataclasses import replace
+
+    from cbf_marl.montecarlo.config import TableConfig
+    from cbf_marl.montecarlo.tables import run_tables
+
+    def header(path):
+        with open(path, newline="") as f:
+            return next(csv.reader(f))
+
+    params = replace(scaled_params(4), horizon=5.0)
+    for scene, has_obstacles in (("doorway", True), ("swap", False)):
+        cfg = TableConfig(trials=2, policies=("pcca", "df"), n_agents=4, tables=(1,),
+                          params=params, scene=scene,
+                          policy_options={"pcca": {"deadlock_resolution": True}})
+        out = tmp_path / scene
+        run = run_tables(cfg, out, n_jobs=1, progress=False)
+        assert ("h_obs_min" in header(out / "trials.csv")) == has_obstacles
+        assert ("h_obs_min" in header(out / "table1.csv")) == has_obstacles
+        assert "n_deadlock_active" in header(out / "trials.csv")
+        assert "--scene " + scene in cfg.command()
+        if has_obstacles:
+            assert run.rows[1]["pcca"]["h_obs_min"] >= -0.05
+        starts = [sc.starts for sc in scene_trials(scene, 2, 0, params, 4)]
+        assert not np.allclose(starts[0], starts[1])  # per-trial perturbations
+    with pytest.raises(ValueError, match="scene must be one of"):
+        TableConfig(scene="nope")
+    with pytest.raises(ValueError, match="n_agents for scene 'crossing' must be in 4..8"):
+        TableConfig(scene="crossing", n_agents=2)

@@ -17,6 +17,7 @@ from cbf_marl.montecarlo.report import tables_markdown
 from cbf_marl.montecarlo.tables import CodeVersionMismatchError, run_tables
 from cbf_marl.params import parse_param_overrides, scaled_params
 from cbf_marl.policies.spec import option_accepted, parse_mixes, parse_policy_list
+from cbf_marl.scenes import SCENES
 
 _HELP_SUPPRESS = argparse.SUPPRESS
 
@@ -56,6 +57,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "vel_noise=0.01, lowpass_tau=0.1 (VALUE: a Python literal, else a string; repeatable)",
     )
     p.add_argument("--nominal", default="lqr", help="nominal controller: lqr or rl:PATH")
+    p.add_argument(
+        "--scene",
+        default=None,
+        choices=list(SCENES),
+        help="a named benchmark scene instead of the paper's random trials (docs/scenes.md); "
+        "trial k is the scene with the k-th seeded perturbation; --n-agents within the "
+        "scene's range; with static obstacles, h_obs_min is a column of the tables and "
+        "trials.csv. Deadlock resolution: --policy-option deadlock_resolution=True",
+    )
     p.add_argument(
         "--n-agents",
         type=int,
@@ -202,6 +212,7 @@ def run(args: argparse.Namespace) -> int:
         n_agents=args.n_agents,
         tables=parse_tables(args.tables),
         params=params,
+        scene=args.scene,
     )
     format_before = warnings.formatwarning
     warnings.formatwarning = _one_line_warning

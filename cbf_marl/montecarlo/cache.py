@@ -39,7 +39,7 @@ from cbf_marl.scenarios import Scenario
 
 #: bump when the layout of a cache entry changes (2: per-pair minima and final speeds;
 #: 3: h_min_after_start)
-CACHE_FORMAT = 3
+CACHE_FORMAT = 4
 
 #: the modules a trial's result depends on (paths relative to the package directory, globs
 #: allowed): the trial loop and its reduction to the cached fields, the core (parameters,
@@ -179,6 +179,7 @@ def trial_key(
         "starts": _array_digest(scenario.starts),
         "goals": _array_digest(scenario.goals),
         "velocities": _array_digest(scenario.velocities),
+        **({"obstacles": _array_digest(scenario.obstacles)} if scenario.n_obstacles else {}),
         "nominal": nominal_fp,
         "max_steps": max_steps,
         "code": code_version() if version is None else version,

@@ -11,6 +11,8 @@ from typing import Any
 from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.policies import POLICIES, Mixed, get_policy_class
 from cbf_marl.policies.spec import canonical_row, is_mix, option_accepted, parse_mix
+from cbf_marl.scenarios import Scenario, sample_trials
+from cbf_marl.scenes import SCENE_N_RANGE, SCENES, scene_trials
 
 #: display names of the tables
 TABLE_NAMES = {1: "Table I", 2: "Table II"}
@@ -33,6 +35,9 @@ class TableConfig:
         policy_options: per policy, keyword options of its filter (e.g.
             ``{"pcca_lpf": {"lowpass_tau": 0.1}}``).
         max_steps: optional cap on the control steps per trial (default: the horizon).
+        scene: a named benchmark scene (:data:`cbf_marl.scenes.SCENES`) instead of the paper's
+            random trials: trial k is the scene perturbed by the k-th child of ``seed``
+            (:func:`cbf_marl.scenes.scene_trials`). None: the paper's.
     """
 
     trials: int = 100
@@ -44,6 +49,7 @@ class TableConfig:
     params: ArenaParams = field(default_factory=ArenaParams)
     policy_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     max_steps: int | None = None
+    scene: str | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
@@ -83,6 +89,21 @@ class TableConfig:
             raise ValueError(f"max_steps must be >= 0, got {self.max_steps!r}")
         if not isinstance(self.nominal, str):
             raise ValueError(f"nominal must be a spec string, got {self.nominal!r}")
+        if self.scene is not None:
+            if self.scene not in SCENES:
+                raise ValueError(f"scene must be one of {', '.join(SCENES)}, got {self.scene!r}")
+            lo, hi = SCENE_N_RANGE[self.scene]
+            if not lo <= self.n_agents <= hi:
+                raise ValueError(
+                    f"n_agents for scene {self.scene!r} must be in {lo}..{hi}, got {self.n_agents}"
+                )
+
+    def trial_set(self) -> list[Scenario]:
+        """The trials every row runs: the paper's random ones, or the scene's."""
+        if self.scene is not None:
+            return scene_trials(self.scene, self.trials, self.seed, self.run_params,
+                                self.n_agents)
+        return sample_trials(self.trials, self.seed, self.run_params, self.n_agents)
 
     @property
     def run_params(self) -> ArenaParams:
@@ -100,6 +121,8 @@ class TableConfig:
     def command(self) -> str:
         """A ``cbf-marl table`` command line that reproduces these numbers."""
         parts = ["cbf-marl table", f"--trials {self.trials}", f"--seed {self.seed}"]
+        if self.scene is not None:
+            parts.append(f"--scene {self.scene}")
         plain = tuple(p for p in self.policies if not is_mix(p))
         if plain:
             parts.append("--policies " + ("all" if plain == tuple(POLICIES) else ",".join(plain)))

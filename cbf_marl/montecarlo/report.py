@@ -53,6 +53,35 @@ TRIAL_CSV_COLUMNS: tuple[str, ...] = (
     *OUTCOME_COLUMNS,
 )
 
+#: trials.csv's extra columns: with static obstacles (h_obs_min) and with deadlock resolution
+OBSTACLE_COLUMNS: tuple[str, ...] = ("h_obs_min",)
+DEADLOCK_COLUMNS: tuple[str, ...] = ("n_deadlock_active",)
+
+
+def trial_csv_columns(config: Any, scenarios: Sequence[Any]) -> tuple[str, ...]:
+    """trials.csv's header: :data:`TRIAL_CSV_COLUMNS`, plus ``h_obs_min`` when a trial has
+    static obstacles and ``n_deadlock_active`` when a row resolves deadlocks (the paper's
+    columns stay exactly as they are otherwise)."""
+    cols = TRIAL_CSV_COLUMNS
+    if any(sc.n_obstacles for sc in scenarios):
+        cols += OBSTACLE_COLUMNS
+    if any(config.options(p).get("deadlock_resolution") for p in config.policies):
+        cols += DEADLOCK_COLUMNS
+    return cols
+
+
+def obstacle_summary(results: Sequence[Mapping[str, Any]]) -> dict[str, float]:
+    """``{"h_obs_min": min over trials}`` when the trials have static obstacles, else ``{}``."""
+    hs = [r["h_obs_min"] for r in results if r.get("h_obs_min") is not None]
+    return {"h_obs_min": min(hs)} if hs else {}
+
+
+def _table_columns(run: TablesRun) -> tuple[str, ...]:
+    """The paper's TABLE_COLUMNS, plus h_obs_min for a scene with static obstacles."""
+    first = next(iter(run.rows[run.config.computed_tables[0]].values()))
+    return (*TABLE_COLUMNS, *(c for c in OBSTACLE_COLUMNS if c in first))
+
+
 #: the CSV headers of liveness.csv and safety.csv (one row per table and policy)
 LIVENESS_CSV_COLUMNS: tuple[str, ...] = ("table", "policy", *LIVENESS_COLUMNS)
 SAFETY_CSV_COLUMNS: tuple[str, ...] = ("table", "policy", *SAFETY_COLUMNS)
@@ -144,7 +173,7 @@ def _md_cell(ours: Any, paper: Any, col: str) -> str:
             return "–"
         if col.startswith("n_"):
             return str(int(x))
-        if col == "h_min":
+        if col in ("h_min", "h_obs_min"):
             return f"{x:.3f}" if abs(x) >= 5e-4 or x == 0 else f"{x:.1e}"
         return f"{x:.2f}"
 
@@ -154,27 +183,34 @@ def _md_cell(ours: Any, paper: Any, col: str) -> str:
 def tables_markdown(run: TablesRun) -> str:
     """tables.md: our numbers with the paper's in parentheses, display names from the registry."""
     cfg = run.config
+    scene = cfg.scene
+    cols = _table_columns(run)
     lines = [
-        "# Monte Carlo tables (paper Sec. V)",
+        "# Monte Carlo tables (paper Sec. V)" if scene is None else f"# Scene {scene}",
         "",
         f"Command: `{cfg.command()}`",
         "",
         f"{cfg.trials} trials, seed {cfg.seed}, {cfg.n_agents} agents, nominal `{cfg.nominal}`, "
-        f"horizon {cfg.params.horizon:g} s. Each cell: ours (paper). Times are over converged "
-        "trials only; h_min is min |xi_ij|^2 - (2 r0)^2 over trials and time.",
+        f"horizon {cfg.params.horizon:g} s. "
+        + ("Each cell: ours (paper). " if scene is None else "")
+        + "Times are over converged trials only; h_min is min |xi_ij|^2 - (2 r0)^2 over trials "
+        "and time" + ("; h_obs_min the same of |p_i - c_k|^2 - (r0 + rho_k)^2 over the "
+                      "obstacles." if "h_obs_min" in cols else "."),
     ]
-    if cfg.trials != PAPER_TRIALS:
+    if cfg.trials != PAPER_TRIALS and scene is None:
         lines.append(
             f"The paper's counts are out of {PAPER_TRIALS} trials, ours out of {cfg.trials}."
         )
     head = "| Policy | t_min | t_max | t_mean | h_min | # no converge | # infeasible |"
+    if "h_obs_min" in cols:
+        head += " h_obs_min |"
     for t in cfg.computed_tables:
         title = {1: "Table I: no radius margin", 2: "Table II: margin m = |h_min| of Table I"}
-        lines += ["", f"## {title[t]}", "", head, "|---" * 7 + "|"]
-        paper = PAPER_TABLES[t]
+        lines += ["", f"## {title[t]}", "", head, "|---" * len(cols) + "|---|"]
+        paper = PAPER_TABLES[t] if scene is None else {}
         for p in cfg.policies:
             row = run.rows[t][p]
-            cells = [_md_cell(row[c], paper.get(p, {}).get(c), c) for c in TABLE_COLUMNS]
+            cells = [_md_cell(row[c], paper.get(p, {}).get(c), c) for c in cols]
             lines.append(f"| {row_label(p)} | " + " | ".join(cells) + " |")
         if t == 2:
             lines += ["", "Margins m (r^2 = (2 r0)^2 + m): " + ", ".join(
@@ -240,6 +276,7 @@ def tables_json(run: TablesRun) -> dict[str, Any]:
             "trials": cfg.trials,
             "seed": cfg.seed,
             "n_agents": cfg.n_agents,
+            "scene": cfg.scene,
             "nominal": cfg.nominal,
             "policies": list(cfg.policies),
             "tables": list(cfg.computed_tables),
@@ -262,10 +299,12 @@ def write_outputs(run: TablesRun, out_dir: str | Path) -> list[Path]:
     out_dir = Path(out_dir)
     files = []
     for t in run.config.computed_tables:
-        rows = [[p, *(run.rows[t][p][c] for c in TABLE_COLUMNS)] for p in run.config.policies]
-        files.append(atomic_write_text(out_dir / f"table{t}.csv", _csv(TABLE_CSV_COLUMNS, rows)))
-    trows = [[r[c] for c in TRIAL_CSV_COLUMNS] for r in run.records]
-    files.append(atomic_write_text(out_dir / "trials.csv", _csv(TRIAL_CSV_COLUMNS, trows)))
+        cols = _table_columns(run)
+        rows = [[p, *(run.rows[t][p][c] for c in cols)] for p in run.config.policies]
+        files.append(atomic_write_text(out_dir / f"table{t}.csv", _csv(("policy", *cols), rows)))
+    tcols = tuple(run.records[0]) if run.records else TRIAL_CSV_COLUMNS
+    trows = [[r[c] for c in tcols] for r in run.records]
+    files.append(atomic_write_text(out_dir / "trials.csv", _csv(tcols, trows)))
     for name, table, cols in (("liveness", run.liveness, LIVENESS_COLUMNS),
                               ("safety", run.safety, SAFETY_COLUMNS)):
         rows = [[t, p, *(table[t][p][c] for c in cols)]

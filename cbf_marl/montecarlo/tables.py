@@ -59,13 +59,13 @@ from cbf_marl.montecarlo.outcomes import (
     safety_row,
     trial_outcome,
 )
-from cbf_marl.montecarlo.report import TRIAL_CSV_COLUMNS, write_outputs
+from cbf_marl.montecarlo.report import obstacle_summary, trial_csv_columns, write_outputs
 from cbf_marl.montecarlo.trial import result_dict, run_trial
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import make_policy
 from cbf_marl.policies.nominal import make_nominal
 from cbf_marl.policies.spec import assignment_of, is_mix, row_label
-from cbf_marl.scenarios import Scenario, sample_trials
+from cbf_marl.scenarios import Scenario
 
 #: estimated cost (control steps) of a trial whose length is not known yet
 _DEFAULT_TRIAL_STEPS = 300
@@ -194,6 +194,8 @@ def summarize(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "h_min": min((float(r["h_min"]) for r in results), default=None),
         "n_no_converge": sum(r["converge_time"] is None for r in results),
         "n_infeasible": sum(bool(r["infeasible"]) for r in results),
+        # static obstacles only (scenes): min over trials of TrialResult.h_obs_min
+        **obstacle_summary(results),
     }
 
 
@@ -334,7 +336,7 @@ def run_tables(
     for policy in config.policies:  # fail early on bad policy options
         if config.options(policy) or is_mix(policy):
             make_policy(policy, params, **config.options(policy))
-    scenarios = sample_trials(config.trials, config.seed, params, config.n_agents)
+    scenarios = config.trial_set()
     cache = TrialCache(out_dir / "cache")
 
     all_results: dict[tuple[int, str], list[dict]] = {}
@@ -374,6 +376,7 @@ def run_tables(
         for t in config.computed_tables
     }
     records = []
+    columns = trial_csv_columns(config, scenarios)
     liveness: dict[int, dict[str, dict[str, Any]]] = {}
     safety: dict[int, dict[str, dict[str, Any]]] = {}
     for t in config.computed_tables:
@@ -383,9 +386,9 @@ def run_tables(
             recs = []
             for k, r in enumerate(all_results[t, p]):
                 rec = {"table": t, "policy": p, "trial": k, "margin": m[p]}
-                rec.update({c: r[c] for c in TRIAL_CSV_COLUMNS if c in r})
+                rec.update({c: r[c] for c in columns if c in r})
                 rec.update(trial_outcome(r, scenarios[k], p, params))
-                recs.append({c: rec[c] for c in TRIAL_CSV_COLUMNS})
+                recs.append({c: rec[c] for c in columns})
             liveness[t][p] = liveness_row(recs, config.n_agents)
             safety[t][p] = safety_row(recs)
             records += recs

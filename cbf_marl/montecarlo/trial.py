@@ -17,6 +17,7 @@ without obstacles).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -73,6 +74,8 @@ RESULT_FIELDS: tuple[str, ...] = (
     "time_to_goal",
     "path_length",
     "h_min_after_start",
+    "h_obs_min",
+    "n_deadlock_active",
     "pair_h_min",
     "final_speed",
     "final_dist",
@@ -103,6 +106,8 @@ class TrialResult:
         max_wall_slack: largest wall slack s_i over the trial.
         h_obs_min: min over time, agents and obstacles k of |p_i - c_k|^2 - (r0 + rho_k)^2
             (+inf when the scenario has no obstacles).
+        n_deadlock_active: agent-samples at which the filter's deadlock resolution rotated the
+            nominal (0 without ``deadlock_resolution``).
         time_to_goal: per agent, first time it was converged (None if never), shape (n_agents,).
         path_length: per agent distance travelled, shape (n_agents,).
         p, v, u: trajectory (steps+1, N, 2), (steps+1, N, 2), (steps, N, 2) when recorded.
@@ -122,6 +127,7 @@ class TrialResult:
     max_accel_used: float = 0.0
     max_wall_slack: float = 0.0
     h_obs_min: float = float("inf")
+    n_deadlock_active: int = 0
     time_to_goal: list[float | None] = field(default_factory=list)
     path_length: list[float] = field(default_factory=list)
     scenario: Scenario | None = None
@@ -322,6 +328,7 @@ def _simulate(
         max_accel_used=u_max_used,
         max_wall_slack=slack_max,
         h_obs_min=h_obs,
+        n_deadlock_active=0 if filt.deadlock is None else filt.deadlock.n_active,
         time_to_goal=[None if np.isnan(t) else float(t) for t in t_goal],
         path_length=path.tolist(),
         scenario=scenario,
@@ -353,6 +360,9 @@ def result_dict(res: TrialResult, true_r_sq: float | None = None) -> dict[str, A
         "time_to_goal": [None if t is None else float(t) for t in res.time_to_goal],
         "path_length": [float(x) for x in res.path_length],
         "h_min_after_start": float(res.h_min_after_start),
+        # None without obstacles (JSON has no inf)
+        "h_obs_min": float(res.h_obs_min) if math.isfinite(res.h_obs_min) else None,
+        "n_deadlock_active": int(res.n_deadlock_active),
     }
     if res.p is None or res.v is None or res.scenario is None:
         raise ValueError("result_dict needs a recorded trial (run_trial(..., record=True))")

@@ -81,13 +81,16 @@ def option_accepted(row: str, key: str) -> bool:
     """Whether the filter of ``row`` takes option ``key`` (``--policy-option`` goes only there).
 
     Measurement noise (``pos_noise``, ``vel_noise``, ``noise_seed``) applies to every
-    decentralized filter and every mix; other options to a policy whose constructor has that
+    decentralized filter and every mix; ``deadlock_resolution`` to every row with a filter;
+    other options to a policy whose constructor has that
     parameter, or to a mix with at least one such policy (the mix passes it to those only).
     """
     names = parse_mix(row) if is_mix(row) else [row]
     classes = [get_policy_class(name) for name in dict.fromkeys(names)]
     if key in SENSING_OPTIONS:
         return is_mix(row) or issubclass(classes[0], DecentralizedFilter)
+    if key == "deadlock_resolution":  # every filter (make_policy); "none" has no filter
+        return any(name != "none" for name in names)
     return any(key in accepted_options(name) for name in dict.fromkeys(names))
 
 
