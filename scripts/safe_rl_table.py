@@ -50,9 +50,9 @@ METHODS: dict[str, tuple[list[str], tuple[str, ...]]] = {
             "--residual-scale",
             "3",
             "--residual-gate",
-            "0.3",
+            "1",
             "--reward",
-            "reward_overlap=-5",
+            "reward_overlap=-1",
             "--log-std-init",
             "-1",
         ],
@@ -125,9 +125,9 @@ def fmt(m: float | None, s: float | None, digits: int) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", default="runs/safe_rl")
-    ap.add_argument("--timesteps", type=int, default=200_000)
+    ap.add_argument("--timesteps", type=int, default=100_000)
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--trials", type=int, default=50)
+    ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--eval-seed", type=int, default=1)
     ap.add_argument("--out", default="docs")
     ap.add_argument("--no-train", action="store_true")
