@@ -166,6 +166,51 @@ def solve(
     return get_backend(solver)(H, f, A, lb)
 
 
+#: criteria of the least-infeasible stage 1: the sum of squared violations (the default), or
+#: the largest violation (L-infinity)
+LEAST_INFEASIBLE_CRITERIA: tuple[str, ...] = ("sum_sq", "linf")
+
+
+def check_criterion(criterion: str) -> str:
+    """``criterion`` if it is one of :data:`LEAST_INFEASIBLE_CRITERIA`, else ValueError."""
+    if criterion not in LEAST_INFEASIBLE_CRITERIA:
+        raise ValueError(
+            f"least_infeasible must be one of {', '.join(LEAST_INFEASIBLE_CRITERIA)}, "
+            f"got {criterion!r}"
+        )
+    return criterion
+
+
+def _stage1_linf(
+    A: FloatArray,
+    lb: FloatArray,
+    Hdiag: FloatArray,
+    z_ref: FloatArray,
+    rows: NDArray[np.intp],
+    backend: Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution],
+    eps: float = 1e-6,
+) -> tuple[FloatArray | None, FloatArray]:
+    """Stage 1, L-infinity: min t^2 + eps (z - z_ref)' diag(Hdiag) (z - z_ref) s.t.
+    A z + t >= lb on ``rows`` (t >= 0 a single violation bound), the other rows hard.
+
+    Returns (z, e_full) with e_full = t on ``rows`` (zeros elsewhere), or (None, inf): stage 2
+    then relaxes every soft row by the same t, the least largest violation.
+    """
+    m, n = A.shape
+    H1 = np.zeros((n + 1, n + 1))
+    H1[np.arange(n), np.arange(n)] = eps * Hdiag
+    H1[n, n] = 2.0
+    f1 = np.concatenate([-eps * Hdiag * z_ref, [0.0]])
+    E = np.zeros((m, 1))
+    E[rows, 0] = 1.0
+    x = backend(H1, f1, np.hstack([A, E]), lb).solution
+    if x is None:
+        return None, np.full(m, np.inf)
+    e = np.zeros(m)
+    e[rows] = max(float(x[n]), 0.0)
+    return x[:n], e
+
+
 def _stage1(
     A: FloatArray,
     lb: FloatArray,
@@ -204,6 +249,7 @@ def solve_least_infeasible(
     solver: str = "daqp",
     hard: NDArray[np.bool_] | None = None,
     tol: float = 1e-9,
+    criterion: str = "sum_sq",
 ) -> tuple[Solution, float]:
     """The least-infeasible point of min 1/2 z'Hz + f'z s.t. A z >= lb (module docstring).
 
@@ -212,6 +258,9 @@ def solve_least_infeasible(
         hard: mask of the rows whose violation is minimised in stage 1; the other rows stay
             hard in both stages (default: every row may be violated).
         tol: relative slack added in stage 2 so that it stays feasible despite round-off.
+        criterion: what stage 1 minimises: ``"sum_sq"``, the sum of squared violations (the
+            default), or ``"linf"``, the largest violation; stage 2 then minimises the cost
+            within those violations.
 
     Returns:
         (solution, violation): violation is the largest violation max(lb - A z, 0) over rows.
@@ -220,7 +269,8 @@ def solve_least_infeasible(
     Hdiag = np.diag(H).copy()
     z_ref = -f / Hdiag  # unconstrained minimiser (H diagonal)
     rows = np.arange(A.shape[0]) if hard is None else np.flatnonzero(hard)
-    z1, e = _stage1(A, lb, Hdiag, z_ref, rows, backend)
+    stage1 = _stage1_linf if check_criterion(criterion) == "linf" else _stage1
+    z1, e = stage1(A, lb, Hdiag, z_ref, rows, backend)
     if z1 is None:
         return Solution(None, "failed: least-infeasible stage 1"), float("inf")
     s2 = backend(H, f, A, lb - e - tol * (1.0 + np.abs(lb)))

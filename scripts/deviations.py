@@ -69,7 +69,8 @@ def main() -> None:
         (
             "baseline",
             "our defaults (rho = 1000, others' walls in CCS2/PCCA copies, least-"
-            "infeasible, continuous LQR, LPF seeded with first error, joint sampler)",
+            "infeasible by the sum of squared violations, continuous LQR, LPF seeded with "
+            "first error, joint sampler)",
             dict(policies=all_p),
         ),
         (
@@ -93,6 +94,15 @@ def main() -> None:
             dict(
                 policies=["df", "dr"],
                 options={p: {"infeasible_fallback": "brake"} for p in ("df", "dr")},
+            ),
+        ),
+        (
+            "least_infeasible_linf",
+            "DF/DR least-infeasible point by the largest violation first (L-infinity), then "
+            "the cost (--policy-option least_infeasible=linf)",
+            dict(
+                policies=["df", "dr"],
+                options={p: {"least_infeasible": "linf"} for p in ("df", "dr")},
             ),
         ),
         (

@@ -352,3 +352,29 @@ def test_brake_fallback_option(policy):
         np.testing.assert_allclose(res.u[0], -PRM.lambda1 * s.v[0])
     with pytest.raises(ValueError, match="infeasible_fallback"):
         make_policy(policy, infeasible_fallback="pray")
+
+
+def test_least_infeasible_criteria_differ_on_an_asymmetric_conflict():
+    """z >= 1 (twice) and z <= -1: the sum of squares splits 2:1, L-infinity evenly."""
+    from cbf_marl.qp import solve_least_infeasible
+
+    A, lb = np.array([[1.0], [1.0], [-1.0]]), np.ones(3)
+    s2, v2 = solve_least_infeasible(np.eye(1), np.zeros(1), A, lb, criterion="sum_sq")
+    si, vi = solve_least_infeasible(np.eye(1), np.zeros(1), A, lb, criterion="linf")
+    assert s2.x[0] == pytest.approx(1 / 3, abs=1e-5) and v2 == pytest.approx(4 / 3, abs=1e-5)
+    assert si.x[0] == pytest.approx(0.0, abs=1e-5) and vi == pytest.approx(1.0, abs=1e-5)
+
+
+def test_least_infeasible_option_of_df_and_dr():
+    from cbf_marl.policies.spec import option_accepted
+    from cbf_marl.scenarios import sample_trials
+
+    assert option_accepted("df", "least_infeasible") and option_accepted("dr", "least_infeasible")
+    assert not option_accepted("pcca", "least_infeasible")
+    with pytest.raises(ValueError, match="least_infeasible must be one of sum_sq, linf"):
+        make_policy("df", least_infeasible="l2")
+    # seed 0, trial 98 (docs/deviations.md): DF converges at 17.90 s or 21.75 s
+    sc = sample_trials(100, 0, ArenaParams())[98]
+    t = {c: run_trial("df", sc, least_infeasible=c, record=False).converge_time
+         for c in ("sum_sq", "linf")}
+    assert t["sum_sq"] == pytest.approx(17.90) and t["linf"] == pytest.approx(21.75)

@@ -140,15 +140,18 @@ def least_infeasible(
     solver: str,
     hard: NDArray[np.bool_],
     obstacle_rows: NDArray[np.bool_],
+    criterion: str = "sum_sq",
 ) -> tuple[Solution, float]:
     """:func:`cbf_marl.qp.solve_least_infeasible` with static obstacles first: the obstacle rows
     stay exact while the agent rows take the violation; only if the obstacle rows alone cannot
     all hold are they relaxed too. Without obstacles this is exactly the paper's fallback."""
     if obstacle_rows.any():
-        sol, viol = solve_least_infeasible(H, f, A, lb, solver, hard & ~obstacle_rows)
+        sol, viol = solve_least_infeasible(
+            H, f, A, lb, solver, hard & ~obstacle_rows, criterion=criterion
+        )
         if sol.found:
             return sol, viol
-    return solve_least_infeasible(H, f, A, lb, solver, hard)
+    return solve_least_infeasible(H, f, A, lb, solver, hard, criterion=criterion)
 
 
 class SafetyFilter(abc.ABC):

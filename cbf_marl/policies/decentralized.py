@@ -13,6 +13,11 @@ is guaranteed feasible; when infeasible the least-infeasible control is applied 
 see :func:`cbf_marl.qp.solve_least_infeasible`. ``infeasible_fallback="brake"`` applies the
 proportional braking u_i = -lambda1 v_i instead (the remedy of Wang et al. that the paper
 discusses), still flagged.
+
+Which least-infeasible point: ``least_infeasible="sum_sq"`` (default) minimises the sum of the
+squared constraint violations, then the cost within them; ``"linf"`` minimises the largest
+violation first, then the cost. The paper does not say which its solver used; the choice moves
+DF's and DR's Table I rows (docs/deviations.md, variant ``least_infeasible_linf``).
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from cbf_marl.policies.base import (
     LocalObservation,
     least_infeasible,
 )
-from cbf_marl.qp import get_backend
+from cbf_marl.qp import check_criterion, get_backend
 
 #: relative margin of :meth:`HostOnlyRows.certain_nominal` (round-off is ~1e-16 relative)
 _MARGIN = 1e-9
@@ -164,10 +169,12 @@ class HostOnlyAgent(LocalAgent):
         solver: str,
         rows: HostOnlyRows,
         fallback: str = "least_infeasible",
+        criterion: str = "sum_sq",
     ):
         super().__init__(i, n_agents, params, solver)
         self.rows = rows
         self.fallback = fallback
+        self.criterion = criterion
         self.H = np.diag([1.0, 1.0, params.wall_weight])
         self.f = np.zeros(3)
         self.backend = get_backend(solver)
@@ -204,7 +211,7 @@ class HostOnlyAgent(LocalAgent):
             viol = float(max((lb - self.A[:, :2] @ u)[:-1].max(), 0.0))
             return u, BRAKE, True, viol, 0.0
         sol2, viol = least_infeasible(
-            self.H, self.f, self.A, lb, self.solver, self.hard, self.obstacle_rows
+            self.H, self.f, self.A, lb, self.solver, self.hard, self.obstacle_rows, self.criterion
         )
         x = sol2.solution
         if x is not None:
@@ -226,8 +233,10 @@ class DecentralizedFollower(DecentralizedFilter):
         solver: str = "daqp",
         infeasible_fallback: str = "least_infeasible",
         sensing_radius: float = math.inf,
+        least_infeasible: str = "sum_sq",
     ) -> None:
         super().__init__(params, solver, sensing_radius)
+        self.least_infeasible = check_criterion(least_infeasible)
         if infeasible_fallback not in ("least_infeasible", "brake"):
             raise ValueError(
                 "infeasible_fallback must be 'least_infeasible' (the paper's) or 'brake' "
@@ -255,7 +264,13 @@ class DecentralizedFollower(DecentralizedFilter):
         if self._rows is None:  # pragma: no cover - reset(0) makes no agents
             raise RuntimeError("reset(n_agents) must be called before make_agent")
         return HostOnlyAgent(
-            i, n_agents, self.params, self.solver, self._rows, self.infeasible_fallback
+            i,
+            n_agents,
+            self.params,
+            self.solver,
+            self._rows,
+            self.infeasible_fallback,
+            self.least_infeasible,
         )
 
 
