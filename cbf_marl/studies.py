@@ -11,7 +11,8 @@
   (:func:`cbf_marl.params.scaled_params`), through :func:`cbf_marl.montecarlo.run_tables` (so
   cached and resumable), one policy at a time to measure its wall time.
 
-``scripts/noise_sweep.py`` and ``scripts/scale_tables.py`` are the thin entry points.
+``scripts/noise_sweep.py`` and ``scripts/scale_tables.py`` are the thin entry points (they
+also write the docs' tables, with ``scripts/_docs.py``).
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ import numpy as np
 from cbf_marl.montecarlo.cache import TrialCache
 from cbf_marl.montecarlo.config import TableConfig
 from cbf_marl.montecarlo.outcomes import SERIOUS_H_MIN, classify
-from cbf_marl.montecarlo.report import atomic_write_text
 from cbf_marl.montecarlo.tables import TrialSpec, iter_trials, run_tables
 from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.policies import POLICIES
@@ -246,33 +246,3 @@ def scale_study(
         )
         run_tables(cfg, out, n_jobs=n_jobs, progress=False)
     return rows
-
-
-# ----- docs ----------------------------------------------------------------------------------
-def replace_section(path: str | Path, name: str, text: str) -> Path:
-    """Put ``text`` between ``<!-- name:begin -->`` and ``<!-- name:end -->`` in a Markdown file
-    (appended with the markers when absent), so a script can refresh its table in place."""
-    path = Path(path)
-    begin, end = f"<!-- {name}:begin -->", f"<!-- {name}:end -->"
-    doc = path.read_text(encoding="utf-8") if path.is_file() else ""
-    block = f"{begin}\n{text.rstrip()}\n{end}"
-    if begin in doc and end in doc:
-        head, rest = doc.split(begin, 1)
-        _, tail = rest.split(end, 1)
-        doc = head + block + tail
-    else:
-        doc = (doc.rstrip() + "\n\n" if doc.strip() else "") + block + "\n"
-    return atomic_write_text(path, doc)
-
-
-def fmt(x: Any, digits: int = 3) -> str:
-    """A Markdown cell: – for None, integers as is, floats with ``digits`` decimals."""
-    if x is None:
-        return "–"
-    if isinstance(x, (bool, np.bool_)):
-        return str(bool(x))
-    if isinstance(x, (int, np.integer)):
-        return str(int(x))
-    if x != 0 and abs(x) < 0.5 * 10**-digits:
-        return f"{x:.1e}"
-    return f"{x:.{digits}f}"

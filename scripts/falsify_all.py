@@ -16,9 +16,10 @@ import json
 import shutil
 from pathlib import Path
 
+from _docs import fmt, replace_section
+
 from cbf_marl.params import scaled_params
 from cbf_marl.policies import POLICIES, display_name
-from cbf_marl.studies import fmt, replace_section
 
 
 def main(argv: list[str] | None = None) -> int:

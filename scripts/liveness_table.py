@@ -12,9 +12,10 @@ import argparse
 import csv
 from pathlib import Path
 
+from _docs import fmt, replace_section
+
 from cbf_marl.montecarlo.report import load_tables_json
 from cbf_marl.policies.spec import row_label
-from cbf_marl.studies import fmt, replace_section
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,13 +19,13 @@ import argparse
 from dataclasses import replace
 
 import numpy as np
+from _docs import fmt, replace_section
 
-from cbf_marl.montecarlo import run_trial
+from cbf_marl.montecarlo import StepInfo, run_trial
 from cbf_marl.montecarlo.outcomes import worst_pair
 from cbf_marl.montecarlo.report import load_tables_json, load_trials_csv, params_from_json
 from cbf_marl.policies.spec import assignment_of, canonical_row
 from cbf_marl.scenarios import sample_trials
-from cbf_marl.studies import fmt, replace_section
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,36 +93,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def trace(mix: str, sc, params, host: int, intruder: int) -> int:  # noqa: ANN001
     """Print host's copy of the intruder's control against the intruder's real one."""
-    from cbf_marl.policies import make_policy
-    from cbf_marl.policies.base import SafetyFilter
-
-    inner = make_policy(mix, params)
     log = []
 
-    class Spy(SafetyFilter):
-        name = "spy"
+    def spy(info: StepInfo) -> None:  # after each step: the PCCA host's belief (public hook)
+        copy, w_hat = info.filter.agents[host].prediction(intruder)
+        log.append((info.state.step, copy, w_hat, info.result.u[intruder].copy(),
+                    info.result.u[host].copy()))
 
-        def __init__(self) -> None:
-            self.params = params
-
-        def reset(self, n_agents: int) -> None:
-            inner.reset(n_agents)
-
-        def __call__(self, state, u_nom):  # noqa: ANN001, ANN204
-            res = inner(state, u_nom)
-            ag = inner.agents[host]  # a PCCA agent: u_star, w_hat of the previous solve
-            log.append(
-                (
-                    state.step,
-                    ag.u_star[intruder].copy(),
-                    ag.w_hat[intruder].copy(),
-                    res.u[intruder].copy(),
-                    res.u[host].copy(),
-                )
-            )
-            return res
-
-    res = run_trial(Spy(), sc, params, record=True)
+    res = run_trial(mix, sc, params, record=True, on_step=spy)
     h, k_worst, _, _ = worst_pair(res.p, assignment_of(mix, sc.n_agents), params.true_r_sq)
     print(f"worst h vs none {h:.3f} at t = {k_worst * params.dt:.2f} s")
     print("t | copy u*_ij | w_hat_j | predicted u_j | real u_j | host u_i")

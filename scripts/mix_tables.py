@@ -16,9 +16,10 @@ import argparse
 import csv
 from pathlib import Path
 
+from _docs import fmt, replace_section
+
 from cbf_marl.montecarlo.report import load_tables_json, load_trials_csv
 from cbf_marl.policies.spec import row_label
-from cbf_marl.studies import fmt, replace_section
 
 
 def _read(path: Path) -> dict[tuple[str, str], dict[str, str]]:

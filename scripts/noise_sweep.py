@@ -14,14 +14,9 @@ import json
 import time
 from pathlib import Path
 
-from cbf_marl.studies import (
-    ACCEL_VARIANTS,
-    NOISE_LEVELS,
-    fmt,
-    noise_sweep,
-    plot_noise_sweep,
-    replace_section,
-)
+from _docs import fmt, replace_section
+
+from cbf_marl.studies import ACCEL_VARIANTS, NOISE_LEVELS, noise_sweep, plot_noise_sweep
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,8 +16,10 @@ import platform
 import time
 from pathlib import Path
 
+from _docs import fmt, replace_section
+
 from cbf_marl.policies import POLICIES, display_name
-from cbf_marl.studies import fmt, replace_section, scale_study
+from cbf_marl.studies import scale_study
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -428,8 +428,9 @@ def test_noise_sweep_velocity_differences_are_exact_without_noise():
     assert all(r["trials"] == 2 for r in rows)
 
 
-def test_replace_section_is_idempotent(tmp_path):
-    from cbf_marl.studies import replace_section
+def test_replace_section_is_idempotent(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
+    from _docs import replace_section
 
     doc = tmp_path / "d.md"
     doc.write_text("# Title\n\nintro\n")

@@ -36,10 +36,11 @@ def test_table_one_seed_0_reproduces_the_readme(tmp_path):
     run = _table_one(0, tmp_path)
     for policy, expected in README_TABLE_I.items():
         row = run.rows[1][policy]
-        got = tuple(
-            int(row[c]) if c.startswith("n_") else round(float(row[c]), 3) for c in TABLE_COLUMNS
-        )
-        assert got == expected, policy
+        for col, want in zip(TABLE_COLUMNS, expected, strict=True):
+            if col.startswith("n_"):
+                assert row[col] == want, (policy, col)
+            else:  # equal to 3 decimals (the README's rounding of the full value)
+                assert abs(row[col] - want) <= 5e-4 + 1e-9, (policy, col, row[col])
 
 
 def test_table_one_seed_1_keeps_the_qualitative_findings(tmp_path):

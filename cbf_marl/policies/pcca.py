@@ -72,6 +72,12 @@ class PCCAAgent(JointAgent):
         self.k = 0  # samples seen
         self.lambda1 = params.lambda1
 
+    def prediction(self, j: int) -> tuple[FloatArray, FloatArray]:
+        """What this host believes of agent j after its last solve: its copy u*_ij and the
+        correction w_hat_j (eq. hatwj); u*_ij + w_hat_j is the acceleration it predicts j applies
+        (read it from ``run_trial(..., on_step=...)``, ``info.filter.agents[i]``)."""
+        return self.u_star[j].copy(), self.w_hat[j].copy()
+
     def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
         i = self.i
         if self.accel_source == "measured":
