@@ -45,7 +45,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbf_marl.montecarlo import parallel
-from cbf_marl.montecarlo.report import atomic_write_text
+from cbf_marl.montecarlo.report import (
+    atomic_write_text,
+    scenario_dict,
+)
 from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.policies import make_policy
@@ -370,39 +373,6 @@ def falsify(
 
 
 # ----- files ---------------------------------------------------------------------------------
-def scenario_dict(starts: Any, goals: Any, name: str = "") -> dict[str, Any]:
-    """The JSON form of a scenario: exactly :class:`Scenario`'s fields, so ``Scenario(**d)``."""
-    return {
-        "starts": np.asarray(starts, float).tolist(),
-        "goals": np.asarray(goals, float).tolist(),
-        "velocities": np.zeros_like(np.asarray(starts, float)).tolist(),
-        "name": name,
-    }
-
-
-def save_scenario(path: str | Path, scenario: Scenario) -> Path:
-    d = scenario_dict(scenario.starts, scenario.goals, scenario.name)
-    d["velocities"] = np.asarray(scenario.velocities).tolist()
-    if scenario.n_obstacles:  # [x, y, radius] rows; absent for the paper's open arena
-        d["obstacles"] = np.asarray(scenario.obstacles).tolist()
-    return atomic_write_text(path, json.dumps(d, indent=1) + "\n")
-
-
-def load_scenario(path: str | Path) -> Scenario:
-    """A scenario JSON file (``Scenario(**json)``; other keys are ignored)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"scenario file {path} not found")
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except ValueError as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from None
-    if not isinstance(d, dict) or "starts" not in d or "goals" not in d:
-        raise ValueError(f"{path}: expected a JSON object with 'starts' and 'goals'")
-    keys = ("starts", "goals", "velocities", "name", "obstacles")
-    return Scenario(**{k: d[k] for k in keys if k in d and d[k] is not None})
-
-
 def write_result(result: FalsifyResult, out_dir: str | Path) -> list[Path]:
     """worst_01.json ... (replayable scenarios), history.csv and falsify.json (the summary)."""
     out_dir = Path(out_dir)

@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         replace_section(args.doc, args.section, f"Command: `{cmd}`\n\n" + "\n".join(lines))
     pcca = Path(args.scenarios) / "pcca_worst.json"
     if args.scenarios and pcca.is_file() and args.figure:
-        from cbf_marl.falsify import load_scenario
+        from cbf_marl.montecarlo.report import load_scenario
         from cbf_marl.plotting import _save, worst_instant
 
         fig = worst_instant("pcca", load_scenario(pcca), scaled_params(args.n_agents))

@@ -97,7 +97,7 @@ def test_agent_inside_an_obstacle_is_rejected(where):
 
 
 def test_scenario_json_round_trip_keeps_obstacles(tmp_path):
-    from cbf_marl.falsify import load_scenario, save_scenario
+    from cbf_marl.montecarlo.report import load_scenario, save_scenario
 
     path = save_scenario(tmp_path / "s.json", CROSSING)
     back = load_scenario(path)

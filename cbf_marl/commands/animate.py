@@ -6,8 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from cbf_marl.falsify import load_scenario
-from cbf_marl.montecarlo.report import load_tables_json
+from cbf_marl.montecarlo.report import load_scenario, load_tables_json
 from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import scaled_params
 from cbf_marl.policies import make_policy

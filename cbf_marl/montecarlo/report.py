@@ -30,6 +30,7 @@ from cbf_marl.montecarlo.outcomes import (
 from cbf_marl.paper import PAPER_TABLES, PAPER_TRIALS, TABLE_COLUMNS
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.spec import row_label
+from cbf_marl.scenarios import Scenario
 
 #: the CSV header of table1.csv / table2.csv
 TABLE_CSV_COLUMNS: tuple[str, ...] = ("policy", *TABLE_COLUMNS)
@@ -363,3 +364,37 @@ def load_trials_csv(out_dir: str | Path) -> list[dict[str, Any]]:
                     rec[k] = float(v)
             out.append(rec)
     return out
+
+
+# ----- scenario files ------------------------------------------------------------------------
+def scenario_dict(starts: Any, goals: Any, name: str = "") -> dict[str, Any]:
+    """The JSON form of a scenario: exactly :class:`Scenario`'s fields, so ``Scenario(**d)``."""
+    return {
+        "starts": np.asarray(starts, float).tolist(),
+        "goals": np.asarray(goals, float).tolist(),
+        "velocities": np.zeros_like(np.asarray(starts, float)).tolist(),
+        "name": name,
+    }
+
+
+def save_scenario(path: str | Path, scenario: Scenario) -> Path:
+    d = scenario_dict(scenario.starts, scenario.goals, scenario.name)
+    d["velocities"] = np.asarray(scenario.velocities).tolist()
+    if scenario.n_obstacles:  # [x, y, radius] rows; absent for the paper's open arena
+        d["obstacles"] = np.asarray(scenario.obstacles).tolist()
+    return atomic_write_text(path, json.dumps(d, indent=1) + "\n")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """A scenario JSON file (``Scenario(**json)``; other keys are ignored)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"scenario file {path} not found")
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise ValueError(f"{path} is not valid JSON: {exc}") from None
+    if not isinstance(d, dict) or "starts" not in d or "goals" not in d:
+        raise ValueError(f"{path}: expected a JSON object with 'starts' and 'goals'")
+    keys = ("starts", "goals", "velocities", "name", "obstacles")
+    return Scenario(**{k: d[k] for k in keys if k in d and d[k] is not None})
