@@ -7,7 +7,6 @@ PettingZoo's ``OrderEnforcingWrapper``; ``raw_env(**kw)`` is the AEC conversion 
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Any
 
 import numpy as np
@@ -23,11 +22,15 @@ from cbf_marl.envs.infos import arena_infos
 from cbf_marl.envs.rewards import RewardWeights
 from cbf_marl.envs.setup import (
     DEFAULT_MAX_ACCEL,
+    actions_to_array,
+    build_spaces,
     check_max_accel,
     check_max_cycles,
     check_random_fits,
+    check_scenario,
     env_params,
 )
+from cbf_marl.envs.viewing import RenderMixin
 from cbf_marl.metrics import safety_violations
 from cbf_marl.neighbors import check_sensing_radius
 from cbf_marl.params import ArenaParams
@@ -38,7 +41,7 @@ FloatArray = NDArray[np.float64]
 __all__ = ["DEFAULT_MAX_ACCEL", "ArenaEnv", "env", "parallel_env", "raw_env"]
 
 
-class ArenaEnv(ParallelEnv):
+class ArenaEnv(RenderMixin, ParallelEnv):
     """N circular agents with double-integrator dynamics navigate to their goals in a disc.
 
     The multi-agent arena of Jankovic & Santillo (Sec. III and V): every agent is a disc of
@@ -155,27 +158,11 @@ class ArenaEnv(ParallelEnv):
         self.agents: list[str] = []
         self._agent_index = {name: i for i, name in enumerate(self.possible_agents)}
 
-        # spaces, built once
+        self.obs_dim, obs_space, self.action_spaces, self.state_space = build_spaces(
+            params, self.max_accel, observed_obstacles, self.possible_agents
+        )
+        self.observation_spaces = obs_space
         m = n - 1
-        obs_dim = 6 + 6 * m + 3 * observed_obstacles
-        self.obs_dim = obs_dim
-        a_max = np.float32(self.max_accel)
-        # float32 rounding is monotone: float32(g) <= float32(R0 - r0 + tol) for valid goals
-        g_max = np.float32(params.wall_radius + 1e-9)  # Scenario.validate's tolerance
-        low = np.full(obs_dim, -np.inf, dtype=np.float32)
-        high = np.full(obs_dim, np.inf, dtype=np.float32)
-        low[4:6], high[4:6] = -g_max, g_max
-        low[6 + 4 * m : 6 + 6 * m], high[6 + 4 * m : 6 + 6 * m] = -a_max, a_max
-        low[6 + 6 * m + 2 :: 3] = 0.0  # the observed obstacles' radii
-        # one space object per agent (each agent's space seeds independently)
-        self.observation_spaces = {
-            a: spaces.Box(low, high, (obs_dim,), np.float32) for a in self.possible_agents
-        }
-        self.action_spaces = {
-            a: spaces.Box(-a_max, a_max, (2,), np.float32) for a in self.possible_agents
-        }
-        s_low = np.tile(np.array([-np.inf] * 4 + [-g_max] * 2 + [-a_max] * 2, np.float32), n)
-        self.state_space = spaces.Box(s_low, -s_low, (8 * n,), np.float32)
 
         # precomputed indices: others[i] = [j != i, ascending]; flat index into an (N, N) grid
         others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.intp)
@@ -202,16 +189,7 @@ class ArenaEnv(ParallelEnv):
 
     # ----- helpers --------------------------------------------------------------------------
     def _check_scenario(self, scenario: Scenario, params: ArenaParams, what: str) -> None:
-        if not isinstance(scenario, Scenario):
-            raise ValueError(f"{what} must be a Scenario, got {type(scenario).__name__}")
-        if scenario.n_agents != params.n_agents:
-            raise ValueError(
-                f"{what} has {scenario.n_agents} agents but the env has n_agents={params.n_agents}"
-            )
-        try:
-            scenario.validate(params)
-        except ValueError as exc:
-            raise ValueError(f"{what} does not fit the arena: {exc}") from None
+        check_scenario(scenario, params, what)
 
     @property
     def time(self) -> float:
@@ -384,33 +362,7 @@ class ArenaEnv(ParallelEnv):
         Raises ValueError naming unknown or missing agents and malformed actions; values are
         not clipped here (``step_accelerations`` does that).
         """
-        if not isinstance(actions, dict):
-            raise ValueError(
-                f"actions must be a dict of agent name -> (2,) array, got {type(actions).__name__}"
-            )
-        n = self.n
-        if len(actions) != n or any(a not in self._agent_index for a in actions):
-            unknown = sorted(str(a) for a in actions if a not in self._agent_index)
-            missing = [a for a in self.agents if a not in actions]
-            parts = []
-            if unknown:
-                parts.append(f"unknown agents {unknown} (agents are {self.agents})")
-            if missing:
-                parts.append(f"no action for live agents {missing}")
-            raise ValueError("bad actions dict: " + "; ".join(parts))
-        u = np.empty((n, 2))
-        for i, name in enumerate(self.possible_agents):
-            a = actions[name]
-            try:
-                arr = np.asarray(a, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"action of {name} must be a numeric array of shape (2,), got {a!r}"
-                ) from None
-            if arr.shape != (2,):
-                raise ValueError(f"action of {name} must have shape (2,), got {arr.shape}")
-            u[i] = arr
-        return u
+        return actions_to_array(actions, self.possible_agents, self.agents, self._agent_index)
 
     def step(
         self, actions: dict[str, Any]
@@ -440,51 +392,6 @@ class ArenaEnv(ParallelEnv):
     def state(self) -> NDArray[np.float32]:
         """Global state: (p_i, v_i, g_i, a_i) for every agent i, shape (8 N,), float32."""
         return np.hstack([self.p, self.v, self.goals, self.a_prev]).astype(np.float32).ravel()
-
-    # ----- rendering ------------------------------------------------------------------------
-    def trajectory(self) -> FloatArray:
-        """Positions so far, shape (num_steps + 1, N, 2); recorded only when rendering."""
-        if not self._history:
-            raise RuntimeError("positions are recorded only when render_mode is set")
-        return np.stack(self._history)
-
-    def render(self) -> NDArray[np.uint8] | None:
-        """``"rgb_array"``: a uint8 (H, W, 3) frame; ``"human"``: draw in a window, return None."""
-        if self.render_mode is None:
-            warnings.warn(
-                "render() called without a render_mode; pass render_mode='rgb_array' or "
-                "'human' to the constructor",
-                stacklevel=2,
-            )
-            return None
-        if not self._started:
-            raise RuntimeError("call reset() before render()")
-        from cbf_marl.envs.rendering import ArenaRenderer  # matplotlib, only when rendering
-
-        if self._renderer is None:
-            self._renderer = ArenaRenderer(self.params, human=self.render_mode == "human")
-        fps = self.metadata["render_fps"]
-        speed = fps * self.params.dt  # one frame per step, played at render_fps
-        title = f"{self.render_label}: t = {self.time:.2f} s (playback {speed:g}x at {fps} fps)"
-        obst = self.scenario.obstacles
-        if self.render_mode == "rgb_array":
-            return self._renderer.frame(self.p, self.goals, self.starts, self._history, title, obst)
-        shown = self._renderer.show(
-            self.p, self.goals, self.starts, self._history, title, fps, obst
-        )
-        if not shown and not self._warned_headless:
-            self._warned_headless = True
-            warnings.warn(
-                "render_mode='human' needs an interactive matplotlib backend and a display; "
-                "none is available, so nothing is shown (use render_mode='rgb_array')",
-                stacklevel=2,
-            )
-        return None
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
 
 
 def parallel_env(**kwargs: Any) -> ArenaEnv:

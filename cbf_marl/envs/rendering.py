@@ -150,8 +150,16 @@ def _contact_rings(ax: Axes, p: FloatArray, r0: float, obstacles: FloatArray) ->
         x, y, rho = obstacles[k]
         ax.add_patch(Circle((x, y), rho * 1.15 + 0.1, fill=False, ec="red", lw=2.0, zorder=6))
     if agents.size:
-        ax.text(0.01, 0.01, "red rings: in contact", transform=ax.transAxes, fontsize=7,
-                color="red", va="bottom", zorder=7)
+        ax.text(
+            0.01,
+            0.01,
+            "red rings: in contact",
+            transform=ax.transAxes,
+            fontsize=7,
+            color="red",
+            va="bottom",
+            zorder=7,
+        )
     return int(agents.size + touched.size)
 
 
@@ -195,9 +203,7 @@ class ArenaRenderer:
         self._headless = False
 
     def _draw(self, p, goals, starts, trails, title, obstacles=None) -> None:
-        draw_arena(
-            self._ax, self.params, p, goals, starts, trails or None, None, title, obstacles
-        )
+        draw_arena(self._ax, self.params, p, goals, starts, trails or None, None, title, obstacles)
 
     def frame(self, p, goals, starts, trails, title=None, obstacles=None) -> NDArray[np.uint8]:
         """Draw and return a uint8 (H, W, 3) RGB frame."""
@@ -207,9 +213,7 @@ class ArenaRenderer:
         self._draw(p, goals, starts, trails, title, obstacles)
         return _canvas_rgb(self._canvas)
 
-    def show(
-        self, p, goals, starts, trails, title=None, fps: float = 20.0, obstacles=None
-    ) -> bool:
+    def show(self, p, goals, starts, trails, title=None, fps: float = 20.0, obstacles=None) -> bool:
         """Draw in a pyplot window; False (and no drawing) when there is no display."""
         if self._headless:
             return False

@@ -1,11 +1,14 @@
-"""The arena's construction arguments: parameter resolution, arena scaling, the action bound."""
+"""The arena's construction: arguments, arena scaling, the action bound, spaces, action checks."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
 
 from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.scenarios import Scenario, check_fits
@@ -104,3 +107,78 @@ def check_max_accel(max_accel: object) -> float:
     ):
         raise ValueError(f"max_accel must be a finite number > 0, got {max_accel!r}")
     return float(max_accel)
+
+
+def check_scenario(scenario: Scenario, params: ArenaParams, what: str) -> None:
+    """Raise a ValueError naming ``what`` unless ``scenario`` fits the arena of ``params``."""
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"{what} must be a Scenario, got {type(scenario).__name__}")
+    if scenario.n_agents != params.n_agents:
+        raise ValueError(
+            f"{what} has {scenario.n_agents} agents but the env has n_agents={params.n_agents}"
+        )
+    try:
+        scenario.validate(params)
+    except ValueError as exc:
+        raise ValueError(f"{what} does not fit the arena: {exc}") from None
+
+
+def build_spaces(
+    params: ArenaParams, max_accel: float, observed_obstacles: int, agents: list[str]
+) -> tuple[int, dict[str, Any], dict[str, Any], spaces.Box]:
+    """``(obs_dim, observation spaces, action spaces, state space)`` of the arena (docs/env.md).
+
+    One space object per agent, so that each agent's space seeds independently.
+    """
+    n = params.n_agents
+    m = n - 1
+    obs_dim = 6 + 6 * m + 3 * observed_obstacles
+    a_max = np.float32(max_accel)
+    # float32 rounding is monotone: float32(g) <= float32(R0 - r0 + tol) for valid goals
+    g_max = np.float32(params.wall_radius + 1e-9)  # Scenario.validate's tolerance
+    low = np.full(obs_dim, -np.inf, dtype=np.float32)
+    high = np.full(obs_dim, np.inf, dtype=np.float32)
+    low[4:6], high[4:6] = -g_max, g_max
+    low[6 + 4 * m : 6 + 6 * m], high[6 + 4 * m : 6 + 6 * m] = -a_max, a_max
+    low[6 + 6 * m + 2 :: 3] = 0.0  # the observed obstacles' radii
+    obs_spaces = {a: spaces.Box(low, high, (obs_dim,), np.float32) for a in agents}
+    act_spaces = {a: spaces.Box(-a_max, a_max, (2,), np.float32) for a in agents}
+    s_low = np.tile(np.array([-np.inf] * 4 + [-g_max] * 2 + [-a_max] * 2, np.float32), n)
+    state_space: spaces.Box = spaces.Box(s_low, -s_low, (8 * n,), np.float32)
+    return obs_dim, obs_spaces, act_spaces, state_space
+
+
+def actions_to_array(
+    actions: object, names: list[str], live: list[str], index: dict[str, int]
+) -> NDArray[np.float64]:
+    """An actions dict (agent name -> (2,) acceleration) as an (N, 2) array, in ``names`` order.
+
+    Raises ValueError naming unknown or missing agents and malformed actions; not clipped.
+    """
+    if not isinstance(actions, dict):
+        raise ValueError(
+            f"actions must be a dict of agent name -> (2,) array, got {type(actions).__name__}"
+        )
+    n = len(names)
+    if len(actions) != n or any(a not in index for a in actions):
+        unknown = sorted(str(a) for a in actions if a not in index)
+        missing = [a for a in live if a not in actions]
+        parts = []
+        if unknown:
+            parts.append(f"unknown agents {unknown} (agents are {live})")
+        if missing:
+            parts.append(f"no action for live agents {missing}")
+        raise ValueError("bad actions dict: " + "; ".join(parts))
+    u = np.empty((n, 2))
+    for i, name in enumerate(names):
+        a = actions[name]
+        try:
+            arr = np.asarray(a, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"action of {name} must be a numeric array of shape (2,), got {a!r}"
+            ) from None
+        if arr.shape != (2,):
+            raise ValueError(f"action of {name} must have shape (2,), got {arr.shape}")
+        u[i] = arr
+    return u
