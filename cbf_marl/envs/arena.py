@@ -81,7 +81,7 @@ class ArenaEnv(RenderMixin, ParallelEnv):
     Args:
         params: arena parameters (paper Sec. V defaults).
         n_agents: number of agents; when given, the arena is scaled from ``params`` to keep the
-            paper's density (:func:`cbf_marl.params.scaled_arena_radius`) unless
+            paper's density (:func:`cbf_marl.params.scaled_params`) unless
             ``arena_radius`` is given. Without it, ``params`` (or a fixed ``scenario``) decide.
         max_cycles: steps before truncation (default ``params.max_cycles`` = 2000).
         render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
