@@ -181,36 +181,6 @@ def check_criterion(criterion: str) -> str:
     return criterion
 
 
-def _stage1_linf(
-    A: FloatArray,
-    lb: FloatArray,
-    Hdiag: FloatArray,
-    z_ref: FloatArray,
-    rows: NDArray[np.intp],
-    backend: Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution],
-    eps: float = 1e-6,
-) -> tuple[FloatArray | None, FloatArray]:
-    """Stage 1, L-infinity: min t^2 + eps (z - z_ref)' diag(Hdiag) (z - z_ref) s.t.
-    A z + t >= lb on ``rows`` (t >= 0 a single violation bound), the other rows hard.
-
-    Returns (z, e_full) with e_full = t on ``rows`` (zeros elsewhere), or (None, inf): stage 2
-    then relaxes every soft row by the same t, the least largest violation.
-    """
-    m, n = A.shape
-    H1 = np.zeros((n + 1, n + 1))
-    H1[np.arange(n), np.arange(n)] = eps * Hdiag
-    H1[n, n] = 2.0
-    f1 = np.concatenate([-eps * Hdiag * z_ref, [0.0]])
-    E = np.zeros((m, 1))
-    E[rows, 0] = 1.0
-    x = backend(H1, f1, np.hstack([A, E]), lb).solution
-    if x is None:
-        return None, np.full(m, np.inf)
-    e = np.zeros(m)
-    e[rows] = max(float(x[n]), 0.0)
-    return x[:n], e
-
-
 def _stage1(
     A: FloatArray,
     lb: FloatArray,
@@ -218,26 +188,30 @@ def _stage1(
     z_ref: FloatArray,
     rows: NDArray[np.intp],
     backend: Callable[[FloatArray, FloatArray, FloatArray, FloatArray], Solution],
+    linf: bool = False,
     eps: float = 1e-6,
 ) -> tuple[FloatArray | None, FloatArray]:
     """Stage 1: min |e|^2 + eps (z - z_ref)' diag(Hdiag) (z - z_ref) s.t. A z + E e >= lb.
 
-    ``rows`` are the rows that get a violation variable e (the others stay hard).
-    Returns (z, e_full) with e_full of shape (m,) (zeros outside ``rows``), or (None, inf).
+    ``rows`` are the rows that get a violation variable (the others stay hard): one e_r per
+    row (the sum of squared violations), or with ``linf`` one bound t shared by all of them
+    (A z + t >= lb: the largest violation), and then e_r = t on every such row, so that stage 2
+    relaxes each by the least largest violation. Returns (z, e_full) with e_full of shape (m,)
+    (zeros outside ``rows``), or (None, inf).
     """
     m, n = A.shape
-    k = rows.size
+    k = 1 if linf else rows.size
     H1 = np.zeros((n + k, n + k))
     H1[np.arange(n), np.arange(n)] = eps * Hdiag
     H1[np.arange(n, n + k), np.arange(n, n + k)] = 2.0
     f1 = np.concatenate([-eps * Hdiag * z_ref, np.zeros(k)])
     E = np.zeros((m, k))
-    E[rows, np.arange(k)] = 1.0
+    E[rows, 0 if linf else np.arange(k)] = 1.0
     x = backend(H1, f1, np.hstack([A, E]), lb).solution
     if x is None:
         return None, np.full(m, np.inf)
     e = np.zeros(m)
-    e[rows] = np.maximum(x[n:], 0.0)
+    e[rows] = np.maximum(x[n:], 0.0)  # broadcast: t on every row with linf
     return x[:n], e
 
 
@@ -269,8 +243,7 @@ def solve_least_infeasible(
     Hdiag = np.diag(H).copy()
     z_ref = -f / Hdiag  # unconstrained minimiser (H diagonal)
     rows = np.arange(A.shape[0]) if hard is None else np.flatnonzero(hard)
-    stage1 = _stage1_linf if check_criterion(criterion) == "linf" else _stage1
-    z1, e = stage1(A, lb, Hdiag, z_ref, rows, backend)
+    z1, e = _stage1(A, lb, Hdiag, z_ref, rows, backend, check_criterion(criterion) == "linf")
     if z1 is None:
         return Solution(None, "failed: least-infeasible stage 1"), float("inf")
     s2 = backend(H, f, A, lb - e - tol * (1.0 + np.abs(lb)))
