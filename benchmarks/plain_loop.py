@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from cbf_marl.bench import bench_params  # noqa: E402
+from cbf_marl.params import scaled_params  # noqa: E402
 from cbf_marl.policies import make_policy  # noqa: E402
 from cbf_marl.policies.base import PublicState, SafetyFilter  # noqa: E402
 from cbf_marl.policies.joint import JointHostFilter, JointLayout  # noqa: E402
@@ -77,7 +77,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    params = bench_params(args.n_agents)
+    params = scaled_params(args.n_agents)
     (sc,) = sample_trials(1, seed=args.seed, params=params, n_agents=args.n_agents)
     from threadpoolctl import threadpool_limits
 
