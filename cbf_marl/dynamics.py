@@ -32,6 +32,19 @@ def step(p: FloatArray, v: FloatArray, u: FloatArray, dt: float) -> tuple[FloatA
     return p_next, v_next
 
 
+def clip_accel(u: FloatArray, max_accel: float) -> tuple[FloatArray, NDArray[np.int64]]:
+    """The action box: each component of u (N, 2) clipped to [-max_accel, max_accel].
+
+    Returns the clipped accelerations and, per agent, how many components were clipped (the
+    env's ``accel_clipped``; ``run_trial`` counts their sum). u itself is not modified.
+    """
+    over = np.abs(u) > max_accel
+    per_agent = np.count_nonzero(over, axis=1).astype(np.int64)
+    if per_agent.any():
+        u = np.clip(u, -max_accel, max_accel)
+    return u, per_agent
+
+
 def continuous_matrices() -> tuple[FloatArray, FloatArray]:
     """(A, B) of one agent's continuous-time model, state (x, y, v_x, v_y), input (u_x, u_y)."""
     A = np.zeros((4, 4))

@@ -17,6 +17,7 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from cbf_marl.barriers import nearest_obstacles
+from cbf_marl.dynamics import clip_accel
 from cbf_marl.dynamics import step as zoh_step
 from cbf_marl.envs.infos import arena_infos
 from cbf_marl.envs.rewards import RewardWeights
@@ -31,7 +32,7 @@ from cbf_marl.envs.setup import (
     env_params,
 )
 from cbf_marl.envs.viewing import RenderMixin
-from cbf_marl.metrics import safety_violations
+from cbf_marl.metrics import agents_converged, safety_violations
 from cbf_marl.neighbors import check_sensing_radius
 from cbf_marl.params import ArenaParams
 from cbf_marl.scenarios import Scenario, sample_scenario
@@ -216,9 +217,7 @@ class ArenaEnv(RenderMixin, ParallelEnv):
         self.min_distance = np.sqrt(d2_min)
         e = p - self.goals
         self._goal_d2 = np.einsum("ij,ij->i", e, e)
-        self.converged = (self._goal_d2 < self._pos_tol_sq) & (
-            np.einsum("ij,ij->i", v, v) < self._vel_tol_sq
-        )
+        self.converged = agents_converged(p, v, self.goals, self.params)  # as in run_trial
 
     def _observations_array(self) -> NDArray[np.float32]:
         """Every agent's observation, shape (N, 6 + 6 (N - 1)), float32 (class docstring)."""
@@ -264,8 +263,6 @@ class ArenaEnv(RenderMixin, ParallelEnv):
 
         n = self.n
         self._true_r_sq = params.true_r_sq
-        self._pos_tol_sq = params.goal_pos_tol**2
-        self._vel_tol_sq = params.goal_vel_tol**2
         self.starts = np.array(scenario.starts, dtype=np.float64)
         self.goals = np.array(scenario.goals, dtype=np.float64)
         self.p = self.starts.copy()
@@ -322,8 +319,8 @@ class ArenaEnv(RenderMixin, ParallelEnv):
                 raise ValueError(
                     f"actions of {names} are not finite (NaN or inf): {u[bad].tolist()}"
                 )
-            self.accel_clipped = self.accel_clipped + (np.abs(u) > m).sum(axis=1)
-            np.clip(u, -m, m, out=u)
+            u, clipped = clip_accel(u, m)  # the same box as run_trial's
+            self.accel_clipped = self.accel_clipped + clipped
         return self._apply(u, observe)
 
     def _apply(self, u: FloatArray, observe: bool) -> tuple[Any, FloatArray, bool, bool]:

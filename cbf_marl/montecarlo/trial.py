@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
 from cbf_marl.barriers import obstacle_h, pair_h
+from cbf_marl.dynamics import clip_accel
 from cbf_marl.dynamics import step as zoh_step
 from cbf_marl.metrics import agents_converged
 from cbf_marl.montecarlo.outcomes import trajectory_extras
@@ -161,15 +162,6 @@ class TrialResult:
         }
 
 
-def clip_accel(u: FloatArray, max_accel: float) -> tuple[FloatArray, int]:
-    """The env's action box: clip each component to [-max_accel, max_accel]; count clipped."""
-    over = np.abs(u) > max_accel
-    n = int(np.count_nonzero(over))
-    if n:
-        u = np.clip(u, -max_accel, max_accel)
-    return u, n
-
-
 def _single_threaded_blas() -> threadpool_limits:
     """A context with BLAS limited to one thread.
 
@@ -292,8 +284,8 @@ def _simulate(
         if u_abs > u_max_used:
             u_max_used = u_abs
         if u_abs > umax:  # the env's action box (same clipping as ArenaEnv)
-            u, nc = clip_accel(u, umax)
-            n_clip += nc
+            u, clipped = clip_accel(u, umax)
+            n_clip += int(clipped.sum())
         p_next, v = zoh_step(p, v, u, dt)
         dp = p_next - p
         path += np.sqrt(np.add.reduce(dp * dp, axis=1))
