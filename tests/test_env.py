@@ -18,6 +18,7 @@ from pettingzoo.test import (
 
 from cbf_marl import arena_v0
 from cbf_marl.envs.arena import DEFAULT_MAX_ACCEL, ArenaEnv
+from cbf_marl.envs.infos import ARENA_INFO_KEYS
 from cbf_marl.params import ArenaParams
 from cbf_marl.scenarios import Scenario
 
@@ -294,20 +295,7 @@ def test_contact_and_wall_penalties():
 
 
 # ----- infos ----------------------------------------------------------------------------------
-INFO_KEYS = {
-    "h",
-    "h_min",
-    "min_distance",
-    "collided",
-    "converged",
-    "accel_clipped",
-    "n_contacts",
-    "outside",
-    "cost",
-    "cost_depth",
-    "episode_cost",
-    "n_obstacle_contacts",
-}
+INFO_KEYS = set(ARENA_INFO_KEYS)  # docs/env.md, "Info keys"; the README lists them (tested)
 
 
 def test_info_keys_and_values():

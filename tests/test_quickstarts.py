@@ -51,3 +51,11 @@ def test_readme_quick_start_lists_the_real_info_keys():
     comment = " ".join(line for line in code.splitlines() if line.startswith("#"))
     listed = set(re.findall(r"[a-z_]+", comment.split("infos are flat numbers:")[1]))
     assert set(ARENA_INFO_KEYS) <= listed
+
+
+def test_docs_env_md_documents_every_info_key():
+    from cbf_marl.envs.infos import ARENA_INFO_KEYS, SHIELD_INFO_KEYS
+
+    text = (ROOT / "docs/env.md").read_text()
+    rows = set(re.findall(r"^\| `([a-z_]+)` +\|", text, flags=re.M))
+    assert set(ARENA_INFO_KEYS) | set(SHIELD_INFO_KEYS) <= rows
