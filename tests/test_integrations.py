@@ -18,6 +18,10 @@ from cbf_marl.shield import shielded_env
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning", "ignore::UserWarning")
 
 N, STEPS = 3, 50
+# the largest |return| of one agent over an episode: per step at most collision 10 + wall 1 +
+# effort 0.001 |u|^2 <= 0.2 with the 10 m/s^2 box, plus progress <= the distance travelled
+# (< 200 m in 2.5 s); the former 1e6 box gave returns of order 1e11
+SANE_RETURN = STEPS * 11.2 + 200.0
 
 
 def plain() -> object:
@@ -92,8 +96,7 @@ def test_rllib_ppo_one_iteration_default_settings():
             result = algo.train()["env_runners"]
             algo.stop()
             ret = float(result["episode_return_mean"])
-            # N agents x STEPS steps, each reward of order 1: far from the 1e11 of a 1e6 box
-            assert math.isfinite(ret) and abs(ret) < 50.0 * N * STEPS / 10
+            assert math.isfinite(ret) and abs(ret) < N * SANE_RETURN  # summed over agents
             assert result["num_episodes"] >= 1
             assert math.isfinite(float(result["episode_cost"])) and result["episode_cost"] >= 0
     finally:
@@ -119,7 +122,7 @@ def test_tianshou_pettingzoo_env_episodes(kind):
     collector.reset()
     stats = collector.collect(n_episode=2)
     assert stats.n_collected_episodes == 2
-    assert np.isfinite(stats.returns).all() and np.abs(stats.returns).max() < 100.0
+    assert np.isfinite(stats.returns).all() and np.abs(stats.returns).max() < SANE_RETURN
     batch, _ = buffer.sample(0)
     assert batch.info["cost"].shape == (len(batch),) and (batch.info["cost"] >= 0).all()
     if kind != "plain":
