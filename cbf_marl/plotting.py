@@ -137,16 +137,21 @@ def fig2_convergence(
     x = np.arange(1, t.shape[1] + 1)
     fig = _new_figure((7.0, 4.0))
     ax = fig.add_subplot(111)
+    # no-converge markers: one row per policy above the horizon line, so that two policies
+    # failing on the same trial do not hide each other
+    step = 0.035 * horizon
     for i, p in enumerate(policies):
         ti = t[i, order]
         (line,) = ax.plot(x, ti, marker=_MARKERS[i % len(_MARKERS)], ms=3.5, lw=0.9,
                           label=row_label(p))
         nc = np.isnan(ti)
         if nc.any():
-            ax.plot(x[nc], np.full(nc.sum(), horizon), ls="none", marker="x", ms=6,
-                    color=line.get_color())
+            ax.plot(x[nc], np.full(nc.sum(), horizon + (i + 1) * step), ls="none",
+                    marker="x", ms=6, mew=1.5, color=line.get_color())
     ax.axhline(horizon, color="0.5", lw=0.8, ls=":")
-    ax.text(x[-1], horizon, " no converge (x)", va="bottom", ha="right", fontsize=8, color="0.3")
+    ax.text(x[-1], horizon + (len(policies) + 1) * step, "no converge (x, one row per policy)",
+            va="bottom", ha="right", fontsize=8, color="0.3")
+    _integer_trial_ticks(ax, len(x))
     ax.set_xlabel("trial (sorted by average convergence time, max to min)")
     ax.set_ylabel("convergence time (s)")
     ax.set_title(f"Convergence time, table {table}, {t.shape[1]} trials")
@@ -168,12 +173,21 @@ def fig3_hmin(
         ax.plot(x, h[i, order], marker=_MARKERS[i % len(_MARKERS)], ms=3.5, lw=0.9,
                 label=row_label(p))
     ax.axhline(0.0, color="k", lw=0.8)
+    _integer_trial_ticks(ax, len(x))
     ax.set_xlabel("trial (sorted by average h_min, min to max)")
     ax.set_ylabel(r"$h_{\min} = \min\ |\xi_{ij}|^2 - (2 r_0)^2$")
     ax.set_title(f"Minimum barrier value, table {table}, {h.shape[1]} trials")
     ax.legend(fontsize=8, ncol=3)
     ax.grid(alpha=0.3)
     return fig
+
+
+def _integer_trial_ticks(ax: Any, n: int) -> None:
+    """Trial numbers 1..n on the x axis as integers (at most ~12 ticks)."""
+    from matplotlib.ticker import MaxNLocator  # matplotlib: figures only
+
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=12, integer=True, min_n_ticks=1))
+    ax.set_xlim(0.5, n + 0.5)
 
 
 class _quiet_nanmean:
@@ -213,13 +227,7 @@ def _named_figure(
         ax, params, P[k], sc.goals, sc.starts, trails=P[: k + 1], future=P[k:],
         title=f"{row_label(policy)}: {verdict} at t = {k * params.dt:.2f} s "
         f"(h_min = {res.h_min:.2f})",
-    )
-    if res.h_min < 0:  # ring the overlapping agents
-        iu, ju = np.triu_indices(sc.n_agents, 1)
-        pair = int(np.argmin(h[k]))
-        for a in (iu[pair], ju[pair]):
-            ax.add_patch(Circle(tuple(P[k, a]), params.agent_radius, fill=False,
-                                ec="red", lw=2.0, zorder=6))
+    )  # draw_arena rings the overlapping agents
     ax2 = fig.add_subplot(122)
     for p, r in runs.items():
         hp = _pair_h_traj(r.trajectory()[0], params.true_r_sq).min(axis=1)
@@ -305,7 +313,7 @@ def worst_instant(
     if title is None:
         title = f"{policy}: h_min = {h[k, pair]:.3f} at t = {k * params.dt:.2f} s"
     draw_arena(ax, params, P[k], scenario.goals, scenario.starts, trails=P[: k + 1],
-               future=P[k:], title=title)
+               future=P[k:], title=title, obstacles=scenario.obstacles)
     iu, ju = pair_index(scenario.n_agents)
     for a in (iu[pair], ju[pair]):
         ax.add_patch(Circle(tuple(P[k, a]), params.agent_radius, fill=False, ec="red",

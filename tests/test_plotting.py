@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cbf_marl.cli import main
@@ -54,3 +55,29 @@ def test_animate_writes_a_gif(tiny_run, tmp_path, capsys):
 def test_animate_bad_policy(capsys):
     assert main(["animate", "--policy", "warp"]) == 2
     assert "unknown policy" in capsys.readouterr().err
+
+
+def test_figs_2_3_integer_ticks_and_separate_no_converge_markers():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from cbf_marl.plotting import fig2_convergence, fig3_hmin
+
+    recs = [
+        {"table": 1, "policy": p, "trial": k, "converge_time": t, "h_min": -0.1 * k}
+        for p, times in (("df", [None, 12.0, 20.0]), ("dr", [None, None, 15.0]))
+        for k, t in enumerate(times)
+    ]
+    fig = fig2_convergence(recs, ["df", "dr"], horizon=100.0)
+    ax = fig.axes[0]
+    fig.canvas.draw()
+    ticks = [t for t in ax.get_xticks() if 1 <= t <= 3]
+    assert ticks and all(float(t).is_integer() for t in ticks)
+    # trial 0 failed under both: their x markers sit at different heights
+    marks = [ln for ln in ax.lines if ln.get_marker() == "x"]
+    assert len(marks) == 2
+    ys = [set(np.round(ln.get_ydata(), 6)) for ln in marks]
+    assert ys[0].isdisjoint(ys[1]) and min(min(y) for y in ys) > 100.0
+    ax3 = fig3_hmin(recs, ["df", "dr"]).axes[0]
+    ax3.figure.canvas.draw()
+    assert all(float(t).is_integer() for t in ax3.get_xticks())

@@ -139,3 +139,21 @@ def test_scene_table_adds_h_obs_min_only_with_obstacles(tmp_path):
         TableConfig(scene="nope")
     with pytest.raises(ValueError, match="n_agents for scene 'crossing' must be in 4..8"):
         TableConfig(scene="crossing", n_agents=2)
+
+
+def test_scene_snapshot_and_gif(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from PIL import Image
+
+    from cbf_marl.scene_figures import scene_gif, scene_snapshot
+
+    fig = scene_snapshot("doorway", 2)
+    ax = fig.axes[0]
+    assert ax.get_title().startswith("PCCA, doorway (N = 2): t = ")
+    assert sum(pt.get_fill() and pt.radius == 1.0 for pt in ax.patches) == 8  # the wall (R0 = 11)
+    path = scene_gif("swap", 2, tmp_path / "s.gif", max_time=3.0, deadlock_resolution=True)
+    with Image.open(path) as im:
+        assert im.n_frames == 7  # 60 steps, every 10th and the last
+    assert path.stat().st_size < 300_000

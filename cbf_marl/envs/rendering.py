@@ -133,15 +133,21 @@ def draw_arena(
     return ax
 
 
+#: overlap (in length units) below which the rings ignore a contact: the sample-time error of
+#: the good filters (h ~ -0.01, an overlap of ~0.001) is not drawn as a collision
+CONTACT_TOL = 0.01
+
+
 def _contact_rings(ax: Axes, p: FloatArray, r0: float, obstacles: FloatArray) -> int:
-    """Red rings around agents in contact and obstacles being touched; returns how many."""
+    """Red rings around agents in contact and obstacles being touched (overlap more than
+    :data:`CONTACT_TOL`); returns how many."""
     d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
     np.fill_diagonal(d, np.inf)
-    agents = np.flatnonzero((d < 2.0 * r0).any(axis=1))
+    agents = np.flatnonzero((d < 2.0 * r0 - CONTACT_TOL).any(axis=1))
     touched = np.zeros(0, dtype=np.intp)
     if len(obstacles):
         dc = np.linalg.norm(p[:, None, :] - obstacles[None, :, :2], axis=2)
-        hit = dc < r0 + obstacles[:, 2]
+        hit = dc < r0 + obstacles[:, 2] - CONTACT_TOL
         touched = np.flatnonzero(hit.any(axis=0))
         agents = np.union1d(agents, np.flatnonzero(hit.any(axis=1)))
     for i in agents:
@@ -249,6 +255,7 @@ def save_animation(
     show_future: bool = True,
     policy: str | None = None,
     obstacles: ArrayLike | None = None,
+    dpi: int = _DPI,
 ) -> Path:
     """Write an animation of a trajectory: a GIF (PillowWriter), or an MP4 when ``path`` ends
     in ``.mp4`` and ffmpeg is installed.
@@ -264,6 +271,7 @@ def save_animation(
         show_future: also draw each agent's future path dashed (the paper's Fig. 1).
         policy: the label every frame's title starts with (the policy's name).
         obstacles: static obstacles, shape (M, 3) rows [x, y, radius].
+        dpi: resolution (the figure is 5 x 5 inches: 100 -> 500 x 500 pixels).
 
     Every frame's title reads ``"POLICY: t = 4.40 s (playback 4x)"``, with playback speed
     ``stride dt fps`` times real time; agents in contact and touched obstacles are ringed red.
@@ -303,7 +311,7 @@ def save_animation(
     path.parent.mkdir(parents=True, exist_ok=True)
     speed = stride * params.dt * fps
     label = f"{policy}: " if policy else ""
-    with writer.saving(fig, str(path), dpi=_DPI):
+    with writer.saving(fig, str(path), dpi=dpi):
         for k in frames:
             draw_arena(
                 ax,
