@@ -26,11 +26,12 @@ def scene_run(
     policy: str = "pcca",
     seed: int = 0,
     trial: int = 0,
+    jitter: float | None = None,
     **policy_options: Any,
 ) -> tuple[TrialResult, Scenario, ArenaParams]:
     """(recorded TrialResult, Scenario, params) of trial ``trial`` of a scene table."""
     params = replace(scaled_params(n_agents), barrier_margin=0.0)
-    sc = scene_trials(name, trial + 1, seed, params, n_agents)[trial]
+    sc = scene_trials(name, trial + 1, seed, params, n_agents, jitter)[trial]
     return run_trial(policy, sc, params, record=True, **policy_options), sc, params
 
 
@@ -80,13 +81,14 @@ def scene_gif(
     fps: int = 8,
     max_time: float | None = 40.0,
     dpi: int = 50,
+    jitter: float | None = None,
     **policy_options: Any,
 ) -> Path:
     """A GIF of the trial: ``stride`` steps per frame at ``fps`` (playback ``stride dt fps``
     times real time: 4x by default), cut at ``max_time`` seconds (None: the whole run)."""
     from cbf_marl.envs.rendering import save_animation  # imports matplotlib
 
-    res, sc, params = scene_run(name, n_agents, policy, seed, trial, **policy_options)
+    res, sc, params = scene_run(name, n_agents, policy, seed, trial, jitter, **policy_options)
     traj = res.trajectory()[0]
     if max_time is not None:
         traj = traj[: int(round(max_time / params.dt)) + 1]
@@ -98,8 +100,9 @@ def scene_gif(
 def write_scene_pictures(
     scenes: Sequence[str], n_agents: int, out_dir: str | Path, seed: int = 0
 ) -> list[Path]:
-    """Per scene: ``<scene>_pcca.png`` (snapshot) and ``<scene>_pcca.gif`` under PCCA, and
-    ``<scene>_pcca_dr.gif`` with deadlock resolution."""
+    """Per scene: ``<scene>_pcca.png`` (snapshot) and ``<scene>_pcca.gif`` under PCCA; and the
+    exact (unperturbed) swap without and with deadlock resolution: ``swap_exact_pcca.gif``,
+    ``swap_exact_pcca_dr.gif``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -109,6 +112,7 @@ def write_scene_pictures(
         fig.savefig(png, dpi=100, bbox_inches="tight")
         paths.append(png)
         paths.append(scene_gif(name, n_agents, out / f"{name}_pcca.gif", "pcca", seed))
-        paths.append(scene_gif(name, n_agents, out / f"{name}_pcca_dr.gif", "pcca", seed,
-                               deadlock_resolution=True))
+    for dr, suffix in ((False, ""), (True, "_dr")):
+        paths.append(scene_gif("swap", n_agents, out / f"swap_exact_pcca{suffix}.gif", "pcca",
+                               seed, jitter=0.0, deadlock_resolution=dr))
     return paths

@@ -8,7 +8,8 @@ Each (scene, deadlock resolution off/on) pair is one ``cbf-marl table`` run (cac
 is the same as, per scene S, ``cbf-marl table --scene S --n-agents 8 --trials 10 --tables 1
 --out results/scenes/S/paper`` and the same with ``--policy-option deadlock_resolution=True
 --out results/scenes/S/dr``; the script then writes the summary table between the ``scenes``
-markers of docs/scenes.md and the pictures into docs/figures/scenes/.
+markers of docs/scenes.md and the pictures into docs/figures/scenes/. ``antipodal`` and
+``swap`` are also run exactly symmetric (``--scene-jitter 0 --trials 1``, rows "(exact)").
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ from cbf_marl.scenes import SCENES
 from cbf_marl.studies import fmt, replace_section
 
 MODES = {"paper": {}, "dr": {"deadlock_resolution": True}}
+#: the symmetric scenes also run exactly (no perturbation: one trial, ``--scene-jitter 0``)
+EXACT = ("antipodal", "swap")
 
 
 def scene_rows(scene: str, mode: str, run) -> list[str]:  # noqa: ANN001
@@ -65,15 +68,19 @@ def main(argv: list[str] | None = None) -> int:
         "gridlock | moving | h_min | h_obs_min | # infeasible | DR active (agent-samples) |",
         "|---" * 12 + "|",
     ]
-    for scene in scenes:
+    runs = [(s, s, args.trials, None) for s in scenes]
+    runs += [(f"{s} (exact)", s, 1, 0.0) for s in EXACT if s in scenes]
+    for label, scene, trials, jitter in runs:
         for mode, opts in MODES.items():
             cfg = TableConfig(
-                trials=args.trials, seed=args.seed, n_agents=args.n_agents, tables=(1,),
-                params=params, scene=scene, policy_options={p: opts for p in POLICIES},
+                trials=trials, seed=args.seed, n_agents=args.n_agents, tables=(1,),
+                params=params, scene=scene, scene_jitter=jitter,
+                policy_options={p: opts for p in POLICIES},
             )
-            run = run_tables(cfg, Path(args.out) / scene / mode, n_jobs=args.jobs,
+            sub = scene if jitter is None else f"{scene}_exact"
+            run = run_tables(cfg, Path(args.out) / sub / mode, n_jobs=args.jobs,
                              progress=False)
-            lines += scene_rows(scene, mode, run)
+            lines += scene_rows(label, mode, run)
     replace_section(args.doc, "scenes", "\n".join(lines))
     print("\n".join(lines))
     if not args.no_figures:

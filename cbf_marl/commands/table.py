@@ -67,6 +67,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "trials.csv. Deadlock resolution: --policy-option deadlock_resolution=True",
     )
     p.add_argument(
+        "--scene-jitter",
+        type=float,
+        default=None,
+        help="radius of the scene's seeded start/goal perturbation (default 0.1; 0: the exact "
+        "symmetric scene)",
+    )
+    p.add_argument(
         "--n-agents",
         type=int,
         default=5,
@@ -213,6 +220,7 @@ def run(args: argparse.Namespace) -> int:
         tables=parse_tables(args.tables),
         params=params,
         scene=args.scene,
+        scene_jitter=args.scene_jitter,
     )
     format_before = warnings.formatwarning
     warnings.formatwarning = _one_line_warning

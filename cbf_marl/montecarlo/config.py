@@ -12,7 +12,7 @@ from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.policies import POLICIES, Mixed, get_policy_class
 from cbf_marl.policies.spec import canonical_row, is_mix, option_accepted, parse_mix
 from cbf_marl.scenarios import Scenario, sample_trials
-from cbf_marl.scenes import SCENE_N_RANGE, SCENES, scene_trials
+from cbf_marl.scenes import SCENE_N_RANGE, SCENES, named_scenario, scene_trials
 
 #: display names of the tables
 TABLE_NAMES = {1: "Table I", 2: "Table II"}
@@ -38,6 +38,8 @@ class TableConfig:
         scene: a named benchmark scene (:data:`cbf_marl.scenes.SCENES`) instead of the paper's
             random trials: trial k is the scene perturbed by the k-th child of ``seed``
             (:func:`cbf_marl.scenes.scene_trials`). None: the paper's.
+        scene_jitter: radius of the scene's start/goal perturbation (None: the scene's default
+            0.1; 0: the exact symmetric scene, every trial the same).
     """
 
     trials: int = 100
@@ -50,6 +52,7 @@ class TableConfig:
     policy_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     max_steps: int | None = None
     scene: str | None = None
+    scene_jitter: float | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
@@ -97,12 +100,15 @@ class TableConfig:
                 raise ValueError(
                     f"n_agents for scene {self.scene!r} must be in {lo}..{hi}, got {self.n_agents}"
                 )
+            named_scenario(self.scene, self.n_agents, self.run_params, 0, self.scene_jitter)
+        elif self.scene_jitter is not None:
+            raise ValueError("scene_jitter needs a scene")
 
     def trial_set(self) -> list[Scenario]:
         """The trials every row runs: the paper's random ones, or the scene's."""
         if self.scene is not None:
             return scene_trials(self.scene, self.trials, self.seed, self.run_params,
-                                self.n_agents)
+                                self.n_agents, self.scene_jitter)
         return sample_trials(self.trials, self.seed, self.run_params, self.n_agents)
 
     @property
@@ -123,6 +129,8 @@ class TableConfig:
         parts = ["cbf-marl table", f"--trials {self.trials}", f"--seed {self.seed}"]
         if self.scene is not None:
             parts.append(f"--scene {self.scene}")
+        if self.scene_jitter is not None:
+            parts.append(f"--scene-jitter {self.scene_jitter:g}")
         plain = tuple(p for p in self.policies if not is_mix(p))
         if plain:
             parts.append("--policies " + ("all" if plain == tuple(POLICIES) else ",".join(plain)))
