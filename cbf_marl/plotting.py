@@ -149,8 +149,8 @@ def fig2_convergence(
             ax.plot(x[nc], np.full(nc.sum(), horizon + (i + 1) * step), ls="none",
                     marker="x", ms=6, mew=1.5, color=line.get_color())
     ax.axhline(horizon, color="0.5", lw=0.8, ls=":")
-    ax.text(x[-1], horizon + (len(policies) + 1) * step, "no converge (x, one row per policy)",
-            va="bottom", ha="right", fontsize=8, color="0.3")
+    ax.text(x[-1], horizon, "above the line: no converge (x, one row per policy) ",
+            va="top", ha="right", fontsize=8, color="0.3")
     _integer_trial_ticks(ax, len(x))
     ax.set_xlabel("trial (sorted by average convergence time, max to min)")
     ax.set_ylabel("convergence time (s)")
