@@ -17,13 +17,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from _docs import fmt, replace_section
+
 from cbf_marl.montecarlo.config import TableConfig
 from cbf_marl.montecarlo.tables import run_tables
 from cbf_marl.params import scaled_params
 from cbf_marl.policies import POLICIES
 from cbf_marl.policies.spec import row_label
 from cbf_marl.scenes import SCENES
-from cbf_marl.studies import fmt, replace_section
 
 MODES = {"paper": {}, "dr": {"deadlock_resolution": True}}
 #: the symmetric scenes also run exactly (no perturbation: one trial, ``--scene-jitter 0``)
