@@ -39,7 +39,7 @@ from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.spec import row_label
 from cbf_marl.scenarios import sample_trials
-from cbf_marl.scenes import named_scenario
+from cbf_marl.scenes import named_scenario, scene_trials
 
 FloatArray = NDArray[np.float64]
 
@@ -105,10 +105,16 @@ def fig1_snapshot(
     trial: int = 0,
     policy: str = "pcca",
     at: float = 0.35,
+    scene: str | None = None,
+    scene_jitter: float | None = None,
 ) -> Any:
-    """Fig. 1: trial ``trial`` of ``seed`` under ``policy``, drawn at fraction ``at`` of its run."""
+    """Fig. 1: trial ``trial`` of ``seed`` under ``policy``, drawn at fraction ``at`` of its run
+    (of a named scene's trial set when ``scene`` is given, as ``cbf-marl table --scene``)."""
     params = replace(params, n_agents=n_agents, barrier_margin=0.0)
-    sc = sample_trials(trial + 1, seed, params, n_agents)[trial]
+    if scene is None:
+        sc = sample_trials(trial + 1, seed, params, n_agents)[trial]
+    else:
+        sc = scene_trials(scene, trial + 1, seed, params, n_agents, scene_jitter)[trial]
     res = run_trial(policy, sc, params, nominal=nominal, record=True)
     P = res.trajectory()[0]
     k = int(round(at * (len(P) - 1)))
@@ -116,7 +122,9 @@ def fig1_snapshot(
     ax = fig.add_subplot(111)
     draw_arena(
         ax, params, P[k], sc.goals, sc.starts, trails=P[: k + 1], future=P[k:],
-        title=f"{row_label(policy)}, trial {trial} (seed {seed}), t = {k * params.dt:.2f} s",
+        title=f"{row_label(policy)}, {scene + ' ' if scene else ''}trial {trial} (seed {seed}), "
+        f"t = {k * params.dt:.2f} s",
+        obstacles=sc.obstacles,
     )
     return fig
 
@@ -279,7 +287,10 @@ def make_figures(
     policies = list(meta["policies"])
     nominal = meta["nominal"]
     figs = {
-        "fig1_snapshot": lambda: fig1_snapshot(params, meta["seed"], meta["n_agents"], nominal),
+        "fig1_snapshot": lambda: fig1_snapshot(
+            params, meta["seed"], meta["n_agents"], nominal, scene=meta.get("scene"),
+            scene_jitter=meta.get("scene_jitter"),
+        ),
         "fig2_convergence": lambda: fig2_convergence(records, policies, params.horizon, table),
         "fig3_hmin": lambda: fig3_hmin(records, policies, table),
         "fig4_df_collision": lambda: fig4_df_collision(params, nominal),

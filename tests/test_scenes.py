@@ -157,3 +157,14 @@ def test_scene_snapshot_and_gif(tmp_path):
     with Image.open(path) as im:
         assert im.n_frames == 7  # 60 steps, every 10th and the last
     assert path.stat().st_size < 300_000
+
+
+def test_fig1_snapshot_of_a_scene_run_draws_its_trial():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from cbf_marl.plotting import fig1_snapshot
+
+    ax = fig1_snapshot(scaled_params(2), 0, 2, scene="doorway").axes[0]
+    assert "doorway trial 0" in ax.get_title()
+    assert sum(pt.get_fill() and pt.radius == 1.0 for pt in ax.patches) == 8  # the door's wall

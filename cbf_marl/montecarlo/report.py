@@ -278,6 +278,7 @@ def tables_json(run: TablesRun) -> dict[str, Any]:
             "seed": cfg.seed,
             "n_agents": cfg.n_agents,
             "scene": cfg.scene,
+            "scene_jitter": cfg.scene_jitter,
             "nominal": cfg.nominal,
             "policies": list(cfg.policies),
             "tables": list(cfg.computed_tables),
