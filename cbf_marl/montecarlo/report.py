@@ -320,15 +320,20 @@ def write_outputs(run: TablesRun, out_dir: str | Path) -> list[Path]:
 
 
 # ----- reading a run back ---------------------------------------------------------------------
+def read_json(path: Path, missing: str) -> Any:
+    """A JSON file; FileNotFoundError ``missing`` / ValueError naming the file otherwise."""
+    if not path.is_file():
+        raise FileNotFoundError(missing)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise ValueError(f"{path} is not valid JSON: {exc}") from None
+
+
 def load_tables_json(out_dir: str | Path) -> dict[str, Any]:
     """tables.json of a table run (FileNotFoundError / ValueError with a clear message)."""
     path = Path(out_dir) / "tables.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: run `cbf-marl table --out {out_dir}` first")
-    try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except ValueError as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from None
+    meta = read_json(path, f"{path} not found: run `cbf-marl table --out {out_dir}` first")
     if not isinstance(meta, dict) or meta.get("format") != TABLES_JSON_FORMAT:
         raise ValueError(f"{path} is not a tables.json of this version of cbf_marl")
     return meta
@@ -389,12 +394,7 @@ def save_scenario(path: str | Path, scenario: Scenario) -> Path:
 def load_scenario(path: str | Path) -> Scenario:
     """A scenario JSON file (``Scenario(**json)``; other keys are ignored)."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"scenario file {path} not found")
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except ValueError as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from None
+    d = read_json(path, f"scenario file {path} not found")
     if not isinstance(d, dict) or "starts" not in d or "goals" not in d:
         raise ValueError(f"{path}: expected a JSON object with 'starts' and 'goals'")
     keys = ("starts", "goals", "velocities", "name", "obstacles")
