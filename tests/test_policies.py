@@ -378,3 +378,29 @@ def test_least_infeasible_option_of_df_and_dr():
     t = {c: run_trial("df", sc, least_infeasible=c, record=False).converge_time
          for c in ("sum_sq", "linf")}
     assert t["sum_sq"] == pytest.approx(17.90) and t["linf"] == pytest.approx(21.75)
+
+
+def test_a_new_policy_is_one_class_and_one_registry_entry(tmp_path):
+    """Registered under a new key, a filter runs in trials, tables, mixes and the CLI grammar
+    with no other change (no paper.py entry needed)."""
+    from cbf_marl.montecarlo import TableConfig, run_tables
+    from cbf_marl.policies import registry
+    from cbf_marl.policies.decentralized import DecentralizedFollower
+    from cbf_marl.policies.spec import parse_policy_list, row_label
+
+    class Cautious(DecentralizedFollower):  # DF with an extra option
+        display_name = "Cautious"
+
+    registry.register("cautious", Cautious)
+    try:
+        assert make_policy("cautious").name == "cautious" and row_label("cautious") == "Cautious"
+        assert "cautious" in parse_policy_list("all")
+        config = TableConfig(trials=2, seed=0, policies=("cautious", "cautious:4,none:1"),
+                             tables=(1,), params=ArenaParams(horizon=5.0))
+        run = run_tables(config, tmp_path, n_jobs=1, progress=False)
+        assert set(run.rows[1]) == {"cautious", "cautious:4,none:1"}
+        assert "Cautious" in (tmp_path / "tables.md").read_text()
+        with pytest.raises(ValueError, match="identifier"):
+            registry.register("bad:key", Cautious)
+    finally:
+        registry.POLICIES.pop("cautious")

@@ -31,11 +31,24 @@ POLICIES: dict[str, type[SafetyFilter]] = {
 #: filters that are not policies of the paper but are accepted wherever a policy name is
 EXTRA_FILTERS: dict[str, type[SafetyFilter]] = {"none": Passthrough}
 
+
+def register(key: str, cls: type[SafetyFilter], paper: bool = True) -> type[SafetyFilter]:
+    """Add a filter under ``key`` (``paper=False``: to ``EXTRA_FILTERS``, not a default table
+    row); the class takes its ``name`` from the key. Returns the class."""
+    if not key.isidentifier():
+        raise ValueError(f"a policy key must be an identifier (no ':' or ','), got {key!r}")
+    if "name" in vars(cls) and vars(cls)["name"] not in ("", key):
+        raise ValueError(f"{cls.__name__} names itself {vars(cls)['name']!r}, not {key!r}")
+    cls.name = key
+    (POLICIES if paper else EXTRA_FILTERS)[key] = cls
+    return cls
+
+
 # every filter class takes its key (``name``: results, cache directories, errors) from here
-for _key, _cls in (*POLICIES.items(), *EXTRA_FILTERS.items()):
-    if "name" in vars(_cls) and vars(_cls)["name"] != _key:
-        raise RuntimeError(f"{_cls.__name__} is registered as {_key!r} but names itself")
-    _cls.name = _key
+for _key, _cls in list(POLICIES.items()):
+    register(_key, _cls)
+for _key, _cls in list(EXTRA_FILTERS.items()):
+    register(_key, _cls, paper=False)
 
 
 def get_policy_class(policy: str) -> type[SafetyFilter]:
