@@ -158,7 +158,9 @@ class TrainConfig:
             if w:
                 raise ValueError("cost_penalty and lagrangian exclude each other")
             if self.cost_limit is None or not self.cost_limit >= 0:
-                raise ValueError(f"lagrangian needs cost_limit >= 0, got {self.cost_limit!r}")
+                raise ValueError(
+                    f"lagrangian needs cost_limit (--cost-limit) >= 0, got {self.cost_limit!r}"
+                )
             LagrangeMultiplier(self.cost_limit, self.lagrange_lr)  # checks both
         elif self.cost_limit is not None:
             raise ValueError("cost_limit is only used with lagrangian")
