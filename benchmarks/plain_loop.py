@@ -76,7 +76,10 @@ def main() -> None:
     ap.add_argument("--n-agents", type=int, default=50)
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cpu", action="store_true", help="process CPU time instead of wall time")
     args = ap.parse_args()
+    if args.cpu:  # a shared machine: CPU time is far less sensitive to the others' load
+        time.perf_counter = time.process_time  # type: ignore[assignment]
     params = scaled_params(args.n_agents)
     (sc,) = sample_trials(1, seed=args.seed, params=params, n_agents=args.n_agents)
     from threadpoolctl import threadpool_limits

@@ -74,7 +74,7 @@ def bench_step(
     return {
         "policy": policy,
         "n_agents": n_agents,
-        "sensing_radius": sensing_radius,
+        "sensing_radius": None if math.isinf(sensing_radius) else sensing_radius,  # None: all
         "solver": solver,
         "median_s": float(np.median(t)),
         "p99_s": float(np.percentile(t, 99)),

@@ -20,6 +20,20 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
 
+def radius_for_closing_speed(w: float, r: float, lambda1: float) -> float:
+    """The smallest sensing radius R at which a pair first seen at centre distance R, closing at
+    speed w, is inside the safe set C* of Proposition 1 (h >= 0 and h' + lambda1 h >= 0 with
+    h = d^2 - r^2, h' = -2 d w): lambda1 (R^2 - r^2) >= 2 R w, i.e.
+    R = (w + sqrt(w^2 + lambda1^2 r^2)) / lambda1.
+    """
+    return (w + math.sqrt(w * w + lambda1 * lambda1 * r * r)) / lambda1
+
+
+#: the recommended radius: radius_for_closing_speed(12, 4, 3) = 9.66 m rounded up, i.e. two
+#: agents closing head-on at the paper's top speed (~6 m/s each, N = 5) enter C*; docs/scale.md
+RECOMMENDED_SENSING_RADIUS = 10.0
+
+
 def check_sensing_radius(value: object) -> float:
     """``value`` as a float > 0 (``inf`` allowed); a one-line ValueError otherwise."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):

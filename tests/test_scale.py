@@ -311,3 +311,41 @@ def test_env_sensing_radius_is_the_shield_default():
     assert math.isinf(SafetyShield(parallel_env(n_agents=6), "df").filter.sensing_radius)
     with pytest.raises(ValueError, match="sensing_radius"):
         parallel_env(n_agents=6, sensing_radius=0.0)
+
+
+@pytest.mark.parametrize("policy", ["pcca", "ccs2"])
+def test_library_matches_the_plain_per_agent_loop(policy):
+    """benchmarks/plain_loop.py (every host one dense QP over all rows) and the library
+    (screen, constraint generation, warm start) apply the same controls along a closed-loop
+    trial at N = 14 (105 rows per host: the library's row path)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "benchmarks" / "plain_loop.py"
+    spec = importlib.util.spec_from_file_location("plain_loop", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    prm = ArenaParams(n_agents=14, arena_radius=_scaled(14))
+    from cbf_marl.scenarios import sample_trials
+
+    (sc,) = sample_trials(1, seed=4, params=prm, n_agents=14)
+    lib, ref = make_policy(policy, prm), mod.plain(policy, prm)
+    lib.reset(14)
+    ref.reset(14)
+    assert not lib.agents[0].qp.L.dense and ref.agents[0].qp.L.dense
+    from cbf_marl.dynamics import step as zoh_step
+    from cbf_marl.policies.nominal import LQR
+
+    nom = LQR(prm)
+    nom.reset(sc.goals)
+    p, v, a = sc.starts.copy(), np.zeros((14, 2)), np.zeros((14, 2))
+    n_qp = 0
+    for k in range(60):
+        u0 = nom(p, v, a)
+        s = PublicState(p, v, a, k)
+        out, want = lib(s, u0), ref(s, u0)
+        np.testing.assert_allclose(out.u, want.u, atol=1e-6)
+        n_qp += int(np.count_nonzero(out.status == QP))
+        p, v = zoh_step(p, v, want.u, prm.dt)
+        a = want.u
+    assert n_qp > 0

@@ -1,0 +1,26 @@
+"""Paper-scale check of the sensing radius (``-m slow``): 1000 agents, PCCA, 100 steps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cbf_marl.montecarlo.trial import run_trial
+from cbf_marl.neighbors import RECOMMENDED_SENSING_RADIUS
+from cbf_marl.params import scaled_params
+from cbf_marl.scenarios import sample_trials
+
+#: docs/scale.md, "1000 agents": h_min over the first 100 steps of this trial (seed 0)
+DOCUMENTED_H_MIN = -1.0
+
+
+@pytest.mark.slow
+def test_pcca_1000_agents_with_the_recommended_radius():
+    params = scaled_params(1000)
+    (sc,) = sample_trials(1, seed=0, params=params, n_agents=1000)
+    r = run_trial(
+        "pcca", sc, params, max_steps=100, sensing_radius=RECOMMENDED_SENSING_RADIUS
+    )
+    assert r.steps == 100
+    assert np.all(np.isfinite(r.p)) and np.all(np.isfinite(r.u))
+    assert r.h_min >= DOCUMENTED_H_MIN
