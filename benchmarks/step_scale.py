@@ -2,8 +2,8 @@
 
 Whole control step = LQR nominal + every agent's filter (:func:`cbf_marl.bench.bench_step`),
 timed inside real closed-loop trials at the paper's density (arena scaled with N), from the
-crowded start. Both wall time and process CPU time are recorded: the machine may be shared, and
-CPU time is much less sensitive to that (it is what docs/scale.md plots).
+crowded start, in process CPU time: the machine may be shared, and CPU time is much less
+sensitive to that than wall time (``cbf-marl bench`` gives wall time).
 
 Usage (from the repository root)::
 
@@ -27,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from cbf_marl.bench import bench_step  # noqa: E402
 
 DEFAULT_CASES = (
-    "df:inf:5,10,20,50,100",
-    "centralized:inf:5,10,20,50,100",
-    "pcca:inf:5,10,20,50",
+    "df:inf:5,20,50,100",
+    "centralized:inf:5,20,50,100",
+    "pcca:inf:5,20,50",
     "df:10:5,20,50,100,200,500,1000",
     "centralized:10:5,20,50,100,200",
     "pcca:10:5,20,50,100,200,500,1000",
@@ -42,22 +42,19 @@ def steps_for(n: int, steps: int) -> int:
 
 
 def cpu_bench(policy: str, n: int, steps: int, radius: float) -> dict:
-    """bench_step twice over: wall time, and process CPU time (perf_counter swapped)."""
-    wall = bench_step(policy, n, steps, sensing_radius=radius)
+    """bench_step timed in process CPU time (perf_counter swapped for process_time)."""
     real = time.perf_counter
     time.perf_counter = time.process_time  # type: ignore[assignment]
     try:
-        cpu = bench_step(policy, n, steps, sensing_radius=radius)
+        r = bench_step(policy, n, steps, sensing_radius=radius)
     finally:
         time.perf_counter = real  # type: ignore[assignment]
     return {
-        **{k: wall[k] for k in ("policy", "n_agents", "steps", "arena_radius")},
+        **{k: r[k] for k in ("policy", "n_agents", "steps", "arena_radius")},
         "sensing_radius": None if math.isinf(radius) else radius,  # None: all pairs
-        "wall_median_s": wall["median_s"],
-        "wall_p99_s": wall["p99_s"],
-        "cpu_median_s": cpu["median_s"],
-        "cpu_p99_s": cpu["p99_s"],
-        "cpu_mean_s": cpu["mean_s"],
+        "cpu_median_s": r["median_s"],
+        "cpu_p99_s": r["p99_s"],
+        "cpu_mean_s": r["mean_s"],
     }
 
 
@@ -91,7 +88,7 @@ def plot(rows: list[dict], path: str) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", nargs="*", default=list(DEFAULT_CASES))
-    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--out", default="scale_steps.json")
     ap.add_argument("--plot", default=None)
     args = ap.parse_args()
@@ -103,8 +100,7 @@ def main() -> None:
             rows.append(r)
             print(
                 f"{pol:<12} N={n:>5} radius={rad:>4}  cpu median {r['cpu_median_s'] * 1e3:9.2f} ms"
-                f"  p99 {r['cpu_p99_s'] * 1e3:9.2f} ms   wall median "
-                f"{r['wall_median_s'] * 1e3:9.2f} ms  ({r['steps']} steps)",
+                f"  p99 {r['cpu_p99_s'] * 1e3:9.2f} ms  ({r['steps']} steps)",
                 flush=True,
             )
             Path(args.out).write_text(json.dumps(rows, indent=1))
