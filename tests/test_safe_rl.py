@@ -109,6 +109,21 @@ def test_cost_penalty_subtracts_w_times_the_cost():
         assert rewards[3.0][name] == pytest.approx(rewards[0.0][name] - 3.0 * infos[name]["cost"])
 
 
+def test_intervention_penalty_is_normalised_by_a_fixed_scale_not_the_residual_scale():
+    # the head-on pair: the shield brakes the nominal; the penalty is |du|^2 / 5^2 whatever the
+    # residual's action scale (3 here), so the LQR part's clipping is not amplified by 25/9
+    kw = dict(n_agents=2, scenario=_OVERLAP, reward_progress=0.0, reward_effort=0.0)
+    kw.update(reward_collision=0.0, reward_intervention=-1.0)
+    acts = {"agent_0": np.array([1, 0], np.float32), "agent_1": np.array([-1, 0], np.float32)}
+    spec = RLSpec(accel_scale=3.0, residual_q=5.0, residual_gate=0.3)
+    env = SharedPolicyEnv(shield="centralized", spec=spec, **kw)
+    env.reset(seed=0)
+    _, rew, _, _, infos = env.step(acts)
+    du = env.arena.a_prev[0] - infos["agent_0"]["filter_u_nominal"]  # shield and the env's clip
+    assert float(du @ du) > 1.0  # they did act
+    assert rew["agent_0"] == pytest.approx(-float(du @ du) / 25.0, rel=1e-6)
+
+
 def test_train_config_rejects_inconsistent_safe_rl_settings():
     with pytest.raises(ValueError, match="cost_limit"):
         TrainConfig(lagrangian=True)

@@ -21,8 +21,11 @@ shared-policy task, added to every agent i:
 | Term         | Weight kwarg (default)          | Value                                        |
 |--------------|---------------------------------|----------------------------------------------|
 | success      | ``reward_success`` (0.0)        | 1 on the step every agent has converged      |
-| intervention | ``reward_intervention`` (0.0)   | ``|u_i - u_0i|^2 / accel_scale^2``, how much |
-|              |                                 | the shield (and the env's clip) changed u_0i |
+| intervention | ``reward_intervention`` (0.0)   | ``|u_i - u_0i|^2 / INTERVENTION_SCALE^2``,   |
+|              |                                 | how much the shield (and the env's clip)     |
+|              |                                 | changed u_0i (fixed 5 m/s^2, not the action  |
+|              |                                 | scale: a residual's small scale would blow   |
+|              |                                 | up the shield's clipping of the LQR part)    |
 | proximity    | ``reward_proximity`` (0.0)      | ``max(0, 1 - gap_i / proximity_margin)``,    |
 |              |                                 | gap_i = min_j |xi_ij| - 2 r0 (at the new state)|
 | time         | ``reward_time`` (0.0)           | 1 on every step (a team clock: the episode,   |
@@ -69,6 +72,10 @@ from cbf_marl.shield import SafetyShield
 
 #: the training horizon: 400 steps = 20 s, ample for LQR-like agents to converge (~15 s)
 DEFAULT_MAX_CYCLES = 400
+
+#: normalisation of the intervention term (m/s^2): the plain policy's default action scale, fixed so
+#: that a residual with a small scale is not punished more for the shield clipping its LQR part
+INTERVENTION_SCALE = 5.0
 
 
 class SharedPolicyEnv(ParallelEnv):
@@ -213,7 +220,7 @@ class SharedPolicyEnv(ParallelEnv):
             or self.reward_cost
             or self.reward_time
         ):
-            du = (a.a_prev - u_nom) / self.spec.accel_scale  # a_prev: what was applied
+            du = (a.a_prev - u_nom) / INTERVENTION_SCALE  # a_prev: what was applied
             extra = self.reward_intervention * np.einsum("ij,ij->i", du, du)
             extra = extra + self.reward_overlap * np.maximum(-a.h_agents, 0.0)
             extra = extra + self.reward_cost * cost + self.reward_time
