@@ -21,6 +21,8 @@ from pathlib import Path
 from cbf_marl.montecarlo import TableConfig, run_tables
 from cbf_marl.params import scaled_params
 
+#: the page's hand-written notes start here; regenerating the page keeps them
+KEEP_MARKER = "<!-- hand-written below: kept when scripts/rl_front.py regenerates this page -->"
 GAINS = (0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
 FILTERS = ("pcca", "centralized")
 LABEL = {"pcca": "PCCA", "centralized": "Centralized"}
@@ -126,7 +128,11 @@ def main() -> int:
             )
     text = "\n".join(lines) + "\n"
     out = Path(args.out)
-    (out / "rl_front.md").write_text(text)
+    page = out / "rl_front.md"
+    old = page.read_text() if page.exists() else ""
+    if KEEP_MARKER in old:
+        text += "\n" + old[old.index(KEEP_MARKER) :]
+    page.write_text(text)
     (out / "rl_front.json").write_text(json.dumps(record, indent=1) + "\n")
     print(text)
     return 0
