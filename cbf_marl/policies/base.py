@@ -20,7 +20,7 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -121,15 +121,6 @@ class FilterResult:
         return cls(
             np.zeros((n, 2)), np.zeros(n, np.int8), np.zeros(n, bool), np.zeros(n), np.zeros(n)
         )
-
-    def info(self, i: int) -> dict[str, Any]:
-        """Diagnostics of agent i as a plain dict (for PettingZoo infos)."""
-        return {
-            "status": STATUS_NAMES[int(self.status[i])],
-            "infeasible": bool(self.infeasible[i]),
-            "violation": float(self.violation[i]),
-            "wall_slack": float(self.wall_slack[i]),
-        }
 
 
 def least_infeasible(
