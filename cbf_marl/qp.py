@@ -91,6 +91,26 @@ def _solve_daqp(H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray) -> 
     return Solution(None, f"failed: daqp exitflag {exitflag}", int(info.get("iterations", -1)))
 
 
+def solve_daqp_warm(
+    H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray, sense: NDArray[np.int32]
+) -> tuple[FloatArray | None, FloatArray | None]:
+    """Native DAQP with its own warm start: ``sense`` 3 marks a row of the start working set
+    (active at its lower bound), 0 a free one; any start set gives the same optimum. Returns
+    (x, the rows' multipliers: non-zero on the active rows), or (None, None) when DAQP finds
+    no optimum (infeasible or failed)."""
+    m = lb.shape[0]
+    ub = _UB.get(m)
+    if ub is None:
+        ub = _UB[m] = np.full(m, _INF)
+    try:
+        x, _fval, exitflag, info = daqp.solve(H, f, A, ub, lb, sense)
+    except Exception:  # noqa: BLE001 - backend errors must not leak
+        return None, None
+    if exitflag != 1:
+        return None, None
+    return x, info["lam"]
+
+
 #: extra settings per qpsolvers backend: high accuracy, as these are used as references
 _QPSOLVERS_SETTINGS: dict[str, dict[str, Any]] = {
     "clarabel": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},

@@ -26,7 +26,16 @@ import math
 import numpy as np
 
 from cbf_marl.params import ArenaParams
-from cbf_marl.policies.base import BRAKE, FloatArray, LocalAgent, LocalObservation
+from cbf_marl.policies.base import (
+    BRAKE,
+    FloatArray,
+    IntArray,
+    LocalAgent,
+    LocalObservation,
+    PublicState,
+)
+from cbf_marl.policies.hostrows import HostRows
+from cbf_marl.policies.hosts import HostAnswers
 from cbf_marl.policies.joint import JointAgent, JointHostFilter, JointLayout
 
 
@@ -64,6 +73,23 @@ class CCS2(JointHostFilter):
     ):
         super().__init__(params, solver, sensing_radius)
         self.others_wall = bool(others_wall)
+
+    def joint_ok(self) -> bool:
+        return True
+
+    def host_centres(
+        self, state: PublicState, R: HostRows, own: IntArray, u0e: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """CCS2Agent.act for every host at once: zref = 0, c = 2 u_0i, cw = u_0i at (i, i)."""
+        return np.zeros_like(u0e), 2.0 * u0e, u0e
+
+    def host_controls(
+        self, state: PublicState, R: HostRows, own: IntArray, u0e: FloatArray, ans: HostAnswers
+    ) -> FloatArray:
+        u = ans.z[own] + u0e[own]
+        brake = ans.status == BRAKE
+        u[brake] = -self.params.lambda1 * state.v[brake]
+        return u
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
         return CCS2Agent(i, n_agents, self.params, self.solver, self.layout(i, n_agents))

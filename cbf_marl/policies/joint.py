@@ -20,18 +20,25 @@ from cbf_marl.barriers import (
     difference_matrix,
     pair_index,
     pair_terms,
+    wall_terms,
 )
+from cbf_marl.neighbors import neighbour_lists
 from cbf_marl.policies.base import (
     BRAKE,
     LEAST_INFEASIBLE,
     NOMINAL,
     QP,
     DecentralizedFilter,
+    FilterResult,
     FloatArray,
+    IntArray,
     LocalAgent,
     LocalObservation,
+    PublicState,
     least_infeasible,
 )
+from cbf_marl.policies.hostrows import HostRows, host_layout, host_values
+from cbf_marl.policies.hosts import MAX_FLAT_ROWS, HostAnswers, HostWarm, solve_hosts
 from cbf_marl.policies.rows import JointRows, solve_rows
 from cbf_marl.qp import get_backend
 
@@ -256,13 +263,85 @@ class JointAgent(LocalAgent):
 
 
 class JointHostFilter(DecentralizedFilter):
-    """Common part of CCS2 and PCCA: the shared joint layout of the hosts' QPs."""
+    """Common part of CCS2 and PCCA: the shared joint layout of the hosts' QPs, and every
+    host's QP solved together (:mod:`cbf_marl.policies.hosts`) where the per-host loop would
+    take the row path (:func:`solve_rows`: a finite sensing radius, or N above the dense size).
+
+    Information structure of the joint path: ``__call__`` puts u_nom[h] at host h's own entry
+    (h, h) of an entry array and hands the subclass nothing else of u_nom (``u0e``: zero at
+    every other entry); host h's problem is the slice of its own entries, and every row of
+    :class:`~cbf_marl.policies.hosts.HostRows` refers to one host's entries only.
+    """
 
     others_wall: bool = True
 
     def reset(self, n_agents: int) -> None:
         self._shared_layout: JointLayout | None = None
+        self._warm = HostWarm()
+        self._joint: bool | None = None
+        self._layout_all: HostRows | None = None
         super().reset(n_agents)
+
+    def joint_ok(self) -> bool:
+        """Whether this filter's options allow the joint path (subclasses)."""
+        return False
+
+    def _joint_neighbours(self, state: PublicState) -> tuple[bool, list | None]:
+        """(use the joint path?, neighbour lists or None for everyone). Decided at a trial's
+        first sample and kept (the hosts' memory lives in one place or the other)."""
+        if self.sensing is not None or not self.joint_ok() or not self.agents:
+            return False, None
+        n = state.n_agents
+        nbrs = neighbour_lists(state.p, self.sensing_radius) if self.local else None
+        if self._joint is None:
+            if nbrs is None:
+                a0 = self.agents[0]  # plain_loop forces dense layouts
+                dense = isinstance(a0, JointAgent) and a0.qp.L.dense
+                self._joint = not dense and n * n * (n - 1) // 2 <= MAX_FLAT_ROWS
+            else:
+                self._joint = sum(nb.size * (nb.size - 1) // 2 for nb in nbrs) <= MAX_FLAT_ROWS
+        return self._joint, nbrs
+
+    def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
+        use, nbrs = self._joint_neighbours(state)
+        if not use:
+            return super().__call__(state, u_nom)
+        u_nom = self._check(state, u_nom)
+        prm = self.params
+        wall = wall_terms(state.p, state.v, prm.wall_radius, prm.l0, prm.l1)
+        obst = self.obstacle_terms(state)
+        M = 0 if obst is None else obst.a.shape[1]
+        L = self._layout_all if nbrs is None else None
+        if L is None or L.agent_kind.max(initial=0) != M:  # the layout changes with a radius
+            L = host_layout(state.n_agents, nbrs, self.others_wall, M, prm.wall_weight)
+            if nbrs is None:
+                self._layout_all = L
+        R = host_values(L, state.p, state.v, wall, obst, prm.r_sq, prm.l0, prm.l1, nbrs is None)
+        own = R.own_entries()
+        u0e = np.zeros((R.ent_agent.size, 2))
+        u0e[own] = u_nom  # host h's own nominal u_0h at its entry (h, h): nothing else of u_nom
+        zref, c, cw = self.host_centres(state, R, own, u0e)
+        ans = solve_hosts(R, zref, c, cw, self.solver, self._warm)
+        res = FilterResult.empty(state.n_agents)
+        res.u[:] = self.host_controls(state, R, own, u0e, ans)
+        res.status[:] = ans.status
+        res.infeasible[:] = ans.infeasible | (ans.status == BRAKE)
+        res.violation[:] = ans.violation
+        res.wall_slack[:] = np.where(ans.status == BRAKE, 0.0, ans.slack[own])
+        return res
+
+    def host_centres(
+        self, state: PublicState, R: HostRows, own: IntArray, u0e: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(zref, c, cw) per entry (E, 2) of every host's QP, host h's from its own memory,
+        the public state and u0e at its own entry only (subclasses with ``joint_ok``)."""
+        raise NotImplementedError
+
+    def host_controls(
+        self, state: PublicState, R: HostRows, own: IntArray, u0e: FloatArray, ans: HostAnswers
+    ) -> FloatArray:
+        """Every host's applied control (N, 2) from its answer (and its memory's update)."""
+        raise NotImplementedError
 
     def layout(self, i: int, n_agents: int) -> JointLayout:
         """Joint-QP layout for agent i's copy of everyone's controls.

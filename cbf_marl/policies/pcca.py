@@ -40,9 +40,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numpy.typing import NDArray
 
 from cbf_marl.params import ArenaParams
-from cbf_marl.policies.base import BRAKE, FloatArray, LocalAgent, LocalObservation
+from cbf_marl.policies.base import (
+    BRAKE,
+    FloatArray,
+    IntArray,
+    LocalAgent,
+    LocalObservation,
+    PublicState,
+)
+from cbf_marl.policies.hostrows import HostRows
+from cbf_marl.policies.hosts import HostAnswers
 from cbf_marl.policies.joint import JointAgent, JointHostFilter, JointLayout
 
 
@@ -72,10 +82,15 @@ class PCCAAgent(JointAgent):
         self.k = 0  # samples seen
         self.lambda1 = params.lambda1
 
+    #: the filter's memory of every host when it solves them together (PCCA.host_centres)
+    bank: HostBank | None = None
+
     def prediction(self, j: int) -> tuple[FloatArray, FloatArray]:
         """What this host believes of agent j after its last solve: its copy u*_ij and the
         correction w_hat_j (eq. hatwj); u*_ij + w_hat_j is the acceleration it predicts j applies
         (read it from ``run_trial(..., on_step=...)``, ``info.filter.agents[i]``)."""
+        if self.bank is not None:
+            return self.bank.prediction(self.i, j)
         return self.u_star[j].copy(), self.w_hat[j].copy()
 
     def act(self, obs: LocalObservation) -> tuple[FloatArray, int, bool, float, float]:
@@ -109,6 +124,53 @@ class PCCAAgent(JointAgent):
             return self.u_star[i].copy(), status, True, viol, 0.0
         self.u_star[:] = z
         return z[i].copy(), status, infeasible, viol, float(slack[i])
+
+
+class HostBank:
+    """Every PCCA host's memory when the filter solves all hosts together: u*_ij and w_hat_j
+    (eq. hatwj) at the entries (i, j) of the last sample, keyed i N + j (sorted). Outside its
+    entries host i's copy is its cost centre, u*_ij = 0 (as ``PCCAAgent``'s dense arrays), and
+    a host that braked holds u*_i. = -lambda1 v (every j)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.k = 0
+        empty = np.zeros((0, 2))
+        self.keys, self.u_star, self.w_hat = np.zeros(0, dtype=np.int64), empty, empty
+        self.brake: dict[int, FloatArray] = {}
+        self.a_meas = np.zeros((n, 2))
+        self.before: tuple[NDArray[np.int64], FloatArray, dict[int, FloatArray]] = (
+            self.keys, empty, {}
+        )
+
+    @staticmethod
+    def lookup(
+        keys: NDArray[np.int64],
+        held: NDArray[np.int64],
+        values: FloatArray,
+        brake: dict[int, FloatArray],
+        n: int,
+    ) -> FloatArray:
+        """Values at ``keys`` (i N + j) from the sorted ``held`` ones; 0 elsewhere, a braked
+        host's row everywhere."""
+        out = np.zeros((keys.size, 2))
+        if held.size:
+            idx = np.minimum(np.searchsorted(held, keys), held.size - 1)
+            hit = held[idx] == keys
+            out[hit] = values[idx[hit]]
+        for h, row in brake.items():
+            sel = keys // n == h
+            out[sel] = row[keys[sel] % n]
+        return out
+
+    def prediction(self, i: int, j: int) -> tuple[FloatArray, FloatArray]:
+        key = np.array([i * self.n + j], dtype=np.int64)
+        u = self.lookup(key, self.keys, self.u_star, self.brake, self.n)[0]
+        w = self.lookup(key, self.keys, self.w_hat, {}, self.n)[0]
+        if not np.isin(key, self.keys)[0] and self.k > 1 and i != j:  # not a neighbour of i:
+            held, before, brake = self.before  # w_hat_j = a_j - u*_ij(k-1), one sample late
+            w = self.a_meas[j] - self.lookup(key, held, before, brake, self.n)[0]
+        return u, w
 
 
 class PCCA(JointHostFilter):
@@ -146,6 +208,54 @@ class PCCA(JointHostFilter):
         self.lowpass_tau = tau
         self.lowpass_init = lowpass_init
         self.others_wall = bool(others_wall)
+
+    def joint_ok(self) -> bool:
+        # the joint path keeps each host's memory at its entries only: the low-pass filter's
+        # state outside them needs every (i, j), so with a radius it keeps the per-host loop
+        return self.accel_source == "measured" and (self.lowpass_tau is None or not self.local)
+
+    def reset(self, n_agents: int) -> None:
+        super().reset(n_agents)
+        self._bank = HostBank(n_agents)
+
+    def host_centres(
+        self, state: PublicState, R: HostRows, own: IntArray, u0e: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """PCCAAgent.act for every host at once: zref = u_0i at (i, i), 0 elsewhere; c = cw =
+        w_hat (eq. hatwj, one sample late; the same floats as the per-host loop)."""
+        B, tau = self._bank, self.lowpass_tau
+        if B.k == 0:  # the agents answer prediction() from the filter's memory now
+            for a in self.agents:
+                if isinstance(a, PCCAAgent):
+                    a.bank = B
+        keys = R.ent_host.astype(np.int64) * B.n + R.ent_agent
+        a_meas = state.a_prev  # the paper assumes the others' accelerations are measured
+        if B.k == 0:
+            w = np.zeros((keys.size, 2))
+        else:
+            e = a_meas[R.ent_agent] - B.lookup(keys, B.keys, B.u_star, B.brake, B.n)
+            alpha = None if tau is None else 1.0 - math.exp(-self.params.dt / tau)  # as PCCAAgent
+            if alpha is None or (B.k == 1 and self.lowpass_init == "first"):
+                w = e
+            else:  # all pairs: every (i, j) is an entry at every sample
+                w = B.lookup(keys, B.keys, B.w_hat, {}, B.n)
+                w += alpha * (e - w)
+            w[own] = 0.0
+        B.k += 1
+        B.before = (B.keys, B.u_star, B.brake)
+        B.keys, B.w_hat, B.a_meas = keys, w, np.array(a_meas, dtype=float)
+        return u0e, w, w
+
+    def host_controls(
+        self, state: PublicState, R: HostRows, own: IntArray, u0e: FloatArray, ans: HostAnswers
+    ) -> FloatArray:
+        B = self._bank
+        B.u_star, B.brake = ans.z, {}
+        u = ans.z[own].copy()
+        for h in np.flatnonzero(ans.status == BRAKE).tolist():
+            B.brake[h] = -self.params.lambda1 * state.v
+            u[h] = B.brake[h][h]
+        return u
 
     def make_agent(self, i: int, n_agents: int) -> LocalAgent:
         return PCCAAgent(
