@@ -270,7 +270,7 @@ class JointHostFilter(DecentralizedFilter):
     Information structure of the joint path: ``__call__`` puts u_nom[h] at host h's own entry
     (h, h) of an entry array and hands the subclass nothing else of u_nom (``u0e``: zero at
     every other entry); host h's problem is the slice of its own entries, and every row of
-    :class:`~cbf_marl.policies.hosts.HostRows` refers to one host's entries only.
+    :class:`~cbf_marl.policies.hostrows.HostRows` refers to one host's entries only.
     """
 
     others_wall: bool = True
