@@ -52,6 +52,21 @@ def test_animate_writes_a_gif(tiny_run, tmp_path, capsys):
     assert "margin" in capsys.readouterr().out
 
 
+def test_animate_vs_draws_two_nominals_on_the_same_trial(tmp_path, capsys):
+    from PIL import Image
+
+    gif = tmp_path / "vs.gif"
+    rc = main(["animate", "--policy", "pcca", "--trial", "0", "--horizon", "1", "--stride",
+               "10", "--nominal", "lqr", "--vs", "lqr", "--param", "lqr_q=2", "--out", str(gif)])
+    assert rc == 0
+    with Image.open(gif) as im:
+        assert im.size[0] == 2 * im.size[1]
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 2 and all("nominal lqr" in line for line in out)
+    assert main(["animate", "--param", "lqr_q=x", "--out", str(tmp_path / "x.gif")]) == 2
+    assert "lqr_q" in capsys.readouterr().err
+
+
 def test_animate_bad_policy(capsys):
     assert main(["animate", "--policy", "warp"]) == 2
     assert "unknown policy" in capsys.readouterr().err

@@ -17,7 +17,12 @@ from PIL import Image  # noqa: E402
 from cbf_marl.cli import main  # noqa: E402
 from cbf_marl.envs import rendering  # noqa: E402
 from cbf_marl.envs.arena import ArenaEnv  # noqa: E402
-from cbf_marl.envs.rendering import agent_color, draw_arena, save_animation  # noqa: E402
+from cbf_marl.envs.rendering import (  # noqa: E402
+    agent_color,
+    draw_arena,
+    save_animation,
+    save_panels_animation,
+)
 from cbf_marl.params import ArenaParams  # noqa: E402
 
 
@@ -88,6 +93,22 @@ def test_save_animation_gif(tmp_path):
     assert out.read_bytes()[:4] == b"GIF8"
     with Image.open(out) as im:
         assert im.n_frames == 3  # steps 0, 3, 6
+
+
+def test_panels_animation_side_by_side_and_the_shorter_run_holds(tmp_path):
+    params = ArenaParams()
+    long = np.linspace(0, 1, 7)[:, None, None] * np.ones((1, 3, 2)) + np.arange(3)[None, :, None]
+    short = long[:4]
+    out = save_panels_animation([("A", long), ("B", short)], long[-1], None, params,
+                                tmp_path / "p.gif", fps=10, stride=3)
+    with Image.open(out) as im:
+        assert im.n_frames == 3  # the longer run's steps 0, 3, 6
+        assert im.size[0] == 2 * im.size[1]  # two square panels
+    with pytest.raises(ValueError, match="panels"):
+        save_panels_animation([], long[-1], None, params, tmp_path / "q.gif")
+    with pytest.raises(ValueError, match="trajectory"):
+        save_panels_animation([("A", long), ("B", long[0])], long[-1], None, params,
+                              tmp_path / "q.gif")
 
 
 def test_save_animation_errors(tmp_path, monkeypatch):

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from cbf_marl.montecarlo.report import load_scenario, load_tables_json
 from cbf_marl.montecarlo.trial import run_trial
-from cbf_marl.params import scaled_params
+from cbf_marl.params import ArenaParams, parse_param_overrides, scaled_params
 from cbf_marl.policies import make_policy
 from cbf_marl.policies.spec import canonical_row, row_label
 from cbf_marl.scenarios import sample_trials
@@ -36,6 +36,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--from", dest="from_dir", default="results",
                    help="table run holding the Table II margins (default results)")
     p.add_argument("--nominal", default="lqr", help="nominal controller: lqr or rl:PATH")
+    p.add_argument("--vs", default=None, metavar="NOMINAL",
+                   help="a second nominal (lqr or rl:PATH) on the same trial under the same "
+                   "policy, drawn in a panel to the right (e.g. --nominal rl:shipped --vs lqr)")
+    p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
+                   help="override an ArenaParams field as in `cbf-marl table --param`, e.g. "
+                   "lqr_q=2 (the LQR's gain); repeatable")
     p.add_argument("--out", default=None, help="output .gif (default POLICY_trialK.gif)")
     p.add_argument("--stride", type=int, default=4, help="draw every k-th step (default 4)")
     p.add_argument("--fps", type=int, default=20, help="frames per second (default 20)")
@@ -63,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     import matplotlib  # optional heavy dependency, only for drawing
 
     matplotlib.use("Agg")
-    from cbf_marl.envs.rendering import save_animation  # matplotlib, after choosing Agg
+    from cbf_marl.envs.rendering import save_panels_animation  # matplotlib, after Agg
 
     make_policy(args.policy)  # unknown names, centralized in a mix: ValueError
     sc = None
@@ -85,6 +91,11 @@ def run(args: argparse.Namespace) -> int:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
+    overrides = parse_param_overrides(args.param, forbidden=("n_agents", "barrier_margin"))
+    try:
+        params = replace(params, **overrides)
+    except ValueError as exc:
+        raise ValueError(f"--param: {exc}") from None
     margin = 0.0
     if args.table == 2:
         seed = None if sc is not None else args.seed  # a scenario file is not of the seed
@@ -96,14 +107,29 @@ def run(args: argparse.Namespace) -> int:
     else:
         what = f"scenario {args.scenario} (table {args.table}, margin {margin:.4g})"
         default_out = f"{args.policy}_{Path(args.scenario).stem}.gif"
-    res = run_trial(args.policy, sc, replace(params, barrier_margin=margin),
-                    nominal=args.nominal, record=True)
+    nominals = [args.nominal] + ([args.vs] if args.vs is not None else [])
+    runs = [run_trial(args.policy, sc, replace(params, barrier_margin=margin), nominal=nom,
+                      record=True) for nom in nominals]
     out = args.out or default_out.replace(":", "-").replace(",", "+")
-    path = save_animation(res.trajectory()[0], sc.goals, sc.starts, params, out, fps=args.fps,
-                          stride=args.stride, policy=row_label(args.policy),
-                          obstacles=sc.obstacles)
-    conv = (f"converged at t = {res.converge_time:.2f} s" if res.converged
-            else f"not converged within {params.horizon:g} s")
-    print(f"wrote {path}: {args.policy}, {what}; {conv}; h_min = {res.h_min:.3f}, "
-          f"infeasible = {res.infeasible}")
+    label = row_label(args.policy)
+    if args.vs is None:
+        panels = [(label, runs[0].trajectory()[0])]
+    else:
+        panels = [(f"{label}, {nominal_label(nom, params)}", res.trajectory()[0])
+                  for nom, res in zip(nominals, runs, strict=True)]
+    path = save_panels_animation(panels, sc.goals, sc.starts, params, out, fps=args.fps,
+                                 stride=args.stride, obstacles=sc.obstacles)
+    for nom, res in zip(nominals, runs, strict=True):
+        conv = (f"converged at t = {res.converge_time:.2f} s" if res.converged
+                else f"not converged within {params.horizon:g} s")
+        print(f"wrote {path}: {args.policy} with nominal {nom}, {what}; {conv}; "
+              f"h_min = {res.h_min:.3f}, infeasible = {res.infeasible}")
     return 0
+
+
+def nominal_label(nominal: str, params: ArenaParams) -> str:
+    """A panel's name for a nominal: ``LQR q=0.2`` (the gain of ``params``), ``RL NAME``."""
+    if nominal == "lqr":
+        return f"LQR q={params.lqr_q:g}"
+    path = Path(nominal.removeprefix("rl:"))
+    return "RL " + (path.parent.name if path.name == "model.zip" else path.name)

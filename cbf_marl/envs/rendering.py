@@ -6,6 +6,7 @@ Only imported by render paths and figure code, so ``import cbf_marl`` does not l
 from __future__ import annotations
 
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,13 @@ from cbf_marl.params import ArenaParams
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["ArenaRenderer", "agent_color", "draw_arena", "save_animation"]
+__all__ = [
+    "ArenaRenderer",
+    "agent_color",
+    "draw_arena",
+    "save_animation",
+    "save_panels_animation",
+]
 
 _FIGSIZE = (5.0, 5.0)
 _DPI = 100
@@ -279,11 +286,37 @@ def save_animation(
     Returns:
         The path written.
     """
+    return save_panels_animation(
+        [(policy, trajectory)], goals, starts, params, path, fps, stride, show_future,
+        obstacles, dpi,
+    )
+
+
+def save_panels_animation(
+    panels: Sequence[tuple[str | None, ArrayLike]],
+    goals: ArrayLike,
+    starts: ArrayLike | None,
+    params: ArenaParams,
+    path: str | Path,
+    fps: int = 20,
+    stride: int = 1,
+    show_future: bool = True,
+    obstacles: ArrayLike | None = None,
+    dpi: int = _DPI,
+) -> Path:
+    """:func:`save_animation` of several runs of the same scenario side by side, one panel per
+    ``(label, trajectory)`` (e.g. a learned nominal next to the LQR on the same trial). The
+    panels share the clock; a run that ends earlier (it converged) holds its last frame, its
+    title saying when it stopped. Arguments as :func:`save_animation`'s (``starts=None``: the
+    first panel's ``trajectory[0]``)."""
     from matplotlib.animation import FFMpegWriter, PillowWriter  # only when saving a video
 
-    traj = np.asarray(trajectory, dtype=float)
-    if traj.ndim != 3 or traj.shape[2] != 2 or traj.shape[0] < 1:
-        raise ValueError(f"trajectory must have shape (T, N, 2) with T >= 1, got {traj.shape}")
+    if not panels:
+        raise ValueError("panels must hold at least one (label, trajectory)")
+    trajs = [np.asarray(t, dtype=float) for _, t in panels]
+    for traj in trajs:
+        if traj.ndim != 3 or traj.shape[2] != 2 or traj.shape[0] < 1:
+            raise ValueError(f"trajectory must have shape (T, N, 2) with T >= 1, got {traj.shape}")
     if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
         raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
     if not (isinstance(fps, (int, float)) and fps > 0):
@@ -301,28 +334,33 @@ def save_animation(
         writer = FFMpegWriter(fps=fps)
     else:
         raise ValueError(f"path must end in .gif or .mp4, got {str(path)!r}")
-    starts = traj[0] if starts is None else starts
-    T = traj.shape[0]
+    starts = trajs[0][0] if starts is None else starts
+    T = max(traj.shape[0] for traj in trajs)
     frames = list(range(0, T, stride))
     if frames[-1] != T - 1:
         frames.append(T - 1)
     fig, _canvas = _new_agg_figure()
-    ax = fig.add_subplot(111)
+    fig.set_size_inches(_FIGSIZE[0] * len(trajs), _FIGSIZE[1])
+    axes = [fig.add_subplot(1, len(trajs), j + 1) for j in range(len(trajs))]
     path.parent.mkdir(parents=True, exist_ok=True)
     speed = stride * params.dt * fps
-    label = f"{policy}: " if policy else ""
     with writer.saving(fig, str(path), dpi=dpi):
         for k in frames:
-            draw_arena(
-                ax,
-                params,
-                traj[k],
-                goals,
-                starts,
-                trails=traj[: k + 1],
-                future=traj[k:] if show_future else None,
-                title=f"{label}t = {k * params.dt:.2f} s (playback {speed:g}x)",
-                obstacles=obstacles,
-            )
+            for ax, (policy, _), traj in zip(axes, panels, trajs, strict=True):
+                kk = min(k, traj.shape[0] - 1)  # a finished run holds its last frame
+                label = f"{policy}: " if policy else ""
+                when = (f"stopped at t = {kk * params.dt:.2f} s" if kk < k
+                        else f"t = {kk * params.dt:.2f} s (playback {speed:g}x)")
+                draw_arena(
+                    ax,
+                    params,
+                    traj[kk],
+                    goals,
+                    starts,
+                    trails=traj[: kk + 1],
+                    future=traj[kk:] if show_future else None,
+                    title=label + when,
+                    obstacles=obstacles,
+                )
             writer.grab_frame()
     return path
