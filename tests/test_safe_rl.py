@@ -124,6 +124,22 @@ def test_intervention_penalty_is_normalised_by_a_fixed_scale_not_the_residual_sc
     assert rew["agent_0"] == pytest.approx(-float(du @ du) / 25.0, rel=1e-6)
 
 
+def test_a_shield_list_cycles_the_filters_over_episodes():
+    env = SharedPolicyEnv(shield="pcca,centralized", n_agents=2, max_cycles=3)
+    seen = []
+    for seed in (0, None, None, 1, None):
+        env.reset(seed=seed)
+        seen.append(env.shield.filter.name)
+        acts = {a: np.zeros(2, np.float32) for a in env.agents}
+        _, _, _, _, infos = env.step(acts)
+        assert env.arena.a_prev.shape == (2, 2)
+    # seed 0 starts at the first, then alternates; seed 1 starts at the second
+    assert seen == ["pcca", "centralized", "pcca", "centralized", "pcca"]
+    assert TrainConfig(shield="pcca,centralized").shields_evaluated == ("pcca", "centralized")
+    with pytest.raises(ValueError, match="unknown shield"):
+        TrainConfig(shield="pcca,warp")
+
+
 def test_train_config_rejects_inconsistent_safe_rl_settings():
     with pytest.raises(ValueError, match="cost_limit"):
         TrainConfig(lagrangian=True)

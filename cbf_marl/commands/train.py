@@ -25,8 +25,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--shield",
         default="centralized",
-        choices=_SHIELDS,
-        help="safety filter in the training loop (default centralized)",
+        type=_shield_list,
+        metavar="{" + ",".join(_SHIELDS) + "}",
+        help="safety filter in the training loop (default centralized); a comma list, e.g. "
+        "pcca,centralized, cycles the filters over episodes (arena k starts at the k-th)",
     )
     p.add_argument(
         "--timesteps",
@@ -119,6 +121,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _shield_list(text: str) -> str:
+    names = [s.strip() for s in text.split(",")]
+    bad = [s for s in names if s not in _SHIELDS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown shield {bad[0] if bad else text!r}; choose from {', '.join(_SHIELDS)}"
+        )
+    return ",".join(names)
+
+
 def _rewards(items: list[str]) -> dict[str, float]:
     out: dict[str, float] = {}
     for item in items:
@@ -171,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
         eval_shields=eval_shields,
         max_accel=args.max_accel,
     )
-    out = args.out or f"runs/rl_{args.shield}_s{args.seed}"
+    out = args.out or f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
     res = train(config, out, progress=not args.no_progress)
     rec = res.record
     print(f"wrote {res.model_path} ({rec['timesteps_done']} timesteps, {rec['wall_seconds']} s)")

@@ -82,7 +82,9 @@ class SharedPolicyEnv(ParallelEnv):
     """The shielded arena with the shared policy's observations and actions (module docstring).
 
     Args:
-        shield: a policy registry key (``"centralized"``, ``"pcca"``, ...) or ``"none"``.
+        shield: a policy registry key (``"centralized"``, ``"pcca"``, ...) or ``"none"``; a
+            comma list (``"pcca,centralized"``) cycles through them, one per episode, starting
+            at ``seed % len`` on a seeded reset (so arena k of a vector env starts at shield k).
         spec: the observation/action interface (:class:`RLSpec`).
         params: arena parameters (paper defaults); ``n_agents`` overrides its agent count.
         n_agents: number of agents.
@@ -168,8 +170,15 @@ class SharedPolicyEnv(ParallelEnv):
         self.reward_overlap = float(reward_overlap)
         self.reward_cost = float(reward_cost)  # written by LagrangianCallback every rollout
         self.reward_time = float(reward_time)
-        self.shield_name = shield
-        self.shield = SafetyShield(self.arena, shield, **(policy_options or {}))
+        # a comma list cycles the shields over episodes (arena k of a vector env starts at k)
+        self.shield_names = tuple(name.strip() for name in shield.split(","))
+        self.shields = [
+            SafetyShield(self.arena, name, **dict(policy_options or {}))
+            for name in self.shield_names
+        ]
+        self.shield = self.shields[0]
+        self.shield_name = self.shield_names[0]
+        self._episode = 0
         self.params = self.arena.params
         self.render_mode = render_mode
         self.possible_agents = list(self.arena.possible_agents)
@@ -199,6 +208,11 @@ class SharedPolicyEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, NDArray[np.float32]], dict[str, dict[str, Any]]]:
+        if seed is not None:
+            self._episode = seed
+        k = self._episode % len(self.shields)
+        self.shield, self.shield_name = self.shields[k], self.shield_names[k]
+        self._episode += 1
         _, infos = self.shield.reset(seed=seed, options=options)
         self.agents = list(self.arena.agents)
         return self._obs_dict(), infos if self.reset_infos else {a: {} for a in self.agents}

@@ -94,7 +94,8 @@ class TrainConfig:
 
     Attributes:
         algo: key of :data:`ALGOS`.
-        shield: the CBF filter in the loop (:data:`SHIELDS`), ``"none"`` for no filter.
+        shield: the CBF filter in the loop (:data:`SHIELDS`), ``"none"`` for no filter; a
+            comma list (``"pcca,centralized"``) cycles the filters over episodes.
         timesteps: SB3 timesteps (agent-steps).
         n_agents: agents per arena.
         seed: seeds torch, numpy and the arenas (arena k gets ``seed + k``).
@@ -137,8 +138,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; known: {', '.join(ALGOS)}")
-        if self.shield not in SHIELDS:
-            raise ValueError(f"unknown shield {self.shield!r}; known: {', '.join(SHIELDS)}")
+        for s in self.shield.split(","):
+            if s.strip() not in SHIELDS:
+                raise ValueError(f"unknown shield {s!r}; known: {', '.join(SHIELDS)}")
         for name in ("timesteps", "n_agents", "n_envs", "max_cycles", "torch_threads"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -175,7 +177,7 @@ class TrainConfig:
 
     @property
     def shields_evaluated(self) -> tuple[str, ...]:
-        return self.eval_shields or (self.shield,)
+        return self.eval_shields or tuple(s.strip() for s in self.shield.split(","))
 
     def command(self, out: str | Path) -> str:
         """The ``cbf-marl train`` command line of this configuration."""
