@@ -174,7 +174,8 @@ def _curve(out):
 @pytest.mark.parametrize(
     "method",
     [
-        ["--shield", "pcca", "--residual", "--residual-q", "5"],
+        ["--shield", "pcca,centralized", "--residual", "--residual-q", "5",
+         "--checkpoint-every", "1280"],
         ["--shield", "none", "--cost-penalty", "2"],
         ["--shield", "none", "--lagrangian", "--cost-limit", "0", "--lagrange-lr", "0.5"],
     ],
@@ -208,6 +209,13 @@ def test_each_method_trains_end_to_end(method, tmp_path):
         assert all(float(r["cost_weight"]) == -2.0 for r in rows)
     if "--residual" in method:
         assert cfg["spec"]["residual_q"] == 5.0
+        assert cfg["shield"] == "pcca,centralized"
+        assert set(cfg["eval"]) == {"none", "centralized"}
+        ckpts = sorted((out / "checkpoints").glob("model_*_steps.zip"))
+        assert [c.name for c in ckpts] == ["model_1280_steps.zip", "model_2560_steps.zip"]
+        u = RLNominal(ckpts[0], ArenaParams())
+        u.reset(np.zeros((5, 2)))
+        assert np.isfinite(u(np.ones((5, 2)), np.zeros((5, 2)))).all()
         nom = RLNominal(out / "model.zip", ArenaParams())
         rng = np.random.default_rng(2)
         p, v, g = rng.uniform(-8, 8, (5, 2)), rng.normal(0, 1, (5, 2)), rng.uniform(-8, 8, (5, 2))

@@ -118,6 +118,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--log-std-init", type=float, default=None, help="initial log std of the Gaussian policy"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--checkpoint-every", type=int, default=0, metavar="N",
+        help="also save the model every N timesteps as DIR/checkpoints/model_T_steps.zip "
+        "(default 0: never)",
+    )
     p.set_defaults(func=run)
 
 
@@ -182,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
         lagrange_lr=args.lagrange_lr,
         eval_shields=eval_shields,
         max_accel=args.max_accel,
+        checkpoint_every=args.checkpoint_every,
     )
     out = args.out or f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
     res = train(config, out, progress=not args.no_progress)

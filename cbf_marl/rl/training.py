@@ -40,7 +40,7 @@ import pettingzoo
 import stable_baselines3
 import supersuit
 import torch
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 import cbf_marl
@@ -114,6 +114,9 @@ class TrainConfig:
         eval_shields: the filters of the final evaluation (default: the training shield).
         max_accel: the env's per-component action bound (None: the env's default, 10 m/s^2;
             1e6 is the Monte Carlo's ``ArenaParams.max_accel``, unbounded in effect).
+        checkpoint_every: also save the model every this many timesteps (rounded down to
+            whole vector steps) as ``checkpoints/model_T_steps.zip`` (0: never); each is a
+            usable ``rl:`` model. Training is the same with or without them.
     """
 
     algo: str = "ppo"
@@ -134,6 +137,7 @@ class TrainConfig:
     lagrange_lr: float = 0.01
     eval_shields: tuple[str, ...] = ()
     max_accel: float | None = None
+    checkpoint_every: int = 0
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -145,6 +149,9 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        ce = self.checkpoint_every
+        if isinstance(ce, bool) or not isinstance(ce, int) or ce < 0:
+            raise ValueError(f"checkpoint_every must be an integer >= 0, got {ce!r}")
         if isinstance(self.eval_trials, bool) or self.eval_trials < 0:
             raise ValueError(f"eval_trials must be >= 0, got {self.eval_trials!r}")
         unknown = sorted(set(self.rewards) - set(DEFAULT_REWARDS))
@@ -200,6 +207,8 @@ class TrainConfig:
             parts.append(f"--max-accel {self.max_accel:g}")
         if self.eval_shields:
             parts.append(f"--eval-shield {','.join(self.eval_shields)}")
+        if self.checkpoint_every:
+            parts.append(f"--checkpoint-every {self.checkpoint_every}")
         sp = self.spec
         if sp.residual_q is not None:
             parts.append(f"--residual --residual-q {sp.residual_q:g}")
@@ -373,6 +382,13 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
         assert config.cost_limit is not None  # checked by TrainConfig
         multiplier = LagrangeMultiplier(config.cost_limit, config.lagrange_lr)
         callbacks.append(LagrangianCallback(multiplier, curve))
+    if config.checkpoint_every:
+        callbacks.append(
+            CheckpointCallback(
+                max(config.checkpoint_every // venv.num_envs, 1), str(out_dir / "checkpoints"),
+                name_prefix="model",
+            )
+        )
     rich = progress and rich_available()
     if progress and not rich:
         callbacks.append(TqdmCallback())
