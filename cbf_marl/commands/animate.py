@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from cbf_marl.montecarlo.report import load_scenario, load_tables_json
 from cbf_marl.montecarlo.trial import run_trial
@@ -91,7 +92,9 @@ def run(args: argparse.Namespace) -> int:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
-    overrides = parse_param_overrides(args.param, forbidden=("n_agents", "barrier_margin"))
+    overrides: dict[str, Any] = parse_param_overrides(
+        args.param, forbidden=("n_agents", "barrier_margin")
+    )
     try:
         params = replace(params, **overrides)
     except ValueError as exc:
