@@ -57,6 +57,7 @@ RESULT_MODULES: tuple[str, ...] = (
     "qp.py",
     "policies/*.py",
     "montecarlo/trial.py",
+    "montecarlo/batch.py",
     "montecarlo/outcomes.py",
     "rl/features.py",
     "rl/algos.py",

@@ -8,8 +8,9 @@ comparison, the scripts) goes through :func:`backend_context` and :func:`paralle
 from __future__ import annotations
 
 import contextlib
+import math
 import socket
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Hashable, Iterable, Iterator, Sequence
 from typing import Any
 
 import joblib
@@ -29,18 +30,49 @@ class BackendUnavailableError(RuntimeError):
 
 
 def make_batches(
-    tasks: Sequence[Any], costs: Sequence[float], n_workers: int, max_cost: float = BATCH_STEPS
+    tasks: Sequence[Any],
+    costs: Sequence[float],
+    n_workers: int,
+    max_cost: float = BATCH_STEPS,
+    groups: Sequence[Hashable | None] | None = None,
 ) -> list[list[Any]]:
     """Group tasks into batches, longest first (LPT), each of estimated cost <= a budget.
 
     The budget is ``min(max_cost, total / (4 n_workers))`` so every worker gets several batches
     and the tail (the last batch still running while others idle) stays short.
+
+    ``groups`` (optional, one key per task, None: no group): tasks of one group are run in lock
+    step by the worker (:mod:`cbf_marl.montecarlo.batch`), where a bigger batch is cheaper per
+    task, so a group is split only into chunks of estimated cost about ``total / (2 n_workers)``
+    (similar costs together: sorted longest first), and never mixed with other tasks.
     """
     if len(tasks) != len(costs):
         raise ValueError("tasks and costs must have the same length")
+    if groups is not None and len(groups) != len(tasks):
+        raise ValueError("groups and tasks must have the same length")
     if not tasks:
         return []
     total = float(sum(costs))
+    if groups is not None and any(g is not None for g in groups):
+        by_group: dict[Hashable, list[int]] = {}
+        for i, g in enumerate(groups):
+            if g is not None:
+                by_group.setdefault(g, []).append(i)
+        rest = [i for i, g in enumerate(groups) if g is None]
+        chunk_budget = max(total / (2.0 * max(1, n_workers)), 1e-12)
+        out: list[tuple[float, list[Any]]] = []
+        for members in by_group.values():
+            members.sort(key=lambda i: -costs[i])
+            cost = sum(costs[i] for i in members)
+            n_chunks = max(1, min(len(members), math.ceil(cost / chunk_budget - 1e-9)))
+            for c in range(n_chunks):
+                part = members[c * len(members) // n_chunks : (c + 1) * len(members) // n_chunks]
+                out.append((sum(costs[i] for i in part), [tasks[i] for i in part]))
+        if rest:
+            sub = make_batches(rest, [costs[i] for i in rest], n_workers, max_cost)
+            out += [(sum(costs[i] for i in b), [tasks[i] for i in b]) for b in sub]
+        out.sort(key=lambda cb: -cb[0])
+        return [b for _, b in out]
     budget = max(min(max_cost, total / (4.0 * max(1, n_workers))), 1e-12)
     order = sorted(range(len(tasks)), key=lambda i: -costs[i])
     batches: list[list[Any]] = []

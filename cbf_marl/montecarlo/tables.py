@@ -34,6 +34,7 @@ trials; the tables, the nominal comparison, the studies and the scripts all use 
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
@@ -45,6 +46,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from cbf_marl.montecarlo import parallel
+from cbf_marl.montecarlo.batch import batchable, simulate_batch
 from cbf_marl.montecarlo.cache import (
     TrialCache,
     code_version,
@@ -106,14 +108,55 @@ def run_spec(spec: TrialSpec) -> dict[str, Any]:
     return result_dict(res, spec.params.true_r_sq)
 
 
-def _run_batch(batch: list[tuple[int, TrialSpec]]) -> tuple[str, list[tuple[int, dict, float]]]:
+#: per (policy, params, nominal, options, n_agents): whether the trials run in lock step
+_LOCKSTEP: dict[tuple[Any, ...], bool] = {}
+
+
+def lockstep_key(spec: TrialSpec) -> tuple[Any, ...] | None:
+    """The group of trials ``spec`` can run in lock step with
+    (:func:`cbf_marl.montecarlo.batch.simulate_batch`), or None (the per-trial loop)."""
+    if spec.scenario.n_obstacles:
+        return None
+    key = (spec.policy, spec.params, spec.nominal, spec.options, spec.max_steps,
+           spec.scenario.n_agents)
+    try:
+        ok = _LOCKSTEP.get(key)
+    except TypeError:  # an unhashable option value
+        return None
+    if ok is None:
+        ok = _LOCKSTEP[key] = batchable(spec.policy, spec.scenario, spec.params, spec.nominal,
+                                        dict(spec.options))
+    return key if ok else None
+
+
+def _run_batch(
+    batch: list[tuple[int, TrialSpec]], lockstep: bool = True
+) -> tuple[str, list[tuple[int, dict, float]]]:
     """Run a batch of trials (in a worker); returns the worker's code version and (index,
-    result, compute seconds) per trial."""
+    result, compute seconds) per trial. With ``lockstep``, trials of one :func:`lockstep_key`
+    are simulated together (each trial's seconds: its share of the group's, by steps)."""
     out = []
+    groups: dict[tuple[Any, ...], list[tuple[int, TrialSpec]]] = {}
     for idx, spec in batch:
+        key = lockstep_key(spec) if lockstep else None
+        if key is None:
+            t0 = time.perf_counter()
+            rd = run_spec(spec)
+            out.append((idx, rd, time.perf_counter() - t0))
+        else:
+            groups.setdefault(key, []).append((idx, spec))
+    for members in groups.values():
+        s0 = members[0][1]
         t0 = time.perf_counter()
-        rd = run_spec(spec)
-        out.append((idx, rd, time.perf_counter() - t0))
+        rds = simulate_batch(s0.policy, [s.scenario for _, s in members], s0.params,
+                             s0.nominal, dict(s0.options), s0.max_steps)
+        elapsed = time.perf_counter() - t0
+        weight = [rd["steps"] + 1.0 for rd in rds]
+        total = sum(weight)
+        out += [
+            (idx, rd, elapsed * w / total)
+            for (idx, _), rd, w in zip(members, rds, weight, strict=True)
+        ]
     return loaded_code_version(), out
 
 
@@ -123,17 +166,23 @@ def iter_trials(
     costs: Sequence[float] | None = None,
     version: str | None = None,
     max_cost: float = parallel.BATCH_STEPS,
+    lockstep: bool = True,
 ) -> Iterator[tuple[int, dict[str, Any], float]]:
     """(index into ``specs``, result dict, compute seconds) of every trial, as they finish.
 
     Trials go to the workers of the current backend (:mod:`~cbf_marl.montecarlo.parallel`) in
     cost-balanced batches (``costs``: estimated control steps, default 300 each). With
+    ``lockstep`` (default), trials of one :func:`lockstep_key` are batched together and run in
+    lock step (the same numbers, faster); ``lockstep=False`` runs every trial by itself. With
     ``version``, a worker whose loaded code differs raises :class:`CodeVersionMismatchError`.
     """
     costs = [float(_DEFAULT_TRIAL_STEPS)] * len(specs) if costs is None else list(costs)
     tasks = list(enumerate(specs))
-    batches = parallel.make_batches(tasks, costs, parallel.effective_n_jobs(n_jobs), max_cost)
-    for worker_version, out in parallel.parallel_map(_run_batch, batches, n_jobs):
+    groups = [lockstep_key(s) for s in specs] if lockstep else None
+    batches = parallel.make_batches(tasks, costs, parallel.effective_n_jobs(n_jobs), max_cost,
+                                    groups)
+    run = _run_batch if lockstep else functools.partial(_run_batch, lockstep=False)
+    for worker_version, out in parallel.parallel_map(run, batches, n_jobs):
         if version is not None and worker_version != version:
             raise CodeVersionMismatchError(
                 f"a worker computed with cbf_marl {worker_version}, but the source on disk "
@@ -150,11 +199,12 @@ def run_trials(
     costs: Sequence[float] | None = None,
     seconds: bool = False,
     max_cost: float = parallel.BATCH_STEPS,
+    lockstep: bool = True,
 ) -> list[Any]:
     """The result dicts of ``specs``, in order (computed by ``n_jobs`` workers); with
-    ``seconds``, (result dict, compute seconds) pairs."""
+    ``seconds``, (result dict, compute seconds) pairs; ``lockstep`` as :func:`iter_trials`."""
     results: list[Any] = [None] * len(specs)
-    for idx, res, dt in iter_trials(specs, n_jobs, costs, max_cost=max_cost):
+    for idx, res, dt in iter_trials(specs, n_jobs, costs, max_cost=max_cost, lockstep=lockstep):
         results[idx] = (res, dt) if seconds else res
     return results
 
