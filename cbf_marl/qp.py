@@ -271,3 +271,28 @@ def solve_least_infeasible(
     x = z1 if x2 is None else x2
     violation = float(np.max(lb - A @ x, initial=0.0))
     return Solution(x, "optimal", s2.iterations), max(violation, 0.0)
+
+
+def solve_stack(
+    H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray, solver: str = "daqp"
+) -> list[FloatArray | None]:
+    """K QPs with one H: ``[solve(H, f[k], A[k], lb[k], solver).solution for k in range(K)]``
+    (f (K, n), A (K, m, n), lb (K, m)), with less wrapping per problem for DAQP.
+
+    A None (infeasible or failed) carries no status: ask :func:`solve` for it.
+    """
+    backend = get_backend(solver)
+    if backend is not _solve_daqp:
+        return [backend(H, f[k], A[k], lb[k]).solution for k in range(lb.shape[0])]
+    m = lb.shape[1]
+    ub = _UB.get(m)
+    if ub is None:
+        ub = _UB[m] = np.full(m, _INF)
+    out: list[FloatArray | None] = []
+    for k in range(lb.shape[0]):
+        try:
+            x, _fval, exitflag, _info = daqp.solve(H, f[k], A[k], ub, lb[k])
+        except Exception:  # noqa: BLE001 - as in _solve_daqp: no solution
+            exitflag = 0
+        out.append(np.asarray(x, dtype=float) if exitflag == 1 else None)
+    return out

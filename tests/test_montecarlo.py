@@ -50,19 +50,34 @@ def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
 
 
 class CountingRunTrial:
-    """Wraps run_trial (in-process, --jobs 1); optionally interrupts after ``fail_after`` calls."""
+    """Counts the trials the tables compute (in-process, --jobs 1), one by one (run_trial) or in
+    lock step (simulate_batch); optionally interrupts once ``fail_after`` trials are done."""
 
     def __init__(self, fail_after: int | None = None, exc: type[BaseException] = RuntimeError):
         self.calls = 0
         self.fail_after = fail_after
         self.exc = exc
         self._real = run_trial
+        self._real_batch = tables.simulate_batch
 
-    def __call__(self, *args, **kwargs):
+    def _check(self) -> None:
         if self.fail_after is not None and self.calls >= self.fail_after:
             raise self.exc("simulated crash")
+
+    def __call__(self, *args, **kwargs):
+        self._check()
         self.calls += 1
         return self._real(*args, **kwargs)
+
+    def batch(self, policy, scenarios, *args, **kwargs):
+        self._check()
+        self.calls += len(scenarios)
+        return self._real_batch(policy, scenarios, *args, **kwargs)
+
+    def install(self, monkeypatch) -> CountingRunTrial:
+        monkeypatch.setattr(tables, "run_trial", self)
+        monkeypatch.setattr(tables, "simulate_batch", self.batch)
+        return self
 
 
 @pytest.fixture(scope="module")
@@ -135,8 +150,7 @@ def test_jobs_do_not_change_numbers(reference, tmp_path):
 # ----- resume ---------------------------------------------------------------------------------
 def test_rerun_reuses_everything(reference, copy_of, monkeypatch):
     run = copy_of(reference)
-    counter = CountingRunTrial()
-    monkeypatch.setattr(tables, "run_trial", counter)
+    counter = CountingRunTrial().install(monkeypatch)
     assert table_cli(run) == 0
     assert counter.calls == 0
     assert read_outputs(run) == read_outputs(reference)
@@ -148,8 +162,7 @@ def test_resume_after_deleting_entries(reference, copy_of, monkeypatch):
     gone = [(1, "df", 0), (1, "centralized", 2), (2, "df", 1)]
     for t, p, k in gone:
         cache.path(t, p, k).unlink()
-    counter = CountingRunTrial()
-    monkeypatch.setattr(tables, "run_trial", counter)
+    counter = CountingRunTrial().install(monkeypatch)
     assert table_cli(run) == 0
     assert counter.calls == len(gone)
     assert read_outputs(run) == read_outputs(reference)
@@ -157,15 +170,15 @@ def test_resume_after_deleting_entries(reference, copy_of, monkeypatch):
 
 def test_resume_after_crash_mid_run(reference, tmp_path, monkeypatch):
     run = tmp_path / "crash"
-    crashing = CountingRunTrial(fail_after=5, exc=KeyboardInterrupt)
-    monkeypatch.setattr(tables, "run_trial", crashing)
+    crashing = CountingRunTrial(fail_after=5, exc=KeyboardInterrupt).install(monkeypatch)
     assert table_cli(run) == 130  # interrupted
     assert not (run / "tables.json").exists()  # no half result published
-    assert len(list((run / "cache").rglob("*.json"))) == 5  # finished trials kept
-    counter = CountingRunTrial()
-    monkeypatch.setattr(tables, "run_trial", counter)
+    done = crashing.calls  # trials finished before the crash (whole lock-step batches)
+    assert 5 <= done < N_TRIALS_TOTAL
+    assert len(list((run / "cache").rglob("*.json"))) == done  # finished trials kept
+    counter = CountingRunTrial().install(monkeypatch)
     assert table_cli(run) == 0
-    assert counter.calls == N_TRIALS_TOTAL - 5
+    assert counter.calls == N_TRIALS_TOTAL - done
     assert read_outputs(run) == read_outputs(reference)
 
 
@@ -179,8 +192,7 @@ def test_corrupt_entries_are_recomputed(reference, copy_of, monkeypatch):
     entry = json.loads(q.read_text())
     del entry["result"]["h_min"]
     q.write_text(json.dumps(entry))
-    counter = CountingRunTrial()
-    monkeypatch.setattr(tables, "run_trial", counter)
+    counter = CountingRunTrial().install(monkeypatch)
     with pytest.warns(RuntimeWarning, match="corrupt"):
         assert table_cli(run) == 0
     assert counter.calls == 3
@@ -195,8 +207,7 @@ def test_mismatched_entries_are_not_reused(reference, copy_of, monkeypatch):
     entry["key"] = "0" * 64
     entry["result"]["h_min"] = 123.0  # a wrong value that must not leak into the tables
     q.write_text(json.dumps(entry))
-    counter = CountingRunTrial()
-    monkeypatch.setattr(tables, "run_trial", counter)
+    counter = CountingRunTrial().install(monkeypatch)
     with pytest.warns(RuntimeWarning, match="do not match"):
         assert table_cli(run) == 0
     assert counter.calls == 1
@@ -205,8 +216,7 @@ def test_mismatched_entries_are_not_reused(reference, copy_of, monkeypatch):
 
 def test_changed_parameters_recompute_everything(reference, copy_of, monkeypatch):
     run = copy_of(reference)
-    counter = CountingRunTrial()
-    monkeypatch.setattr(tables, "run_trial", counter)
+    counter = CountingRunTrial().install(monkeypatch)
     with pytest.warns(RuntimeWarning, match="do not match"):
         assert main(["table", *BASE[:-3], "--horizon", "13", "--no-progress", "--jobs", "1",
                      "--out", str(run)]) == 0
@@ -216,8 +226,7 @@ def test_changed_parameters_recompute_everything(reference, copy_of, monkeypatch
 
 def test_param_flag_changes_the_gain_and_recomputes(reference, copy_of, monkeypatch):
     run = copy_of(reference)
-    counter = CountingRunTrial()
-    monkeypatch.setattr(tables, "run_trial", counter)
+    counter = CountingRunTrial().install(monkeypatch)
     with pytest.warns(RuntimeWarning, match="do not match"):
         assert table_cli(run, "--param", "lqr_q=5", "--param", "max_accel=30") == 0
     assert counter.calls == N_TRIALS_TOTAL  # in the cache key: nothing reused

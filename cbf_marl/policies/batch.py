@@ -48,7 +48,7 @@ from cbf_marl.policies.decentralized import (
 )
 from cbf_marl.policies.joint import JointLayout, JointQP
 from cbf_marl.policies.pcca import PCCA, PCCAAgent, PCCALowPass
-from cbf_marl.qp import get_backend
+from cbf_marl.qp import get_backend, solve_stack
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -93,7 +93,7 @@ class BatchFilter(abc.ABC):
         self.filt = filt
         self.params = filt.params
         self.n = n_agents
-        self.backend = get_backend(filt.solver)
+        get_backend(filt.solver)  # fail early on an unknown solver
         filt.reset(n_agents)  # the per-trial objects the exceptional cases are handed to
         self.iu, self.ju = pair_index(n_agents)
 
@@ -159,16 +159,23 @@ class _DenseJoint:
         return r0
 
     def solve(
-        self, t: IntArray, zr: FloatArray, r0: FloatArray, backend
-    ) -> list[FloatArray | None]:
-        """QP of items (trial t[k], centre zr[k] (2n,), row values r0[k]): the solution z or
-        None (the caller hands the item to the per-trial code)."""
+        self, t: IntArray, zr: FloatArray, r0: FloatArray, solver: str
+    ) -> tuple[NDArray[np.bool_], FloatArray]:
+        """QPs of items (trial t[k], centre zr[k] (2n,), row values r0[k]): (found (K,), the
+        solutions z (K, nz) where found; the other items go to the per-trial code)."""
         A = self.A[t]
         lb = np.matmul(A[:, :, : self.n2], zr[..., None])[..., 0] - r0
         f = np.zeros((t.size, self.L.nz))
         f[:, : self.n2] = -zr
-        H = self.L.H
-        return [backend(H, f[k], A[k], lb[k]).solution for k in range(t.size)]
+        return _stacked(solve_stack(self.L.H, f, A, lb, solver), self.L.nz)
+
+
+def _stacked(xs: list[FloatArray | None], nz: int) -> tuple[NDArray[np.bool_], FloatArray]:
+    found = np.array([x is not None for x in xs], dtype=bool)
+    Z = np.zeros((len(xs), nz))
+    if found.any():
+        Z[found] = np.stack([x for x in xs if x is not None])
+    return found, Z
 
 
 class BatchCentralized(BatchFilter):
@@ -191,14 +198,12 @@ class BatchCentralized(BatchFilter):
         slack = np.zeros((B, n))
         t = np.flatnonzero(~(r0.min(axis=1) >= 0.0))
         if t.size:
-            zs = self.J.solve(t, zr[t, 0], r0[t], self.backend)
-            wa = self.J.L.wall_agents
-            for tk, z in zip(t, zs, strict=True):
-                if z is not None:
-                    u[tk] = z[: 2 * n].reshape(n, 2)
-                    slack[tk, wa] = np.maximum(z[2 * n :], 0.0)
-                    status[tk] = QP
-                    continue
+            found, Z = self.J.solve(t, zr[t, 0], r0[t], self.filt.solver)
+            tf = t[found]
+            u[tf] = Z[found, : 2 * n].reshape(-1, n, 2)
+            slack[tf[:, None], self.J.L.wall_agents] = np.maximum(Z[found, 2 * n :], 0.0)
+            status[tf] = QP
+            for tk in t[~found]:
                 pairs, wall = self.item_terms(tk)
                 z, sl, st, inf, _ = self.filt.qp.solve(
                     pairs, wall, u_nom[tk].copy(), self.filt._zero, self.filt._zero, None
@@ -241,15 +246,12 @@ class BatchHostOnly(BatchFilter):
             Aq[:, -1, 2] = 1.0
             f = np.zeros((t.size, 3))
             f[:, :2] = -u_nom[t, i]
-            lbq = lb[t, i]
-            for q in range(t.size):
-                x = self.backend(self.H, f[q], Aq[q], lbq[q]).solution
-                tq, iq = t[q], i[q]
-                if x is not None:
-                    u[tq, iq] = x[:2]
-                    status[tq, iq] = QP
-                    slack[tq, iq] = max(float(x[2]), 0.0)
-                    continue
+            found, X = _stacked(solve_stack(self.H, f, Aq, lb[t, i], self.filt.solver), 3)
+            tf, i_f = t[found], i[found]
+            u[tf, i_f] = X[found, :2]
+            status[tf, i_f] = QP
+            slack[tf, i_f] = np.maximum(X[found, 2], 0.0)  # max(float(x[2]), 0.0)
+            for tq, iq in zip(t[~found], i[~found], strict=True):
                 pairs, wall = self.item_terms(tq)
                 state = PublicState(p[tq].copy(), v[tq].copy(), a_prev[tq].copy(), k)
                 obs = LocalObservation(int(iq), state, pairs, wall, u_nom[tq, iq].copy())
@@ -271,15 +273,16 @@ class _BatchJointHosts(BatchFilter):
 
     def _hosts(
         self, zr: FloatArray, c: FloatArray, cw: FloatArray | None
-    ) -> tuple[FloatArray, IntArray, IntArray, list[FloatArray | None]]:
-        """Screen every host (B, N) and solve the QPs needed: (r0, t, i, solutions)."""
+    ) -> tuple[IntArray, IntArray, NDArray[np.bool_], FloatArray]:
+        """Screen every host (B, N) and solve the QPs needed: (t, i, found, Z) of
+        :meth:`_DenseJoint.solve` for the hosts (t, i) whose nominal is not feasible."""
         B, n = self.batch, self.n
         zr2 = zr.reshape(B, n, 2 * n)
         c2 = c.reshape(B, n, 2 * n)
         r0 = self.J.screen(zr2, c2, None if cw is None else cw.reshape(B, n, 2 * n))
         t, i = np.nonzero(~(r0.min(axis=2) >= 0.0))
-        zs = self.J.solve(t, zr2[t, i], r0[t, i], self.backend) if t.size else []
-        return r0, t, i, zs
+        found, Z = self.J.solve(t, zr2[t, i], r0[t, i], self.filt.solver)
+        return t, i, found, Z
 
 
 class BatchCCS2(_BatchJointHosts):
@@ -294,25 +297,25 @@ class BatchCCS2(_BatchJointHosts):
         cw = np.zeros((B, n, n, 2))
         c[:, d, d] = 2.0 * u_nom
         cw[:, d, d] = u_nom
-        _, t, i, zs = self._hosts(zr, c, cw)
+        t, i, found, Z = self._hosts(zr, c, cw)
         u = 0.0 + u_nom  # z_ii + u_0i with z = zref = 0 (NOMINAL)
         status = np.zeros((B, n), np.int8)
         infeasible = np.zeros((B, n), bool)
         slack = np.zeros((B, n))
-        for tq, iq, z in zip(t, i, zs, strict=True):
-            u0 = u_nom[tq, iq]
-            if z is not None:
-                u[tq, iq] = z[2 * iq : 2 * iq + 2] + u0
-                status[tq, iq] = QP
-                slack[tq, iq] = np.maximum(z[2 * n :], 0.0)[iq]
-                continue
+        tf, i_f = t[found], i[found]
+        Zf = Z[found]
+        zc = Zf[:, : 2 * n].reshape(-1, n, 2)[np.arange(tf.size), i_f]  # z_ii
+        u[tf, i_f] = zc + u_nom[tf, i_f]
+        status[tf, i_f] = QP
+        slack[tf, i_f] = np.maximum(Zf[:, 2 * n :], 0.0)[np.arange(tf.size), i_f]
+        for tq, iq in zip(t[~found], i[~found], strict=True):
             pairs, wall = self.item_terms(tq)
             zz, sl, st, inf, _ = self.qp.solve(pairs, wall, zr[tq, iq], c[tq, iq], cw[tq, iq])
             status[tq, iq] = st
             if st == BRAKE:
                 u[tq, iq], infeasible[tq, iq] = -self.params.lambda1 * v[tq, iq], True
             else:
-                u[tq, iq] = zz[iq] + u0
+                u[tq, iq] = zz[iq] + u_nom[tq, iq]
                 infeasible[tq, iq], slack[tq, iq] = inf, sl[iq]
         return BatchStep(u, status, infeasible, slack)
 
@@ -350,17 +353,17 @@ class BatchPCCA(_BatchJointHosts):
         zr = np.zeros((B, n, n, 2))
         zr[:, d, d] = u_nom
         w = self.w_hat
-        _, t, i, zs = self._hosts(zr, w, None)
+        t, i, found, Z = self._hosts(zr, w, None)
         u_star = zr.copy()  # NOMINAL: z = zref
         status = np.zeros((B, n), np.int8)
         infeasible = np.zeros((B, n), bool)
         slack = np.zeros((B, n))
-        for tq, iq, z in zip(t, i, zs, strict=True):
-            if z is not None:
-                u_star[tq, iq] = z[: 2 * n].reshape(n, 2)
-                status[tq, iq] = QP
-                slack[tq, iq] = np.maximum(z[2 * n :], 0.0)[iq]
-                continue
+        tf, i_f = t[found], i[found]
+        Zf = Z[found]
+        u_star[tf, i_f] = Zf[:, : 2 * n].reshape(-1, n, 2)
+        status[tf, i_f] = QP
+        slack[tf, i_f] = np.maximum(Zf[:, 2 * n :], 0.0)[np.arange(tf.size), i_f]
+        for tq, iq in zip(t[~found], i[~found], strict=True):
             pairs, wall = self.item_terms(tq)
             wk = w[tq, iq].copy()
             zz, sl, st, inf, _ = self.qp.solve(pairs, wall, zr[tq, iq].copy(), wk, wk)
@@ -369,9 +372,8 @@ class BatchPCCA(_BatchJointHosts):
                 u_star[tq, iq] = -self.params.lambda1 * v[tq]
                 infeasible[tq, iq] = True
             else:
-                infeasible[tq, iq] = inf
                 u_star[tq, iq] = zz
-                slack[tq, iq] = sl[iq]
+                infeasible[tq, iq], slack[tq, iq] = inf, sl[iq]
         self.u_star = u_star
         return BatchStep(u_star[:, d, d].copy(), status, infeasible, slack)
 
