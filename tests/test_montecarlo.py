@@ -18,6 +18,7 @@ import cbf_marl
 import cbf_marl.montecarlo.tables as tables
 from cbf_marl.cli import main
 from cbf_marl.montecarlo import TableConfig, run_trial
+from cbf_marl.montecarlo.batch import simulate_batch
 from cbf_marl.montecarlo.cache import TrialCache, code_version, trial_key
 from cbf_marl.montecarlo.parallel import make_batches, parallel_map
 from cbf_marl.montecarlo.report import TABLE_CSV_COLUMNS, TRIAL_CSV_COLUMNS, atomic_write_text
@@ -58,7 +59,7 @@ class CountingRunTrial:
         self.fail_after = fail_after
         self.exc = exc
         self._real = run_trial
-        self._real_batch = tables.simulate_batch
+        self._real_batch = simulate_batch
 
     def _check(self) -> None:
         if self.fail_after is not None and self.calls >= self.fail_after:

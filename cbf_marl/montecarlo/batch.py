@@ -66,11 +66,9 @@ def batchable(
 class _Book:
     """The per-trial counters of ``run_trial`` for the active rows of a batch."""
 
-    def __init__(self, p: FloatArray, iu: NDArray[np.intp], ju: NDArray[np.intp], r_sq: float):
-        B, n = p.shape[:2]
-        self.iu, self.ju, self.r_sq = iu, ju, r_sq
-        self.h_min = self.pair_h(p).min(axis=1)
-        self.pair_min = self.pair_einsum(p)
+    def __init__(self, B: int, n: int, P: int) -> None:
+        self.h_min = np.full(B, np.inf)
+        self.pair_min = np.full((B, P), np.inf)
         self.h_after = np.full(B, np.inf)
         self.t_goal = np.full((B, n), np.nan)
         self.path = np.zeros((B, n))
@@ -82,20 +80,9 @@ class _Book:
         self.slack_max = np.zeros(B)
         self.any_inf = np.zeros(B, dtype=bool)
 
-    def pair_h(self, p: FloatArray) -> FloatArray:
-        """barriers.pair_h of each trial, (B, P)."""
-        xi = p[:, self.iu] - p[:, self.ju]
-        return np.add.reduce(xi * xi, axis=2) - self.r_sq
-
-    def pair_einsum(self, p: FloatArray) -> FloatArray:
-        """The per-sample term of outcomes.trajectory_extras' per-pair minimum, (B, P)."""
-        xi = p[:, self.iu, :] - p[:, self.ju, :]
-        return np.einsum("tpk,tpk->tp", xi, xi) - self.r_sq
-
     def keep(self, rows: NDArray[np.intp]) -> None:
         for name, val in vars(self).items():
-            if isinstance(val, np.ndarray) and name not in ("iu", "ju"):
-                setattr(self, name, val[rows])
+            setattr(self, name, val[rows])
 
 
 def simulate_batch(
@@ -140,15 +127,26 @@ def _simulate(
     p = np.stack([sc.starts for sc in scenarios]).astype(float)
     v = np.stack([sc.velocities for sc in scenarios]).astype(float)
     a_prev = np.zeros((B, n, 2))
-    dt, umax = params.dt, params.max_accel
+    dt, umax, true_r_sq = params.dt, params.max_accel, params.true_r_sq
     pos_tol_sq, vel_tol_sq = params.goal_pos_tol**2, params.goal_vel_tol**2
     iu, ju = pair_index(n)
-    book = _Book(p, iu, ju, params.true_r_sq)
+    book = _Book(B, n, iu.size)
     trial = np.arange(B)  # the scenario index of each active row
     out: list[dict[str, Any] | None] = [None] * B
     bf.reset(B)
     k = 0
     while True:
+        # (xi_ij, v_ij) of every pair, as barriers.pair_terms / pair_h gather them
+        X = np.concatenate([p, v], axis=2)
+        X = X[:, iu] - X[:, ju]
+        xi = X[..., :2]
+        xx = np.add.reduce(xi * xi, axis=2)
+        h = (xx - true_r_sq).min(axis=1)  # barriers.pair_h against the true size
+        book.h_min = np.minimum(book.h_min, h)
+        if k > 0:  # h_min_after_start: the samples after the initial instant
+            book.h_after = np.minimum(book.h_after, h)
+        # outcomes.trajectory_extras' per-pair minimum over the samples
+        book.pair_min = np.minimum(book.pair_min, np.einsum("tpk,tpk->tp", xi, xi) - true_r_sq)
         dp = p - goals  # metrics.agents_converged
         conv = (np.add.reduce(dp * dp, axis=2) < pos_tol_sq) & (
             np.add.reduce(v * v, axis=2) < vel_tol_sq
@@ -166,12 +164,13 @@ def _simulate(
             if rows.size == 0:
                 break
             trial, p, v, a_prev, goals = trial[rows], p[rows], v[rows], a_prev[rows], goals[rows]
+            X, xx, dp = X[rows], xx[rows], dp[rows]
             book.keep(rows)
             bf.keep(rows)
-        u0 = -kp * (p - goals) - kv * v  # LQR (the scalar-gain form)
-        if not np.all(np.isfinite(u0)):
+        u0 = -kp * dp - kv * v  # LQR, the scalar-gain form: -kp (p - g) - kv v
+        if not np.isfinite(u0).all():
             raise ValueError("u_nom must be finite (no NaN or inf)")
-        res = bf.step(p, v, a_prev, u0, k)
+        res = bf.step(p, v, a_prev, u0, k, X, xx)
         st = res.status.max(axis=1)
         li = st >= LEAST_INFEASIBLE
         if li.any():
@@ -194,10 +193,6 @@ def _simulate(
         book.path += np.sqrt(np.add.reduce(dp * dp, axis=2))
         p = p_next
         a_prev = u
-        h = book.pair_h(p).min(axis=1)
-        book.h_after = np.minimum(book.h_after, h)
-        book.h_min = np.minimum(book.h_min, h)
-        book.pair_min = np.minimum(book.pair_min, book.pair_einsum(p))
         k += 1
     return out  # type: ignore[return-value]
 

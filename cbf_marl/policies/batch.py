@@ -66,27 +66,41 @@ class BatchStep(NamedTuple):
 
 
 def batch_terms(
-    p: FloatArray, v: FloatArray, r_sq: float, l0: float, l1: float, wall_radius: float
+    p: FloatArray,
+    v: FloatArray,
+    X: FloatArray,
+    xx: FloatArray,
+    r_sq: float,
+    l0: float,
+    l1: float,
+    wall_radius: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """:func:`cbf_marl.barriers.pair_terms` and ``wall_terms`` of B trials, p, v (B, N, 2):
-    (h, a (B, P), b (B, P, 2), wall h, a (B, N), b (B, N, 2)), the per-trial floats."""
-    iu, ju = pair_index(p.shape[1])
-    X = np.concatenate([p, v], axis=2)
-    X = X[:, iu] - X[:, ju]
+    """:func:`cbf_marl.barriers.pair_terms` and ``wall_terms`` of B trials, the per-trial
+    floats: p, v (B, N, 2); X (B, P, 4) the pairs' (xi_ij, v_ij) and xx (B, P) = |xi_ij|^2 as
+    pair_terms computes them. Returns (h, a (B, P), b (B, P, 2), wall h, a (B, N), b (B, N, 2))."""
     xi, vij = X[..., :2], X[..., 2:]
-    h = np.add.reduce(xi * xi, axis=2) - r_sq
+    h = xx - r_sq
     a = np.add.reduce(vij * (2.0 * vij + (2.0 * l1) * xi), axis=2) + l0 * h
     hw = wall_radius * wall_radius - np.add.reduce(p * p, axis=2)
     aw = l0 * hw - np.add.reduce(v * (2.0 * v + (2.0 * l1) * p), axis=2)
     return h, a, 2.0 * xi, hw, aw, -2.0 * p
 
 
+def pair_differences(p: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(X, xx) of :func:`batch_terms`: rows (xi_ij, v_ij) gathered as pair_terms does."""
+    iu, ju = pair_index(p.shape[1])
+    X = np.concatenate([p, v], axis=2)
+    X = X[:, iu] - X[:, ju]
+    xi = X[..., :2]
+    return X, np.add.reduce(xi * xi, axis=2)
+
+
 class BatchFilter(abc.ABC):
     """One policy's filter over B trials in lock step (module docstring).
 
-    ``reset(B)`` at the start, ``step(p, v, a_prev, u_nom, k)`` each sample (k: the sample
-    index, the same for all B), ``keep(rows)`` when trials finish (memory of the kept trials,
-    in that order).
+    ``reset(B)`` at the start, ``step(p, v, a_prev, u_nom, k, X, xx)`` each sample (k: the
+    sample index, the same for all B; X, xx: :func:`pair_differences` of p, v), ``keep(rows)``
+    when trials finish (memory of the kept trials, in that order).
     """
 
     def __init__(self, filt: SafetyFilter, n_agents: int) -> None:
@@ -103,10 +117,10 @@ class BatchFilter(abc.ABC):
     def keep(self, rows: IntArray) -> None:
         self.batch = rows.size
 
-    def _terms(self, p: FloatArray, v: FloatArray) -> None:
+    def _terms(self, p: FloatArray, v: FloatArray, X: FloatArray, xx: FloatArray) -> None:
         prm = self.params
         self.h, self.a, self.b, self.hw, self.aw, self.bw = batch_terms(
-            p, v, prm.r_sq, prm.l0, prm.l1, prm.wall_radius
+            p, v, X, xx, prm.r_sq, prm.l0, prm.l1, prm.wall_radius
         )
 
     def item_terms(self, t: int) -> tuple[PairTerms, WallTerms]:
@@ -118,7 +132,14 @@ class BatchFilter(abc.ABC):
 
     @abc.abstractmethod
     def step(
-        self, p: FloatArray, v: FloatArray, a_prev: FloatArray, u_nom: FloatArray, k: int
+        self,
+        p: FloatArray,
+        v: FloatArray,
+        a_prev: FloatArray,
+        u_nom: FloatArray,
+        k: int,
+        X: FloatArray,
+        xx: FloatArray,
     ) -> BatchStep:
         """The B trials' filter outputs at sample k."""
 
@@ -186,9 +207,9 @@ class BatchCentralized(BatchFilter):
         self.J = _DenseJoint(filt.qp.L)
         self.zero = np.zeros(2 * n_agents)
 
-    def step(self, p, v, a_prev, u_nom, k):  # noqa: ANN001, ANN201
+    def step(self, p, v, a_prev, u_nom, k, X, xx):  # noqa: ANN001, ANN201
         B, n = self.batch, self.n
-        self._terms(p, v)
+        self._terms(p, v, X, xx)
         self.J.fill(self)
         zr = u_nom.reshape(B, 1, 2 * n)
         r0 = self.J.screen(zr, self.zero, None)[:, 0]
@@ -223,9 +244,9 @@ class BatchHostOnly(BatchFilter):
         self.K, self.sign, self.gamma = rows.K, rows.sign, rows.gamma
         self.H = np.diag([1.0, 1.0, self.params.wall_weight])
 
-    def step(self, p, v, a_prev, u_nom, k):  # noqa: ANN001, ANN201
+    def step(self, p, v, a_prev, u_nom, k, X, xx):  # noqa: ANN001, ANN201
         B, n = self.batch, self.n
-        self._terms(p, v)
+        self._terms(p, v, X, xx)
         m = self.K.shape[1]
         A = np.empty((B, n, n, 2))
         lb = np.empty((B, n, n))
@@ -288,9 +309,9 @@ class _BatchJointHosts(BatchFilter):
 class BatchCCS2(_BatchJointHosts):
     """CCS2 (eq. rQPccs): zref = 0, c_i = 2 u_0i, the host's wall row on u_ii + u_0i."""
 
-    def step(self, p, v, a_prev, u_nom, k):  # noqa: ANN001, ANN201
+    def step(self, p, v, a_prev, u_nom, k, X, xx):  # noqa: ANN001, ANN201
         B, n, d = self.batch, self.n, self.diag
-        self._terms(p, v)
+        self._terms(p, v, X, xx)
         self.J.fill(self)
         zr = np.zeros((B, n, n, 2))
         c = np.zeros((B, n, n, 2))
@@ -339,7 +360,7 @@ class BatchPCCA(_BatchJointHosts):
         super().keep(rows)
         self.w_hat, self.u_star = self.w_hat[rows], self.u_star[rows]
 
-    def step(self, p, v, a_prev, u_nom, k):  # noqa: ANN001, ANN201
+    def step(self, p, v, a_prev, u_nom, k, X, xx):  # noqa: ANN001, ANN201
         B, n, d = self.batch, self.n, self.diag
         if k > 0:  # eq. hatwj, one sample late (PCCAAgent.act)
             e = a_prev[:, None] - self.u_star
@@ -348,7 +369,7 @@ class BatchPCCA(_BatchJointHosts):
             else:
                 self.w_hat += self.alpha * (e - self.w_hat)
             self.w_hat[:, d, d] = 0.0
-        self._terms(p, v)
+        self._terms(p, v, X, xx)
         self.J.fill(self)
         zr = np.zeros((B, n, n, 2))
         zr[:, d, d] = u_nom
