@@ -275,24 +275,34 @@ def solve_least_infeasible(
 
 def solve_stack(
     H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray, solver: str = "daqp"
-) -> list[FloatArray | None]:
-    """K QPs with one H: ``[solve(H, f[k], A[k], lb[k], solver).solution for k in range(K)]``
-    (f (K, n), A (K, m, n), lb (K, m)), with less wrapping per problem for DAQP.
+) -> tuple[NDArray[np.bool_], FloatArray]:
+    """K QPs with one H (f (K, n), A (K, m, n), lb (K, m)): (found (K,), X (K, n)) with
+    ``X[k] = solve(H, f[k], A[k], lb[k], solver).solution`` where it is not None, with less
+    wrapping per problem for DAQP (solutions copied into one array: measured 2-3 us less per
+    problem than keeping each solver output alive).
 
-    A None (infeasible or failed) carries no status: ask :func:`solve` for it.
+    A problem not found (infeasible or failed) carries no status: ask :func:`solve` for it.
     """
+    K, n = f.shape
+    found = np.zeros(K, dtype=bool)
+    X = np.zeros((K, n))
     backend = get_backend(solver)
     if backend is not _solve_daqp:
-        return [backend(H, f[k], A[k], lb[k]).solution for k in range(lb.shape[0])]
+        for k in range(K):
+            x = backend(H, f[k], A[k], lb[k]).solution
+            if x is not None:
+                X[k], found[k] = x, True
+        return found, X
     m = lb.shape[1]
     ub = _UB.get(m)
     if ub is None:
         ub = _UB[m] = np.full(m, _INF)
-    out: list[FloatArray | None] = []
-    for k in range(lb.shape[0]):
+    daqp_solve = daqp.solve
+    for k in range(K):
         try:
-            x, _fval, exitflag, _info = daqp.solve(H, f[k], A[k], ub, lb[k])
-        except Exception:  # noqa: BLE001 - as in _solve_daqp: no solution
-            exitflag = 0
-        out.append(np.asarray(x, dtype=float) if exitflag == 1 else None)
-    return out
+            x, _fval, exitflag, _info = daqp_solve(H, f[k], A[k], ub, lb[k])
+        except Exception:  # noqa: BLE001, S112 - as in _solve_daqp: no solution
+            continue
+        if exitflag == 1:
+            X[k], found[k] = x, True
+    return found, X

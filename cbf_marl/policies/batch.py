@@ -188,15 +188,7 @@ class _DenseJoint:
         lb = np.matmul(A[:, :, : self.n2], zr[..., None])[..., 0] - r0
         f = np.zeros((t.size, self.L.nz))
         f[:, : self.n2] = -zr
-        return _stacked(solve_stack(self.L.H, f, A, lb, solver), self.L.nz)
-
-
-def _stacked(xs: list[FloatArray | None], nz: int) -> tuple[NDArray[np.bool_], FloatArray]:
-    found = np.array([x is not None for x in xs], dtype=bool)
-    Z = np.zeros((len(xs), nz))
-    if found.any():
-        Z[found] = np.stack([x for x in xs if x is not None])
-    return found, Z
+        return solve_stack(self.L.H, f, A, lb, solver)
 
 
 class BatchCentralized(BatchFilter):
@@ -267,7 +259,7 @@ class BatchHostOnly(BatchFilter):
             Aq[:, -1, 2] = 1.0
             f = np.zeros((t.size, 3))
             f[:, :2] = -u_nom[t, i]
-            found, X = _stacked(solve_stack(self.H, f, Aq, lb[t, i], self.filt.solver), 3)
+            found, X = solve_stack(self.H, f, Aq, lb[t, i], self.filt.solver)
             tf, i_f = t[found], i[found]
             u[tf, i_f] = X[found, :2]
             status[tf, i_f] = QP
