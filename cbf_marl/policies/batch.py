@@ -35,8 +35,6 @@ from cbf_marl.policies.base import (
     BRAKE,
     NOMINAL,
     QP,
-    LocalObservation,
-    PublicState,
     SafetyFilter,
 )
 from cbf_marl.policies.ccs2 import CCS2
@@ -44,6 +42,7 @@ from cbf_marl.policies.centralized import Centralized
 from cbf_marl.policies.decentralized import (
     DecentralizedFollower,
     DecentralizedReciprocal,
+    HostOnlyAgent,
     _rows_hold,
 )
 from cbf_marl.policies.joint import JointLayout, JointQP
@@ -264,11 +263,13 @@ class BatchHostOnly(BatchFilter):
             u[tf, i_f] = X[found, :2]
             status[tf, i_f] = QP
             slack[tf, i_f] = np.maximum(X[found, 2], 0.0)  # max(float(x[2]), 0.0)
-            for tq, iq in zip(t[~found], i[~found], strict=True):
-                pairs, wall = self.item_terms(tq)
-                state = PublicState(p[tq].copy(), v[tq].copy(), a_prev[tq].copy(), k)
-                obs = LocalObservation(int(iq), state, pairs, wall, u_nom[tq, iq].copy())
-                ui, st, inf, _, sl = self.filt.agents[iq].act(obs)
+            for q in np.flatnonzero(~found):  # the host's own fallback on the same arrays
+                tq, iq = t[q], i[q]
+                agent = self.filt.agents[iq]
+                assert isinstance(agent, HostOnlyAgent)
+                agent.A[:, :2] = Aq[q, :, :2]
+                agent.f[:2] = f[q, :2]
+                ui, st, inf, _, sl = agent.infeasible(lb[tq, iq].copy(), v[tq, iq].copy())
                 u[tq, iq], status[tq, iq], infeasible[tq, iq], slack[tq, iq] = ui, st, inf, sl
         return BatchStep(u, status, infeasible, slack)
 
@@ -399,13 +400,17 @@ def batch_filter(filt: SafetyFilter, n_agents: int) -> BatchFilter | None:
     if getattr(filt, "sensing", None) is not None:
         return None
     cls = type(filt)
-    dense = (n_agents * (n_agents - 1)) // 2 + n_agents <= JointQP.WORKING_SET_MIN_ROWS
     if cls is Centralized and isinstance(filt, Centralized):
-        return BatchCentralized(filt, n_agents) if dense else None
+        filt.reset(n_agents)
+        return BatchCentralized(filt, n_agents) if filt.qp.L.dense else None
     if cls in (DecentralizedFollower, DecentralizedReciprocal):
         assert isinstance(filt, DecentralizedFollower)
         return BatchHostOnly(filt, n_agents)
-    if not dense or not getattr(filt, "others_wall", False):
+    if not isinstance(filt, (CCS2, PCCA)) or not filt.others_wall:
+        return None
+    filt.reset(n_agents)
+    layout = filt._shared_layout if filt.agents else None
+    if layout is None or not layout.dense:
         return None
     if cls is CCS2 and isinstance(filt, CCS2):
         return BatchCCS2(filt, n_agents)

@@ -205,8 +205,14 @@ class HostOnlyAgent(LocalAgent):
         x = self.backend(self.H, self.f, self.A, lb).solution
         if x is not None:
             return x[:2].copy(), QP, False, 0.0, max(float(x[2]), 0.0)
+        return self.infeasible(lb, obs.state.v[i])
+
+    def infeasible(
+        self, lb: FloatArray, v_i: FloatArray
+    ) -> tuple[FloatArray, int, bool, float, float]:
+        """The fallback of :meth:`act` once the QP in ``self.A``, ``self.f``, ``lb`` found no
+        solution: braking or the least-infeasible point (the batched runner calls it too)."""
         if self.fallback == "brake":  # Wang et al.'s alternative: brake when infeasible
-            v_i = obs.state.v[i]
             u = -self.params.lambda1 * v_i
             viol = float(max((lb - self.A[:, :2] @ u)[:-1].max(), 0.0))
             return u, BRAKE, True, viol, 0.0
@@ -216,7 +222,7 @@ class HostOnlyAgent(LocalAgent):
         x = sol2.solution
         if x is not None:
             return x[:2].copy(), LEAST_INFEASIBLE, viol > 1e-6, viol, max(float(x[2]), 0.0)
-        return -self.params.lambda1 * obs.state.v[i], BRAKE, True, float("inf"), 0.0
+        return -self.params.lambda1 * v_i, BRAKE, True, float("inf"), 0.0
 
 
 class DecentralizedFollower(DecentralizedFilter):
