@@ -128,8 +128,9 @@ def test_joint_path_matches_the_per_host_loop_along_a_trial(policy, radius, monk
     monkeypatch.setattr(
         "cbf_marl.policies.joint.solve_hosts", lambda *a: calls.append(1) or real(*a)
     )
-    u, status, pred, _ = closed_loop(policy, 16, radius, 50)
+    u, status, pred, f = closed_loop(policy, 16, radius, 50)
     assert len(calls) == 50  # the joint path ran (and the reference below did not)
+    assert f._warm.scratch[0].size and not f._warm.scratch[0].any()  # left zero after use
     u_ref, status_ref, pred_ref, _ = closed_loop(policy, 16, radius, 50, joint=False)
     assert len(calls) == 50
     np.testing.assert_allclose(u, u_ref, atol=1e-6)

@@ -49,6 +49,7 @@ class HostWarm:
         self.rows: HostRows | None = None
         self.act_p: NDArray[np.bool_] = np.zeros(0, dtype=bool)
         self.act_a: NDArray[np.bool_] = np.zeros(0, dtype=bool)
+        self.scratch = [np.zeros(0)]  # solve_hosts' zero buffer of the dense matrices
 
     def start(self, R: HostRows) -> tuple[NDArray[np.bool_] | None, NDArray[np.bool_] | None]:
         """The rows of ``R`` active at the previous answers (None: none kept)."""
@@ -87,6 +88,17 @@ def _offsets(size: IntArray) -> IntArray:
     return np.cumsum(size) - size
 
 
+_EYE: dict[int, FloatArray] = {}
+
+
+def _eye(k: int) -> FloatArray:
+    """The identity H of a k-variable host QP (the slacks are scaled to unit weight)."""
+    eye = _EYE.get(k)
+    if eye is None:
+        eye = _EYE[k] = np.eye(k)
+    return eye
+
+
 def _round(
     R: HostRows,
     hosts: NDArray[np.bool_],
@@ -98,11 +110,14 @@ def _round(
     sense_p: NDArray[np.bool_],
     sense_a: NDArray[np.bool_],
     solver: str,
+    scratch: list[FloatArray],
 ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.bool_], NDArray[np.bool_]]:
     """One round of constraint generation: every host of ``hosts`` solves the QP of its working
     rows rp, ra (host-major). Variables per host: the controls of the entries its rows touch,
     then one slack per soft row. Returns (x (E, 2) = zref where no QP, slack per agent row,
-    failed hosts, active pair rows, active agent rows of the answers)."""
+    failed hosts, active pair rows, active agent rows of the answers). ``scratch[0]``: a zero
+    buffer for the dense matrices, kept between rounds and samples (fresh pages each round cost
+    more than the solves in a crowded sample at N = 1000) and left zero again."""
     n, E = R.n_agents, R.ent_agent.size
     used = np.zeros(E, dtype=bool)
     used[R.pair_e1[rp]] = True
@@ -120,8 +135,11 @@ def _round(
     rs = ra[soft]
     n_s, srank = _rank(ha[soft], n)
     nz, nr = 2 * m + n_s, n_p + n_a
-    oA, oZ, oL, oH = _offsets(nr * nz), _offsets(nz), _offsets(nr), _offsets(nz * nz)
-    Abuf = np.zeros(int((nr * nz).sum()))
+    oA, oZ, oL = _offsets(nr * nz), _offsets(nz), _offsets(nr)
+    size = int((nr * nz).sum())
+    if scratch[0].size < size:
+        scratch[0] = np.zeros(max(size, 2 * scratch[0].size))
+    Abuf = scratch[0]
     bp = R.pair_b[rp]
     base = oA[hp] + prank * nz[hp]
     c1, c2 = base + col[R.pair_e1[rp]], base + col[R.pair_e2[rp]]
@@ -132,7 +150,9 @@ def _round(
     ca = base + col[R.agent_e[ra]]
     Abuf[ca], Abuf[ca + 1] = R.agent_b[ra, 0], R.agent_b[ra, 1]
     hs = ha[soft]
-    Abuf[base[soft] + 2 * m[hs] + srank] = 1.0
+    # slack variable t = sqrt(rho) s: cost rho s^2 = t^2 (H = I), row coefficient 1 / sqrt(rho)
+    inv = 1.0 / np.sqrt(R.rho)
+    Abuf[base[soft] + 2 * m[hs] + srank] = inv
     Lbuf = np.empty(int(nr.sum()))
     Lbuf[oL[hp] + prank] = lbp[rp]
     Lbuf[oL[ha] + ar] = lba[ra]
@@ -142,28 +162,22 @@ def _round(
     Fbuf = np.zeros(int(nz.sum()))
     zpos = oZ[uh] + 2 * urank
     Fbuf[zpos], Fbuf[zpos + 1] = -zref[ue, 0], -zref[ue, 1]
-    Hbuf = np.zeros(int((nz * nz).sum()))
-    k = 2 * urank  # an entry's first variable in its host's QP; diagonal H: k (nz + 1)
-    Hbuf[oH[uh] + k * (nz[uh] + 1)] = 1.0
-    Hbuf[oH[uh] + (k + 1) * (nz[uh] + 1)] = 1.0
     spos = 2 * m[hs] + srank
-    Hbuf[oH[hs] + spos * (nz[hs] + 1)] = R.rho
     Xbuf = np.zeros(Fbuf.size)
     lam = np.zeros(Lbuf.size)
     failed = np.zeros(n, dtype=bool)
     backend = None if solver == "daqp" else get_backend(solver)
     todo = np.flatnonzero(hosts & (nr > 0))
-    for h, a0, z0, l0, h0, kz, kr in zip(
+    for h, a0, z0, l0, kz, kr in zip(
         todo.tolist(),
         oA[todo].tolist(),
         oZ[todo].tolist(),
         oL[todo].tolist(),
-        oH[todo].tolist(),
         nz[todo].tolist(),
         nr[todo].tolist(),
         strict=True,
     ):
-        Hh = Hbuf[h0 : h0 + kz * kz].reshape(kz, kz)
+        Hh = _eye(kz)
         Ah = Abuf[a0 : a0 + kr * kz].reshape(kr, kz)
         fh, lh = Fbuf[z0 : z0 + kz], Lbuf[l0 : l0 + kr]
         lm: FloatArray | None
@@ -178,11 +192,13 @@ def _round(
             continue
         Xbuf[z0 : z0 + kz] = x
         lam[l0 : l0 + kr] = lm
+    Abuf[c1], Abuf[c1 + 1], Abuf[c2], Abuf[c2 + 1], Abuf[ca], Abuf[ca + 1] = 0.0, 0, 0, 0, 0, 0
+    Abuf[base[soft] + 2 * m[hs] + srank] = 0.0
     x = zref.copy()
     ok = ~failed[uh]
     x[ue[ok], 0], x[ue[ok], 1] = Xbuf[zpos[ok]], Xbuf[zpos[ok] + 1]
     slack = np.zeros(R.agent_e.size)
-    slack[rs] = Xbuf[oZ[hs] + spos]
+    slack[rs] = Xbuf[oZ[hs] + spos] * inv
     act_p = np.zeros(R.pair_e1.size, dtype=bool)
     act_p[rp] = lam[oL[hp] + prank] != 0.0
     act_a = np.zeros(R.agent_e.size, dtype=bool)
@@ -254,6 +270,7 @@ def solve_hosts(
         work_a |= sense_a
     lbp = -R.pair_a - C.pair(c)
     lba = -R.agent_a - C.agent(cw)
+    scratch = [np.zeros(0)] if warm is None else warm.scratch
     live = need.copy()
     fallback = np.zeros(n, dtype=bool)
     done_p = np.zeros(vp.size, dtype=bool)
@@ -265,7 +282,7 @@ def solve_hosts(
         la = np.flatnonzero(np.take(live, R.agent_host))
         rp, ra = lp[work_p[lp]], la[work_a[la]]
         x, slack, failed, act_p, act_a = _round(
-            R, live, rp, ra, zref, lbp, lba, sense_p, sense_a, solver
+            R, live, rp, ra, zref, lbp, lba, sense_p, sense_a, solver, scratch
         )
         fallback |= failed
         live &= ~failed
