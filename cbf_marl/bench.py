@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from cbf_marl.montecarlo.trial import StepInfo, run_trial
-from cbf_marl.params import scaled_params
+from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.policies import make_policy
 from cbf_marl.policies.nominal import LQR
 from cbf_marl.scenarios import sample_trials
@@ -43,12 +45,14 @@ def bench_step(
     solver: str = "daqp",
     seed: int = 0,
     sensing_radius: float = math.inf,
+    overrides: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Median and 99th percentile wall time (seconds) of a whole control step
-    (LQR nominal + every agent's filter)."""
+    (LQR nominal + every agent's filter). ``overrides``: ArenaParams fields (e.g.
+    ``lqr_max_speed``) applied before the arena is scaled to ``n_agents``."""
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps!r}")
-    params = scaled_params(n_agents)
+    params = scaled_params(n_agents, replace(ArenaParams(), **(overrides or {})))
     opts = {} if math.isinf(sensing_radius) else {"sensing_radius": sensing_radius}
     filt = make_policy(policy, params, solver=solver, **opts)
     nominal = _TimedLQR(params)

@@ -9,6 +9,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
+#: fields that may be +inf (meaning "no bound")
+_MAY_BE_INF = ("lqr_max_speed",)
+
 
 @dataclass(frozen=True)
 class ArenaParams:
@@ -33,6 +36,11 @@ class ArenaParams:
             changes none of its rows (a bound of 30 changed DF's Table I h_min; README,
             "Acceleration bound"). The env's action box is its own ``max_accel`` argument
             (default ``cbf_marl.envs.setup.DEFAULT_MAX_ACCEL`` = 10).
+        lqr_max_speed: v_max > 0 bounds the LQR nominal's approach speed: its position error
+            p - g is clipped to the norm (k_v / k_p) v_max, so that from rest it drives at most
+            v_max (:class:`cbf_marl.policies.nominal.LQR`). Default ``inf`` (the only field that
+            may be infinite): the paper's LQR, bit for bit. At paper density the arena grows as
+            sqrt(N) and the plain LQR's speed with it (docs/scale.md, "Large N").
     """
 
     n_agents: int = 5
@@ -49,6 +57,7 @@ class ArenaParams:
     barrier_margin: float = 0.0
     wall_weight: float = 1000.0
     max_accel: float = 1e6
+    lqr_max_speed: float = math.inf
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -59,7 +68,7 @@ class ArenaParams:
             else:
                 if isinstance(v, bool) or not isinstance(v, (int, float)):
                     raise ValueError(f"{f.name} must be a real number, got {v!r}")
-                if not math.isfinite(v):
+                if not math.isfinite(v) and not (f.name in _MAY_BE_INF and v == math.inf):
                     raise ValueError(f"{f.name} must be finite, got {v!r}")
         positive = (
             "agent_radius",
@@ -74,6 +83,7 @@ class ArenaParams:
             "goal_vel_tol",
             "wall_weight",
             "max_accel",
+            "lqr_max_speed",
         )
         for name in positive:
             if getattr(self, name) <= 0:

@@ -22,6 +22,12 @@ Solvers, selectable by name (:data:`SOLVERS`): ``"daqp"`` (DAQP's native API: du
 exact on these problems, the default and the fastest measured here, see ``benchmarks/``), and any
 solver known to qpsolvers by its qpsolvers name (``"clarabel"``, ``"quadprog"``, ``"osqp"``...),
 used as cross-checks.
+
+:func:`solve_sparse` is the path for large sparse QPs (a joint QP's block over hundreds of
+agents, where dense DAQP costs seconds): Clarabel's interior point on scipy.sparse matrices at
+tight tolerances, then an exact *polish* on the rows it finds active (one sparse KKT solve,
+kept only when its multipliers and every row check out), so the answer equals the dense one to
+round-off (tests/test_scale.py).
 """
 
 from __future__ import annotations
@@ -30,9 +36,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import clarabel
 import daqp
 import numpy as np
 import qpsolvers
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -149,6 +158,88 @@ def _qpsolvers_backend(
         return Solution(None, "infeasible" if infeasible else sol.status)
 
     return _solve
+
+
+def _clarabel_settings() -> clarabel.DefaultSettings:
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    s.max_threads = 1  # the machine is shared; one thread is also reproducible
+    # tight: the objective of a large block is ~1e6, so the default relative gap is ~1e-2 in
+    # the controls (measured); these give ~1e-7 before the polish
+    s.tol_gap_abs, s.tol_gap_rel, s.tol_feas, s.tol_ktratio = 1e-12, 1e-14, 1e-12, 1e-12
+    s.max_iter = 100
+    return s
+
+
+_POLISH_TOL = 1e-9
+
+
+def _polish(
+    hdiag: FloatArray, f: FloatArray, A: sp.csr_matrix, lb: FloatArray, x: FloatArray, y: FloatArray
+) -> FloatArray | None:
+    """The exact optimum on the rows an interior-point answer (x, duals y) finds active, or None.
+
+    With H = diag(d), active rows S and z* = -f / d: (A_S D^-1 A_S') lam = lb_S - A_S z*,
+    z = z* + D^-1 A_S' lam, kept only when lam >= 0 and every row holds (the KKT conditions, to
+    round-off). S: the rows whose dual exceeds their slack; if that fails, also the rows with a
+    slack below 1e-6 (relative). A singular system (degenerate rows) fails.
+    """
+    slack = A @ x - lb
+    zstar = -f / hdiag
+    scale = 1.0 + np.abs(lb)
+    first = y > slack
+    for S in (first, first | (slack <= 1e-6 * scale)):
+        idx = np.flatnonzero(S)
+        lam, z = np.zeros(0), zstar
+        if idx.size:
+            As = A[idx]
+            M = (As @ sp.diags(1.0 / hdiag) @ As.T).tocsc()
+            try:
+                lam = spla.splu(M).solve(lb[idx] - As @ zstar)
+            except RuntimeError:  # singular: degenerate active rows
+                continue
+            z = zstar + (As.T @ lam) / hdiag
+        lam_tol = _POLISH_TOL * (1.0 + np.abs(lam).max(initial=0.0))
+        if (
+            np.all(np.isfinite(z))
+            and lam.min(initial=0.0) >= -lam_tol
+            and np.all(A @ z - lb >= -_POLISH_TOL * scale)
+        ):
+            return z
+    return None
+
+
+def solve_sparse(hdiag: FloatArray, f: FloatArray, A: sp.spmatrix, lb: FloatArray) -> Solution:
+    """Solve min 1/2 z' diag(hdiag) z + f'z s.t. A z >= lb, A sparse (module docstring).
+
+    Status ``"optimal"`` (the polished answer, else Clarabel's to its tolerance),
+    ``"infeasible"`` (Clarabel's certificate) or ``"failed"``; never raises.
+    """
+    Ar = sp.csr_matrix(A)
+    try:
+        solver = clarabel.DefaultSolver(
+            sp.diags(hdiag, format="csc"),
+            f,
+            sp.csc_matrix(-Ar),
+            -lb,
+            [clarabel.NonnegativeConeT(lb.size)],
+            _clarabel_settings(),
+        )
+        r = solver.solve()
+    except Exception as exc:  # noqa: BLE001 - backend errors must not leak
+        return Solution(None, f"failed: {exc}")
+    status = str(r.status)
+    if status == "PrimalInfeasible":
+        return Solution(None, "infeasible", int(r.iterations))
+    if status not in ("Solved", "AlmostSolved"):
+        return Solution(None, f"failed: clarabel {status}", int(r.iterations))
+    x = np.asarray(r.x, dtype=float)
+    z = _polish(hdiag, f, Ar, lb, x, np.asarray(r.z, dtype=float))
+    if z is None:
+        if status != "Solved" or np.any(Ar @ x - lb < -1e-7 * (1.0 + np.abs(lb))):
+            return Solution(None, f"failed: clarabel {status}, not polished", int(r.iterations))
+        z = x
+    return Solution(z, "optimal", int(r.iterations))
 
 
 #: solver registry: name -> backend. Any other name is tried through qpsolvers.

@@ -67,3 +67,54 @@ def test_discrete_lqr_gain_close_to_continuous_and_stabilising():
     assert make_nominal("lqr:discrete").discrete
     with pytest.raises(ValueError, match="lqr:discrete"):
         make_nominal("pid")
+
+
+def test_saturated_lqr_is_the_lqr_within_e_max_and_clipped_beyond():
+    params = ArenaParams(lqr_max_speed=3.0)
+    sat, plain = LQR(params), LQR()
+    kp, kv = plain.K[0, 0], plain.K[0, 2]
+    assert sat.max_error == pytest.approx(kv / kp * 3.0)
+    assert plain.max_error == math.inf
+    rng = np.random.default_rng(0)
+    goals = rng.normal(size=(200, 2)) * 10
+    p = goals + rng.normal(size=(200, 2)) * sat.max_error
+    v = rng.normal(size=(200, 2))
+    sat.reset(goals)
+    plain.reset(goals)
+    u_sat, u = sat(p, v), plain(p, v)
+    err = np.linalg.norm(p - goals, axis=1)
+    inside = err <= sat.max_error
+    assert inside.any() and (~inside).any()
+    np.testing.assert_array_equal(u_sat[inside], u[inside])  # the paper's LQR, bit for bit
+    # beyond e_max: the position term has norm k_p e_max and points at the goal
+    pos = -(u_sat + kv * v)
+    np.testing.assert_allclose(np.linalg.norm(pos[~inside], axis=1), kp * sat.max_error)
+    cos = np.sum(pos * (p - goals), axis=1) / (np.linalg.norm(pos, axis=1) * err)
+    np.testing.assert_allclose(cos[~inside], 1.0)
+
+
+def test_saturated_lqr_bounds_the_speed_from_rest():
+    v_max = 4.0
+    params = ArenaParams(n_agents=1, lqr_max_speed=v_max)
+    lqr, plain = LQR(params), LQR(ArenaParams(n_agents=1))
+    goal = np.array([[200.0, 0.0]])
+    for ctrl, bounded in ((lqr, True), (plain, False)):
+        ctrl.reset(goal)
+        p, v, top = np.zeros((1, 2)), np.zeros((1, 2)), 0.0
+        for _ in range(4000):  # 200 s at dt = 0.05, exact double-integrator steps
+            u = ctrl(p, v)
+            p, v = p + params.dt * v + 0.5 * params.dt**2 * u, v + params.dt * u
+            top = max(top, float(np.linalg.norm(v)))
+        assert np.linalg.norm(p - goal) < 0.1  # still converges
+        assert (top <= v_max + 1e-9) == bounded
+    assert top > 50.0  # the paper's LQR from 200 m away: ~0.29 x distance
+
+
+def test_default_lqr_max_speed_leaves_the_paper_lqr_unchanged():
+    assert ArenaParams().lqr_max_speed == math.inf
+    lqr = LQR()
+    rng = np.random.default_rng(1)
+    goals, p, v = (rng.normal(size=(50, 2)) * 100 for _ in range(3))
+    lqr.reset(goals)
+    kp, kv = lqr.K[0, 0], lqr.K[0, 2]
+    np.testing.assert_array_equal(lqr(p, v), -kp * (p - goals) - kv * v)

@@ -23,12 +23,18 @@ POSITIVE = [
     "goal_vel_tol",
     "wall_weight",
     "max_accel",
+    "lqr_max_speed",
 ]
+#: fields whose default is inf ("no bound"): +inf is valid there
+MAY_BE_INF = ["lqr_max_speed"]
 
 
 @pytest.mark.parametrize("name", FIELDS)
 @pytest.mark.parametrize("bad", ["3", None, True, float("nan"), float("inf"), [1.0]])
 def test_non_numbers_raise_naming_the_field(name, bad):
+    if name in MAY_BE_INF and bad == float("inf"):
+        assert getattr(ArenaParams(**{name: bad}), name) == math.inf
+        bad = -math.inf
     with pytest.raises(ValueError, match=name):
         ArenaParams(**{name: bad})
 

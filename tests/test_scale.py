@@ -22,6 +22,7 @@ from cbf_marl.qp import get_backend
 
 DAQP = get_backend("daqp")
 BLOCK_MIN = rows_mod.BLOCK_MIN_AGENTS
+SPARSE_MIN = rows_mod.SPARSE_MIN_AGENTS
 
 
 def crowd(seed: int, n: int, vscale: float = 3.0, spread: float = 1.0):
@@ -58,9 +59,12 @@ def monolithic(rows, zref, c, cw):
     seed=st.integers(0, 10**6),
     n=st.integers(6, 30),
     radius=st.sampled_from([8.0, 15.0, math.inf]),
+    sparse=st.booleans(),
 )
-def test_blocks_and_constraint_generation_match_the_monolithic_qp(seed, n, radius):
+def test_blocks_and_constraint_generation_match_the_monolithic_qp(seed, n, radius, sparse):
     rows_mod.BLOCK_MIN_AGENTS = 2  # split every reduced QP into its blocks
+    # sparse: every block of 2 agents or more to the sparse solver (Clarabel + polish)
+    rows_mod.SPARSE_MIN_AGENTS = 2 if sparse else SPARSE_MIN
     prm, s, u0 = crowd(seed, n)
     sel = None if math.isinf(radius) else radius_pairs(s.p, radius)
     pairs = pair_terms(s.p, s.v, prm.r_sq, prm.l0, prm.l1, sel)
@@ -74,6 +78,7 @@ def test_blocks_and_constraint_generation_match_the_monolithic_qp(seed, n, radiu
     assert status in (NOMINAL, QP)
     np.testing.assert_allclose(z, ref, atol=1e-6)
     rows_mod.BLOCK_MIN_AGENTS = BLOCK_MIN
+    rows_mod.SPARSE_MIN_AGENTS = SPARSE_MIN
 
 
 def test_blocks_split_far_apart_groups(monkeypatch):
@@ -349,3 +354,49 @@ def test_library_matches_the_plain_per_agent_loop(policy):
         p, v = zoh_step(p, v, want.u, prm.dt)
         a = want.u
     assert n_qp > 0
+
+
+def _sparse_problem(seed: int, nv: int, m: int):
+    """min 1/2 z'Hz + f'z, H diagonal, s.t. A z >= lb with 2-4 nonzeros per row, feasible."""
+    rng = np.random.default_rng(seed)
+    hdiag = rng.uniform(0.5, 1e3, nv) ** rng.integers(0, 2, nv)  # ones and wall-like weights
+    A = np.zeros((m, nv))
+    for r in range(m):
+        cols = rng.choice(nv, size=min(nv, int(rng.integers(2, 5))), replace=False)
+        A[r, cols] = rng.normal(0, 5, cols.size)
+    z0 = rng.normal(0, 3, nv)
+    lb = A @ z0 - rng.exponential(1.0, m) * (rng.random(m) < 0.7)  # some rows tight at z0
+    f = -hdiag * rng.normal(0, 50, nv)  # cost centre far out: many active rows
+    return hdiag, f, A, lb
+
+
+def test_sparse_solver_matches_daqp():
+    """Every answer the sparse path gives is DAQP's; it fails (the caller then uses DAQP) on
+    few of these badly scaled problems (weights 1 to 1e3, cost centres ~1e4)."""
+    import scipy.sparse as sp
+
+    from cbf_marl.qp import solve_sparse
+
+    rng = np.random.default_rng(0)
+    found = 0
+    for seed in range(60):
+        nv = int(rng.integers(2, 120))
+        m = max(1, int(nv * rng.uniform(0.2, 1.5)))
+        hdiag, f, A, lb = _sparse_problem(seed, nv, m)
+        ref = DAQP(np.diag(hdiag), f, A, lb)
+        got = solve_sparse(hdiag, f, sp.csr_matrix(A), lb)
+        assert ref.found and got.status != "infeasible"
+        if got.found:
+            found += 1
+            np.testing.assert_allclose(got.x, ref.x, atol=1e-7 * (1.0 + np.abs(ref.x).max()))
+    assert found >= 54
+
+
+def test_sparse_solver_reports_infeasible_rows():
+    import scipy.sparse as sp
+
+    from cbf_marl.qp import solve_sparse
+
+    A = sp.csr_matrix(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]))
+    sol = solve_sparse(np.ones(2), np.zeros(2), A, np.array([1.0, 0.0, -5.0]))  # z0 >= 1, <= 0
+    assert sol.status == "infeasible" and sol.x is None

@@ -8,6 +8,7 @@ import math
 
 from cbf_marl.bench import bench_step
 from cbf_marl.montecarlo.report import atomic_write_text
+from cbf_marl.params import parse_param_overrides
 from cbf_marl.policies import POLICIES, get_policy_class
 
 
@@ -45,6 +46,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="each agent's QP holds only the agents within this centre distance (default inf: "
         "the paper's all pairs); needed for N in the hundreds",
     )
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an ArenaParams field, e.g. lqr_max_speed=6 (the saturated LQR); "
+        "repeatable (n_agents: use --n-agents; the arena is scaled to the paper's density)",
+    )
     p.add_argument("--solver", default="daqp", help="QP solver (default daqp)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None, help="write the results as a JSON list here")
@@ -61,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--n-agents must be positive, got {args.n_agents}")
     if not args.sensing_radius > 0:  # NaN too
         raise ValueError(f"--sensing-radius must be > 0 (or inf), got {args.sensing_radius}")
+    overrides = parse_param_overrides(args.param, forbidden=("n_agents", "arena_radius"))
     rows = []
     radius = args.sensing_radius
     print(
@@ -69,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     )
     for name in policies:
         for n in args.n_agents:
-            r = bench_step(name, n, args.steps, args.solver, args.seed, radius)
+            r = bench_step(name, n, args.steps, args.solver, args.seed, radius, overrides)
             rows.append(r)
             margin = 0.05 / r["median_s"]
             print(

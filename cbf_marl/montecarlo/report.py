@@ -342,7 +342,10 @@ def load_tables_json(out_dir: str | Path) -> dict[str, Any]:
 def params_from_json(meta: Mapping[str, Any]) -> ArenaParams:
     """The ArenaParams stored in tables.json (margin 0)."""
     known = {f.name for f in dataclasses.fields(ArenaParams)}
-    return ArenaParams(**{k: v for k, v in meta["params"].items() if k in known})
+    # _json_safe wrote an infinite field (lqr_max_speed's default) as "inf"
+    return ArenaParams(
+        **{k: float(v) if v == "inf" else v for k, v in meta["params"].items() if k in known}
+    )
 
 
 def load_trials_csv(out_dir: str | Path) -> list[dict[str, Any]]:

@@ -74,6 +74,12 @@ class LQR:
     applied at the sample rate (the paper gives Q and R, not a discrete design);
     ``discrete=True`` uses the discrete-time LQR of the ZOH model with the same Q, R (the
     per-sample cost weights Q, R, as in MATLAB's dlqr) instead.
+
+    A finite ``params.lqr_max_speed`` v_max gives the *saturated* LQR (an option, not the
+    paper's): u_0i = -k_p sat(p_i - g_i) - k_v v_i, the position error clipped to the norm
+    e_max = (k_v / k_p) v_max. From rest along a line, v' = k_p e_max - k_v v rises to at most
+    k_p e_max / k_v = v_max; within e_max of the goal it is the paper's LQR. The default ``inf``
+    is the paper's LQR, bit for bit (the same expression).
     """
 
     def __init__(self, params: ArenaParams | None = None, discrete: bool = False) -> None:
@@ -89,6 +95,8 @@ class LQR:
         kp, kv = self._kp[0, 0], self._kv[0, 0]
         scalar = np.allclose(self._kp, kp * np.eye(2)) and np.allclose(self._kv, kv * np.eye(2))
         self._scalar = (float(kp), float(kv)) if scalar else None
+        #: e_max of the saturated LQR (inf: the paper's LQR); Q = q I, R = r I: scalar gains
+        self.max_error = float(kv / kp * self.params.lqr_max_speed)
         self.goals: FloatArray | None = None
 
     def reset(self, goals: FloatArray) -> None:
@@ -99,11 +107,15 @@ class LQR:
     ) -> FloatArray:
         if self.goals is None:
             raise RuntimeError("LQR.reset(goals) must be called before use")
+        err = p - self.goals
+        if self.max_error < np.inf:  # saturated LQR: |err_i| <= e_max
+            e_max = self.max_error
+            err = err * (e_max / np.maximum(np.linalg.norm(err, axis=1), e_max))[:, None]
         # u0_i = -K [p_i - g_i; v_i]
         if self._scalar is not None:
             kp, kv = self._scalar
-            return -kp * (p - self.goals) - kv * v
-        return -(p - self.goals) @ self._kp.T - v @ self._kv.T
+            return -kp * err - kv * v
+        return -err @ self._kp.T - v @ self._kv.T
 
 
 def make_nominal(

@@ -26,10 +26,11 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from cbf_marl.policies.base import BRAKE, LEAST_INFEASIBLE, NOMINAL, QP, least_infeasible
-from cbf_marl.qp import Solution
+from cbf_marl.qp import Solution, solve_sparse
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -65,6 +66,11 @@ _ROW_TOL = 1e-9
 #: reduced QPs over fewer agents are solved whole: splitting costs more Python than it saves
 #: DAQP time there (measured: PCCA at N = 50, ~47 agents, 1.4x slower split)
 BLOCK_MIN_AGENTS = 64
+#: blocks over at least this many agents go to the sparse solver (Clarabel + exact polish)
+#: when the solver is DAQP: dense DAQP grows steeply with the block, the crossover is at 100-150
+#: agents (the blocks of a closed-loop N = 1000 Centralized trial, measured by
+#: benchmarks/sparse_blocks.py; docs/scale.md)
+SPARSE_MIN_AGENTS = 128
 _MAX_ROUNDS = 20
 
 
@@ -132,6 +138,57 @@ def component_labels(m: int, ei: IntArray, ej: IntArray) -> IntArray:
         lab = new
 
 
+def _block_qp_sparse(
+    R: JointRows,
+    agents: IntArray,
+    rp: IntArray,
+    ra: IntArray,
+    zref: FloatArray,
+    lbp: FloatArray,
+    lba: FloatArray,
+) -> tuple[FloatArray, FloatArray, sp.csr_matrix, FloatArray]:
+    """(diag H, f, A sparse, lb) of the same QP as :func:`_block_qp` (same variable and row
+    order), never dense: a pair row has 4 entries, an agent row 2 (+ 1 for its slack)."""
+    m = agents.size
+    loc = np.empty(R.n, dtype=np.intp)
+    loc[agents] = np.arange(m)
+    soft_rows = np.flatnonzero(R.agent_soft[ra])
+    ns, np_ = soft_rows.size, rp.size
+    b, ci, cj = R.pair_b[rp], 2 * loc[R.pair_i[rp]], 2 * loc[R.pair_j[rp]]
+    ba, ca = R.agent_b[ra], 2 * loc[R.agent_j[ra]]
+    kp, ka = np.arange(np_), np_ + np.arange(ra.size)
+    rows = np.concatenate([np.repeat(kp, 4), np.repeat(ka, 2), np_ + soft_rows])
+    cols = np.concatenate(
+        [
+            np.stack([ci, ci + 1, cj, cj + 1], 1).ravel(),
+            np.stack([ca, ca + 1], 1).ravel(),
+            2 * m + np.arange(ns),
+        ]
+    )
+    vals = np.concatenate([np.concatenate([b, -b], 1).ravel(), ba.ravel(), np.ones(ns)])
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(np_ + ra.size, 2 * m + ns))
+    hdiag = np.concatenate([np.ones(2 * m), np.full(ns, R.rho)])
+    f = np.concatenate([-zref[agents].ravel(), np.zeros(ns)])
+    return hdiag, f, A, np.concatenate([lbp[rp], lba[ra]])
+
+
+def _blocks(R: JointRows, rp: IntArray, ra: IntArray) -> list[tuple[IntArray, IntArray, IntArray]]:
+    """(agents, pair rows, agent rows) of each independent block of the QP over rows rp, ra:
+    the connected components of the graph of agents sharing a pair row (the cost is
+    separable, so solving them one by one is exact); one block below ``BLOCK_MIN_AGENTS``."""
+    agents = np.unique(np.concatenate([R.pair_i[rp], R.pair_j[rp], R.agent_j[ra]]))
+    m = agents.size
+    if m < BLOCK_MIN_AGENTS:
+        return [(agents, rp, ra)]
+    loc = np.empty(R.n, dtype=np.intp)
+    loc[agents] = np.arange(m)
+    lab = component_labels(m, loc[R.pair_i[rp]], loc[R.pair_j[rp]])
+    if lab.max(initial=0) == 0:
+        return [(agents, rp, ra)]
+    lab_p, lab_a = lab[loc[R.pair_i[rp]]], lab[loc[R.agent_j[ra]]]
+    return [(agents[lab == b], rp[lab_p == b], ra[lab_a == b]) for b in np.unique(lab)]
+
+
 def _solve_blocks(
     R: JointRows,
     rp: IntArray,
@@ -143,46 +200,33 @@ def _solve_blocks(
     x: FloatArray,
     slack: FloatArray,
     hard_out: list | None = None,
+    sparse_min: int = 0,
 ) -> bool:
-    """Solve the QP restricted to rows rp, ra block by block into x (n, 2), slack (M,).
-
-    The blocks are the connected components of the graph of agents that share a pair row;
-    the cost is separable per agent, so solving them one by one is exact. With ``hard_out``
-    a failed block is not an error: its (H, f, A, lb, hard, agents, soft) are appended.
-    """
-    agents = np.unique(np.concatenate([R.pair_i[rp], R.pair_j[rp], R.agent_j[ra]]))
-    m = agents.size
-    H, f, A, lb, hard, soft = _block_qp(R, agents, rp, ra, zref, lbp, lba)
-    loc = np.empty(R.n, dtype=np.intp)
-    loc[agents] = np.arange(m)
-    lab = (
-        component_labels(m, loc[R.pair_i[rp]], loc[R.pair_j[rp]]) if m >= BLOCK_MIN_AGENTS else None
-    )
-    if lab is None or lab.max(initial=0) == 0:  # one block: the whole reduced QP
-        blocks = [(np.arange(m), np.arange(lb.size), np.arange(soft.size))]
-    else:
-        row_lab = np.concatenate([lab[loc[R.pair_i[rp]]], lab[loc[R.agent_j[ra]]]])
-        slack_lab = row_lab[rp.size + np.flatnonzero(R.agent_soft[ra])]
-        blocks = [
-            (np.flatnonzero(lab == b), np.flatnonzero(row_lab == b), np.flatnonzero(slack_lab == b))
-            for b in np.unique(lab)
-        ]
-    for q, rows, st in blocks:
-        if len(blocks) == 1:
-            Hb, fb, Ab, lbb = H, f, A, lb
-        else:
-            cols = np.concatenate([np.stack([2 * q, 2 * q + 1], 1).ravel(), 2 * m + st])
-            Hb, fb, Ab, lbb = H[np.ix_(cols, cols)], f[cols], A[np.ix_(rows, cols)], lb[rows]
-        sol = backend(Hb, fb, Ab, lbb)
+    """Solve the QP restricted to rows rp, ra block by block (:func:`_blocks`) into x (n, 2),
+    slack (M,). A block over ``sparse_min`` (> 0) agents or more goes to the sparse solver
+    (:func:`cbf_marl.qp.solve_sparse`; if it neither solves nor proves infeasibility, to
+    ``backend``), the others to ``backend``. With ``hard_out`` a failed
+    block is not an error: its dense (H, f, A, lb, hard, obstacle mask, agents, soft) are
+    appended."""
+    for ag, bp, ba in _blocks(R, rp, ra):
+        soft = ba[R.agent_soft[ba]]
+        sol = None
+        if 0 < sparse_min <= ag.size:
+            sol = solve_sparse(*_block_qp_sparse(R, ag, bp, ba, zref, lbp, lba))
+            if not (sol.found or sol.status == "infeasible"):
+                sol = None  # Clarabel not converged or not polished (rare): the dense solver
+        if sol is None:
+            sol = backend(*_block_qp(R, ag, bp, ba, zref, lbp, lba)[:4])
         xb = sol.solution
         if xb is None:
             if hard_out is None:
                 return False
-            obst = np.concatenate([np.zeros(rp.size, bool), ~R.agent_soft[ra]])[rows]
-            hard_out.append((Hb, fb, Ab, lbb, hard[rows], obst, agents[q], soft[st]))
+            H, f, A, lb, hard, _ = _block_qp(R, ag, bp, ba, zref, lbp, lba)
+            obst = np.concatenate([np.zeros(bp.size, bool), ~R.agent_soft[ba]])
+            hard_out.append((H, f, A, lb, hard, obst, ag, soft))
             continue
-        x[agents[q]] = xb[: 2 * q.size].reshape(-1, 2)
-        slack[soft[st]] = xb[2 * q.size :]
+        x[ag] = xb[: 2 * ag.size].reshape(-1, 2)
+        slack[soft] = xb[2 * ag.size :]
     return True
 
 
@@ -225,15 +269,17 @@ def solve_rows(
     if warm and warm["p"].size == vp.size and warm["a"].size == va.size:
         work_p |= warm["p"]
         work_a |= warm["a"]
+    sparse_min = SPARSE_MIN_AGENTS if solver == "daqp" else 0
     for _ in range(_MAX_ROUNDS):
         x, slack = zref.copy(), np.zeros(R.agent_j.size)
-        if not _solve_blocks(
-            R, np.flatnonzero(work_p), np.flatnonzero(work_a), zref, lbp, lba, backend, x, slack
-        ):
+        wp, wa = np.flatnonzero(work_p), np.flatnonzero(work_a)
+        if not _solve_blocks(R, wp, wa, zref, lbp, lba, backend, x, slack, None, sparse_min):
             break  # infeasible (or failed) on a subset: decide on the full problem
         gp, ga = _lhs(R, x, x)
-        bad_p = gp < lbp - tol_p
-        bad_a = ga + slack < lba - tol_a
+        # rows outside the working set that the answer violates (the working rows were the
+        # solver's, held to its tolerance)
+        bad_p = (gp < lbp - tol_p) & ~work_p
+        bad_a = (ga + slack < lba - tol_a) & ~work_a
         if not (bad_p.any() or bad_a.any()):
             np.maximum.at(slack_agent, R.agent_j, np.maximum(slack, 0.0))
             if warm is not None:  # the rows that hold with equality (to 1e-6) at the answer
@@ -242,7 +288,7 @@ def solve_rows(
             return x, slack_agent, QP, False, 0.0
         work_p |= bad_p
         work_a |= bad_a
-    return _least_infeasible(R, zref, lbp, lba, backend, solver)
+    return _least_infeasible(R, zref, lbp, lba, backend, solver, sparse_min)
 
 
 def _least_infeasible(
@@ -252,6 +298,7 @@ def _least_infeasible(
     lba: FloatArray,
     backend: Backend,
     solver: str,
+    sparse_min: int = 0,
 ) -> tuple[FloatArray, FloatArray, int, bool, float]:
     """Full problem, block by block: the QP, else its least-infeasible point (cbf_marl.qp)."""
     n = R.n
@@ -259,7 +306,7 @@ def _least_infeasible(
     slack_agent = np.zeros(n)
     failed: list = []
     all_p, all_a = np.arange(R.pair_i.size), np.arange(R.agent_j.size)
-    _solve_blocks(R, all_p, all_a, zref, lbp, lba, backend, x, slack, failed)
+    _solve_blocks(R, all_p, all_a, zref, lbp, lba, backend, x, slack, failed, sparse_min)
     status, infeasible, viol = QP, False, 0.0
     for H, f, A, lb, hard, obst, agents, soft in failed:
         # obstacle (hard agent) rows stay exact first, as policies.base.least_infeasible
