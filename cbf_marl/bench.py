@@ -85,4 +85,5 @@ def bench_step(
         "mean_s": float(t.mean()),
         "steps": int(t.size),
         "arena_radius": params.arena_radius,
+        "overrides": dict(overrides or {}),
     }

@@ -118,3 +118,12 @@ def test_default_lqr_max_speed_leaves_the_paper_lqr_unchanged():
     lqr.reset(goals)
     kp, kv = lqr.K[0, 0], lqr.K[0, 2]
     np.testing.assert_array_equal(lqr(p, v), -kp * (p - goals) - kv * v)
+
+
+def test_saturated_lqr_is_not_run_by_the_plain_lqr_batch():
+    from cbf_marl.montecarlo.batch import batchable
+    from cbf_marl.scenarios import sample_trials
+
+    (sc,) = sample_trials(1, seed=0, params=ArenaParams())
+    assert batchable("centralized", sc, ArenaParams())
+    assert not batchable("centralized", sc, ArenaParams(lqr_max_speed=2.0))

@@ -400,3 +400,18 @@ def test_sparse_solver_reports_infeasible_rows():
     A = sp.csr_matrix(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0]]))
     sol = solve_sparse(np.ones(2), np.zeros(2), A, np.array([1.0, 0.0, -5.0]))  # z0 >= 1, <= 0
     assert sol.status == "infeasible" and sol.x is None
+
+
+def test_cli_bench_param_reaches_the_arena(tmp_path):
+    """``cbf-marl bench --param lqr_max_speed=3`` sets the saturated LQR; bad keys: exit 2."""
+    import json
+
+    from cbf_marl.cli import main
+
+    out = tmp_path / "b.json"
+    cmd = ["bench", "--policies", "centralized", "--n-agents", "8", "--steps", "2"]
+    assert main([*cmd, "--param", "lqr_max_speed=3", "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())
+    assert row["overrides"] == {"lqr_max_speed": 3.0}
+    assert main([*cmd, "--param", "nope=1"]) == 2
+    assert main([*cmd, "--param", "lqr_max_speed=-1"]) == 2

@@ -44,8 +44,8 @@ def _prepare(
         return None
     params = replace(params, n_agents=n) if params.n_agents != n else params
     nom = make_nominal(nominal, params)
-    if not isinstance(nom, LQR) or nom._scalar is None:
-        return None
+    if not isinstance(nom, LQR) or nom._scalar is None or nom.max_error < np.inf:
+        return None  # the batch's LQR is the plain one (not the saturated lqr_max_speed form)
     bf = batch_filter(make_policy(policy, params, **dict(options)), n)
     return None if bf is None else (bf, nom._scalar)
 

@@ -343,9 +343,10 @@ def params_from_json(meta: Mapping[str, Any]) -> ArenaParams:
     """The ArenaParams stored in tables.json (margin 0)."""
     known = {f.name for f in dataclasses.fields(ArenaParams)}
     # _json_safe wrote an infinite field (lqr_max_speed's default) as "inf"
-    return ArenaParams(
-        **{k: float(v) if v == "inf" else v for k, v in meta["params"].items() if k in known}
-    )
+    kw: dict[str, Any] = {
+        k: float(v) if v == "inf" else v for k, v in meta["params"].items() if k in known
+    }
+    return ArenaParams(**kw)
 
 
 def load_trials_csv(out_dir: str | Path) -> list[dict[str, Any]]:
