@@ -25,14 +25,16 @@ COMMANDS = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or with ``only`` of that one command (``main`` does so when
+    the command is named: the other command modules, and what they import, are not loaded)."""
     parser = argparse.ArgumentParser(
         prog="cbf-marl",
         description="Safe multi-agent navigation with CBF safety filters (Jankovic & Santillo).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMANDS:
+    for name in COMMANDS if only is None else [only]:
         try:
             mod = importlib.import_module(f"cbf_marl.commands.{name}")
         except ModuleNotFoundError as exc:  # a command whose module is not written yet
@@ -44,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv[0] if argv and argv[0] in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
         rc = args.func(args)

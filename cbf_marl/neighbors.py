@@ -12,7 +12,6 @@ import math
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
 
 from cbf_marl.barriers import pair_index
 
@@ -49,6 +48,8 @@ def radius_pairs(p: FloatArray, radius: float) -> tuple[IntArray, IntArray]:
     n = p.shape[0]
     if math.isinf(radius):
         return pair_index(n)
+    from scipy.spatial import cKDTree  # slow to import (0.3 s), only for a finite radius
+
     pairs = cKDTree(p).query_pairs(radius, output_type="ndarray")
     if pairs.size == 0:
         empty = np.zeros(0, dtype=np.intp)
@@ -64,5 +65,7 @@ def neighbour_lists(p: FloatArray, radius: float) -> list[IntArray]:
     if math.isinf(radius):
         everyone = np.arange(n)
         return [everyone] * n
+    from scipy.spatial import cKDTree  # slow to import (0.3 s), only for a finite radius
+
     lists = cKDTree(p).query_ball_point(p, radius, return_sorted=True)
     return [np.asarray(nb, dtype=np.intp) for nb in lists]

@@ -22,6 +22,7 @@ ROOT = Path(cbf_marl.__file__).resolve().parent
 #: third-party packages that may only be imported lazily (optional or slow to import)
 HEAVY = (
     "torch", "stable_baselines3", "supersuit", "matplotlib", "ray", "dask", "rich", "tqdm.rich",
+    "scipy.spatial",  # 0.3 s to import; only a finite sensing radius needs it (neighbors.py)
 )
 
 #: (importer prefix, forbidden target prefixes)
