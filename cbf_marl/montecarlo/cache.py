@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -104,24 +105,36 @@ def _source_stats() -> tuple[tuple[str, int, int], ...]:
 #: the result sources as this process imported them (stat only: nothing is hashed at import)
 _IMPORTED_STATS = _source_stats()
 _LOADED: list[str] = []
+#: code versions by the sha256 of the raw bytes of the sources they were hashed from
+_VERSIONS: dict[str, str] = {}
 
 
 def code_version(root: Path | None = None) -> str:
     """``__version__`` + sha256 (first 16 hex digits) of the code of :func:`result_sources`
     (docstrings and comments stripped), as on disk now (``root``: another copy of the package).
 
-    Not cached: a long-lived process (a notebook, a reused worker) may have loaded older code
-    than what is on disk; :func:`loaded_code_version` is the version of the loaded code and
+    Memoized by the sources' raw bytes (parsing them is what costs). A long-lived process (a
+    notebook, a reused worker) may have loaded older code than what is on disk;
+    :func:`loaded_code_version` is the version of the loaded code and
     :mod:`cbf_marl.montecarlo.tables` compares the two.
     """
     root = (_ROOT if root is None else Path(root)).resolve()
+    files = result_sources(root)
+    raw = hashlib.sha256()  # the files' bytes: cheap; the normalized hash below is not
+    for f in files:
+        raw.update(str(f).encode() + b"\0" + f.read_bytes() + b"\0")
+    stats = raw.hexdigest()
+    known = _VERSIONS.get(stats)  # the very same bytes on disk: the same version
+    if known is not None:
+        return known
     h = hashlib.sha256()
-    for f in result_sources(root):
+    for f in files:
         h.update(f.relative_to(root).as_posix().encode())
         h.update(b"\0")
         h.update(_normalized_source(f).encode())
         h.update(b"\0")
-    return f"{cbf_marl.__version__}+{h.hexdigest()[:16]}"
+    version = _VERSIONS[stats] = f"{cbf_marl.__version__}+{h.hexdigest()[:16]}"
+    return version
 
 
 def loaded_code_version() -> str:
@@ -162,6 +175,13 @@ def _array_digest(a: np.ndarray) -> str:
     return f"{a.shape}:" + hashlib.sha256(a.tobytes()).hexdigest()
 
 
+@functools.lru_cache(maxsize=256)
+def _params_dict(params: ArenaParams) -> dict[str, Any]:
+    """``dataclasses.asdict(params)`` (memoized: the tables key 1200 trials with a few params;
+    callers only read it)."""
+    return dataclasses.asdict(params)
+
+
 def trial_key(
     policy: str,
     options: Mapping[str, Any],
@@ -176,7 +196,7 @@ def trial_key(
         "format": CACHE_FORMAT,
         "policy": policy,
         "options": {k: options[k] for k in sorted(options)},
-        "params": dataclasses.asdict(params),
+        "params": _params_dict(params),
         "starts": _array_digest(scenario.starts),
         "goals": _array_digest(scenario.goals),
         "velocities": _array_digest(scenario.velocities),
