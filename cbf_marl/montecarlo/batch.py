@@ -172,20 +172,21 @@ def _simulate(
             raise ValueError("u_nom must be finite (no NaN or inf)")
         res = bf.step(p, v, a_prev, u0, k, X, xx)
         st = res.status.max(axis=1)
-        li = st >= LEAST_INFEASIBLE
-        if li.any():
+        st_max = st.max()
+        if st_max >= LEAST_INFEASIBLE:
+            li = st >= LEAST_INFEASIBLE
             book.n_li += np.count_nonzero(res.status >= LEAST_INFEASIBLE, axis=1) * li
             inf = li & res.infeasible.any(axis=1)
             book.any_inf |= inf
             book.n_inf_steps += inf
             book.inf_agent += res.infeasible * inf[:, None]
-        qp = st > NOMINAL  # a QP was solved: the wall slack may be non-zero
-        if qp.any():
+        if st_max > NOMINAL:  # a QP was solved: the wall slack may be non-zero
+            qp = st > NOMINAL
             book.slack_max[qp] = np.maximum(book.slack_max[qp], res.wall_slack[qp].max(axis=1))
         u = res.u
         u_abs = np.abs(u).max(axis=(1, 2))
         book.u_max = np.maximum(book.u_max, u_abs)
-        if (u_abs > umax).any():  # the env's action box (dynamics.clip_accel)
+        if u_abs.max() > umax:  # the env's action box (dynamics.clip_accel)
             book.n_clip += np.count_nonzero(np.abs(u) > umax, axis=(1, 2))
             u = np.clip(u, -umax, umax)
         p_next, v = zoh_step(p, v, u, dt)

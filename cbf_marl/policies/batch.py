@@ -245,19 +245,23 @@ class BatchHostOnly(BatchFilter):
         lb[:, :, :m] = -self.gamma * self.a[:, self.K]
         A[:, :, -1] = self.bw
         lb[:, :, -1] = -self.aw
-        certain = _rows_hold(A, lb, u_nom[:, :, None, :])  # the per-trial screen
+        # HostOnlyAgent.act's test (A2 @ u_0i - lb).min() >= 0 for every host
         exact = (np.matmul(A, u_nom[..., None])[..., 0] - lb).min(axis=2) >= 0.0
         u = u_nom.copy()
         status = np.zeros((B, n), np.int8)
         infeasible = np.zeros((B, n), bool)
         slack = np.zeros((B, n))
-        t, i = np.nonzero(~(certain | exact))
+        t, i = np.nonzero(~exact)
+        if t.size:  # the filter's screen (certain_nominal) would not ask these either
+            A_ti, u_ti = A[t, i], u_nom[t, i]
+            asked = ~_rows_hold(A_ti, lb[t, i], u_ti[:, None, :])
+            t, i, A_ti, u_ti = t[asked], i[asked], A_ti[asked], u_ti[asked]
         if t.size:
             Aq = np.zeros((t.size, n, 3))
-            Aq[:, :, :2] = A[t, i]
+            Aq[:, :, :2] = A_ti
             Aq[:, -1, 2] = 1.0
             f = np.zeros((t.size, 3))
-            f[:, :2] = -u_nom[t, i]
+            f[:, :2] = -u_ti
             found, X = solve_stack(self.H, f, Aq, lb[t, i], self.filt.solver)
             tf, i_f = t[found], i[found]
             u[tf, i_f] = X[found, :2]
