@@ -62,14 +62,17 @@ def _flaky(H, f, A, lb):  # noqa: ANN001, ANN202
 @pytest.mark.parametrize("policy", list(POLICIES))
 def test_batch_fallbacks_and_options_match_the_per_trial_loop(policy, monkeypatch):
     monkeypatch.setitem(qp.SOLVERS, "flaky", _flaky)
-    prm = replace(PRM, barrier_margin=1.0)  # a Table II margin
+    prm = replace(PRM, barrier_margin=1.0, max_accel=4.0)  # a Table II margin, clipping
     opts: dict = {"solver": "flaky"}
-    if policy in ("df", "dr"):
+    if policy == "df":
         opts["least_infeasible"] = "linf"
+    if policy == "dr":
+        opts["infeasible_fallback"] = "brake"
     if policy == "pcca_lpf":
         opts["lowpass_init"] = "zero"
     ref = _per_trial(policy, TRIALS[:4], prm, 120, **opts)
     assert any(r["n_least_infeasible"] for r in ref)  # the fallbacks did run
+    assert any(r["n_clipped"] for r in ref)  # and the action box
     _same(ref, simulate_batch(policy, TRIALS[:4], prm, options=opts, max_steps=120))
 
 
