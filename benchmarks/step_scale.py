@@ -25,6 +25,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cbf_marl.bench import bench_step  # noqa: E402
+from cbf_marl.params import parse_param_overrides  # noqa: E402
 
 DEFAULT_CASES = (
     "df:inf:5,20,50,100",
@@ -41,12 +42,14 @@ def steps_for(n: int, steps: int) -> int:
     return steps if n <= 100 else max(10, steps // (2 if n <= 200 else 4))
 
 
-def cpu_bench(policy: str, n: int, steps: int, radius: float) -> dict:
+def cpu_bench(
+    policy: str, n: int, steps: int, radius: float, overrides: dict | None = None
+) -> dict:
     """bench_step timed in process CPU time (perf_counter swapped for process_time)."""
     real = time.perf_counter
     time.perf_counter = time.process_time  # type: ignore[assignment]
     try:
-        r = bench_step(policy, n, steps, sensing_radius=radius)
+        r = bench_step(policy, n, steps, sensing_radius=radius, overrides=overrides)
     finally:
         time.perf_counter = real  # type: ignore[assignment]
     return {
@@ -91,12 +94,20 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--out", default="scale_steps.json")
     ap.add_argument("--plot", default=None)
+    ap.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an ArenaParams override as in cbf-marl bench, e.g. lqr_max_speed=6 (repeatable)",
+    )
     args = ap.parse_args()
+    overrides = parse_param_overrides(args.param, forbidden=("n_agents", "arena_radius"))
     rows = []
     for case in args.cases:
         pol, rad, ns = case.split(":")
         for n in (int(x) for x in ns.split(",")):
-            r = cpu_bench(pol, n, steps_for(n, args.steps), float(rad))
+            r = cpu_bench(pol, n, steps_for(n, args.steps), float(rad), overrides)
             rows.append(r)
             print(
                 f"{pol:<12} N={n:>5} radius={rad:>4}  cpu median {r['cpu_median_s'] * 1e3:9.2f} ms"
