@@ -96,6 +96,14 @@ def test_unsupported_options_fall_back_to_the_per_trial_loop(policy, options):
         simulate_batch(policy, TRIALS[:1], PRM, options=options)
 
 
+def test_large_populations_run_trial_by_trial():
+    big = replace(PRM, n_agents=40, arena_radius=40.0)
+    sc = sample_trials(1, 0, big)[0]
+    assert batchable("df", TRIALS[0], PRM) and not batchable("df", sc, big)
+    assert not batchable("centralized", sample_trials(1, 0, replace(PRM, n_agents=11))[0],
+                         replace(PRM, n_agents=11))  # beyond the dense joint QP
+
+
 def test_run_trials_in_lock_step_equals_one_by_one():
     scene = named_scenario("doorway", 4, replace(PRM, n_agents=4), 0)
     assert scene.n_obstacles  # static obstacles: the per-trial loop

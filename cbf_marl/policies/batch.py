@@ -19,7 +19,8 @@ and wall slacks the per-trial filter would return, **the same floats**:
 Not batched (``batch_filter`` returns None, callers use the per-trial loop): sensing noise, a
 finite sensing radius, deadlock resolution, static obstacles (handled by the caller), CCS2/PCCA
 without the others' wall rows, PCCA's ``accel_source="velocity_diff"``, joint QPs too large
-for the dense layout (more than ``JointQP.WORKING_SET_MIN_ROWS`` rows), fewer than 2 agents.
+for the dense layout (more than ``JointQP.WORKING_SET_MIN_ROWS`` rows), fewer than 2 or more
+than ``BATCH_MAX_AGENTS`` agents.
 """
 
 from __future__ import annotations
@@ -396,10 +397,15 @@ class BatchPCCA(_BatchJointHosts):
         return BatchStep(u_star[:, d, d].copy(), status, infeasible, slack)
 
 
+#: largest N batched: DF/DR's rows are (B, N, N, 2) arrays (16 MB per trial at N = 1000), and
+#: the joint filters are batched only at the dense size anyway (N <= 10)
+BATCH_MAX_AGENTS = 32
+
+
 def batch_filter(filt: SafetyFilter, n_agents: int) -> BatchFilter | None:
     """The batched form of ``filt`` for trials of ``n_agents``, or None when it has no exact
     batched form (module docstring; the caller then runs the per-trial loop)."""
-    if n_agents < 2 or filt.local or filt.deadlock is not None:
+    if not 2 <= n_agents <= BATCH_MAX_AGENTS or filt.local or filt.deadlock is not None:
         return None
     if getattr(filt, "sensing", None) is not None:
         return None
