@@ -10,7 +10,10 @@ Usage (from the repository root)::
     python benchmarks/step_scale.py --out docs/scale_steps.json --plot docs/scale_steps.png
 
 ``--cases`` picks policy:radius:N,N,... groups (radius ``inf`` = the paper's all pairs);
-``--steps`` are the timed steps per case at N <= 100, fewer above (see ``steps_for``).
+``--steps`` are the timed steps per case at N <= 100, fewer above (see ``steps_for``);
+``--param KEY=VALUE`` overrides an ArenaParams field (e.g. ``lqr_max_speed=6``, the saturated
+LQR); ``--dense-blocks`` solves every block with dense DAQP (the path before the sparse one:
+``cbf_marl.policies.rows.SPARSE_MIN_AGENTS = 0``), the baseline of the sparse path's speed-up.
 """
 
 from __future__ import annotations
@@ -26,13 +29,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cbf_marl.bench import bench_step  # noqa: E402
 from cbf_marl.params import parse_param_overrides  # noqa: E402
+from cbf_marl.policies import rows  # noqa: E402
 
 DEFAULT_CASES = (
     "df:inf:5,20,50,100",
     "centralized:inf:5,20,50,100",
     "pcca:inf:5,20,50",
     "df:10:5,20,50,100,200,500,1000",
-    "centralized:10:5,20,50,100,200",
+    "centralized:10:5,20,50,100,200,500,1000",
     "pcca:10:5,20,50,100,200,500,1000",
 )
 
@@ -101,22 +105,29 @@ def main() -> None:
         metavar="KEY=VALUE",
         help="an ArenaParams override as in cbf-marl bench, e.g. lqr_max_speed=6 (repeatable)",
     )
+    ap.add_argument(
+        "--dense-blocks",
+        action="store_true",
+        help="every joint-QP block by dense DAQP (SPARSE_MIN_AGENTS = 0): the sparse baseline",
+    )
     args = ap.parse_args()
     overrides = parse_param_overrides(args.param, forbidden=("n_agents", "arena_radius"))
-    rows = []
+    if args.dense_blocks:
+        rows.SPARSE_MIN_AGENTS = 0
+    out = []
     for case in args.cases:
         pol, rad, ns = case.split(":")
         for n in (int(x) for x in ns.split(",")):
             r = cpu_bench(pol, n, steps_for(n, args.steps), float(rad), overrides)
-            rows.append(r)
+            out.append(r)
             print(
                 f"{pol:<12} N={n:>5} radius={rad:>4}  cpu median {r['cpu_median_s'] * 1e3:9.2f} ms"
                 f"  p99 {r['cpu_p99_s'] * 1e3:9.2f} ms  ({r['steps']} steps)",
                 flush=True,
             )
-            Path(args.out).write_text(json.dumps(rows, indent=1))
+            Path(args.out).write_text(json.dumps(out, indent=1))
     if args.plot:
-        plot(rows, args.plot)
+        plot(out, args.plot)
 
 
 if __name__ == "__main__":

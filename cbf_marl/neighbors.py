@@ -31,6 +31,10 @@ def radius_for_closing_speed(w: float, r: float, lambda1: float) -> float:
 #: the recommended radius: radius_for_closing_speed(12, 4, 3) = 9.66 m rounded up, i.e. two
 #: agents closing head-on at the paper's top speed (~6 m/s each, N = 5) enter C*; docs/scale.md
 RECOMMENDED_SENSING_RADIUS = 10.0
+#: for large N (paper density) the radius goes with a bound on the nominal's speed, the speed
+#: the radius was sized for: ``ArenaParams(lqr_max_speed=RECOMMENDED_LQR_MAX_SPEED)`` (the plain
+#: LQR reaches ~0.29 x the distance to the goal, tens of m/s in an arena of radius 129 m)
+RECOMMENDED_LQR_MAX_SPEED = 6.0
 
 
 def check_sensing_radius(value: object) -> float:

@@ -29,6 +29,8 @@ class Centralized(SafetyFilter):
         layout = JointLayout(n_agents, np.arange(n_agents), self.params.wall_weight)
         self.qp = JointQP(layout, self.solver)
         self._zero = np.zeros((n_agents, 2))
+        self._warm_keys = np.zeros(0, dtype=np.intp)  # pair keys i N + j active last step
+        self._warm_a = np.zeros(0, dtype=bool)  # agent rows active last step
 
     def __call__(self, state: PublicState, u_nom: FloatArray) -> FilterResult:
         u_nom = self._check(state, u_nom)
@@ -38,9 +40,17 @@ class Centralized(SafetyFilter):
             rows = joint_rows(
                 pairs, wall, np.arange(self.n_agents), self.params.wall_weight, obstacles=obst
             )
+            # warm start keyed by pair: the pairs (and agent rows) active at the last answer
+            # start this step's working set (exact: any start set is; fewer rounds)
+            keys = rows.pair_i * self.n_agents + rows.pair_j
+            warm = {"p": np.isin(keys, self._warm_keys), "a": self._warm_a}
+            if warm["a"].size != rows.agent_j.size:
+                warm["a"] = np.zeros(rows.agent_j.size, dtype=bool)
             z, slack, status, infeasible, viol = solve_rows(
-                rows, u_nom, self._zero, self._zero, self.qp.backend, self.solver
+                rows, u_nom, self._zero, self._zero, self.qp.backend, self.solver, warm
             )
+            self._warm_keys = keys[warm["p"]] if warm else self._warm_keys[:0]
+            self._warm_a = warm.get("a", self._warm_a[:0])
         else:
             z, slack, status, infeasible, viol = self.qp.solve(
                 pairs, wall, u_nom, self._zero, self._zero, obst
