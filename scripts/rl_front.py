@@ -128,6 +128,7 @@ def main() -> int:
             )
     text = "\n".join(lines) + "\n"
     out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     page = out / "rl_front.md"
     old = page.read_text() if page.exists() else ""
     if KEEP_MARKER in old:

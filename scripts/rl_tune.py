@@ -62,7 +62,7 @@ def main() -> int:
         q: per_trial(args.trials, args.seed, "lqr", q, cache / f"lqr_q{q:g}", args.jobs)
         for q in GAINS
     }
-    name = Path(args.model).name
+    name = args.model.strip("/").replace("/", "_")  # one cache directory per model
     model = per_trial(
         args.trials, args.seed, f"rl:{args.model}", 0.2, cache / f"model_{name}", args.jobs
     )
