@@ -50,14 +50,16 @@ def verdict(model: dict, front: dict[float, dict], trials: int) -> dict:
     ok_h = [q for q in GAINS if front[q]["h_min"] >= model["h_min"]]
     best = min(ok_h, key=lambda q: front[q]["t_mean"]) if ok_h else None
     t_best = None if best is None else front[best]["t_mean"]
+    t = model["t_mean"]  # None: no trial converged
     return {
         "reference_gain": best,
         "reference_t_mean": t_best,
-        "margin_s": None if t_best is None else t_best - model["t_mean"],
+        "margin_s": None if t_best is None or t is None else t_best - t,
         "meets_bar": bool(
             model["success"] >= 0.99 * trials
             and t_best is not None
-            and model["t_mean"] <= t_best - 1.0
+            and t is not None
+            and t <= t_best - 1.0
         ),
     }
 
@@ -122,7 +124,8 @@ def main() -> int:
             t_ref = "–" if v["reference_t_mean"] is None else f"{v['reference_t_mean']:.2f}"
             margin = "–" if v["margin_s"] is None else f"{v['margin_s']:.2f}"
             lines.append(
-                f"| {LABEL[f]} | {m['success']}/{args.trials} | {m['t_mean']:.2f} | "
+                f"| {LABEL[f]} | {m['success']}/{args.trials} | "
+                f"{'–' if m['t_mean'] is None else format(m['t_mean'], '.2f')} | "
                 f"{m['h_min']:.3f} | {ref} | {t_ref} | {margin} | "
                 f"{'yes' if v['meets_bar'] else 'no'} |"
             )

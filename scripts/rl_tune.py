@@ -83,7 +83,7 @@ def main() -> int:
             "all": block_row(model[f], args.trials),
         }
         cells = ", ".join(
-            f"{r['success']}/{args.block} {r['t_mean']:.2f}/{r['h_min']:.3f} "
+            f"{r['success']}/{args.block} {fmt(r['t_mean'])}/{r['h_min']:.3f} "
             f"ref {r['reference_gain']} {fmt(r['margin_s'])}"
             for r in rows
         )
