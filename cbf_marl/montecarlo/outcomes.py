@@ -90,6 +90,10 @@ SAFETY_COLUMNS: tuple[str, ...] = (
 )
 
 
+#: samples x pairs per chunk of the per-pair minimum (about 32 MB of pair differences)
+_CHUNK_ELEMENTS = 2_000_000
+
+
 def trajectory_extras(
     p: FloatArray, v: FloatArray, goals: FloatArray, true_r_sq: float
 ) -> dict[str, list[float]]:
@@ -105,8 +109,14 @@ def trajectory_extras(
     n = p.shape[1]
     if n > 1:
         iu, ju = pair_index(n)
-        xi = p[:, iu, :] - p[:, ju, :]  # (T, P, 2)
-        pair_min = (np.einsum("tpk,tpk->tp", xi, xi) - true_r_sq).min(axis=0)
+        pair_min = np.full(len(iu), np.inf)
+        # in chunks of samples: the whole (T, P, 2) array is 8 GB at N = 1000 over 2000 steps
+        chunk = max(1, _CHUNK_ELEMENTS // max(len(iu), 1))
+        for t0 in range(0, p.shape[0], chunk):
+            pt = p[t0 : t0 + chunk]
+            xi = pt[:, iu, :] - pt[:, ju, :]  # (chunk, P, 2)
+            np.minimum(pair_min, (np.einsum("tpk,tpk->tp", xi, xi) - true_r_sq).min(axis=0),
+                       out=pair_min)
     else:
         pair_min = np.zeros(0)
     return {
