@@ -181,6 +181,21 @@ def parse_param_overrides(
             kind = "an integer" if types[key] in ("int", int) else "a real number"
             raise ValueError(f"{flag} {key}={text}: {key} must be {kind}") from None
     return out
+def apply_param_overrides(
+    params: ArenaParams,
+    items: list[str] | tuple[str, ...],
+    forbidden: tuple[str, ...] = (),
+    flag: str = "--param",
+) -> ArenaParams:
+    """``params`` with the ``KEY=VALUE`` overrides of :func:`parse_param_overrides` applied;
+    ArenaParams' own range errors are re-raised as one line naming ``flag``."""
+    overrides = parse_param_overrides(items, forbidden=forbidden, flag=flag)
+    try:
+        return replace(params, **overrides)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise ValueError(f"{flag}: {exc}") from None
+
+
 def scaled_params(
     n_agents: int, base: ArenaParams | None = None, arena_radius: float | None = None
 ) -> ArenaParams:

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 from cbf_marl.montecarlo.report import load_scenario, load_tables_json
 from cbf_marl.montecarlo.trial import run_trial
-from cbf_marl.params import ArenaParams, parse_param_overrides, scaled_params
+from cbf_marl.params import ArenaParams, apply_param_overrides, scaled_params
 from cbf_marl.policies import make_policy
 from cbf_marl.policies.spec import canonical_row, row_label
 from cbf_marl.scenarios import sample_trials
@@ -92,13 +91,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
-    overrides: dict[str, Any] = parse_param_overrides(
-        args.param, forbidden=("n_agents", "barrier_margin")
-    )
-    try:
-        params = replace(params, **overrides)
-    except ValueError as exc:
-        raise ValueError(f"--param: {exc}") from None
+    params = apply_param_overrides(params, args.param, forbidden=("n_agents", "barrier_margin"))
     margin = 0.0
     if args.table == 2:
         seed = None if sc is not None else args.seed  # a scenario file is not of the seed

@@ -8,14 +8,13 @@ import math
 import sys
 import warnings
 from dataclasses import replace
-from typing import Any
 
 from cbf_marl.commands import CLIError
 from cbf_marl.montecarlo.config import TableConfig
 from cbf_marl.montecarlo.parallel import BACKENDS, BackendUnavailableError
 from cbf_marl.montecarlo.report import tables_markdown
 from cbf_marl.montecarlo.tables import CodeVersionMismatchError, run_tables
-from cbf_marl.params import parse_param_overrides, scaled_params
+from cbf_marl.params import apply_param_overrides, scaled_params
 from cbf_marl.policies.spec import option_accepted, parse_mixes, parse_policy_list
 from cbf_marl.scenes import SCENES
 
@@ -198,13 +197,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
-    overrides: dict[str, Any] = parse_param_overrides(
-        args.param, forbidden=("n_agents", "barrier_margin")
-    )
-    try:
-        params = replace(params, **overrides)
-    except ValueError as exc:
-        raise ValueError(f"--param: {exc}") from None
+    params = apply_param_overrides(params, args.param, forbidden=("n_agents", "barrier_margin"))
     mixes = parse_mixes(args.mix)
     policies = () if args.policies is None and mixes else parse_policy_list(args.policies or "all")
     rows = (*policies, *mixes)
