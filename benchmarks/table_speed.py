@@ -21,6 +21,7 @@ import time
 from dataclasses import replace
 
 import cbf_marl.policies.batch as batch_filters
+import cbf_marl.policies.batch_joint as batch_joint
 from cbf_marl.montecarlo.batch import simulate_batch
 from cbf_marl.montecarlo.trial import result_dict, run_trial
 from cbf_marl.params import ArenaParams
@@ -73,7 +74,8 @@ def main() -> None:
     ap.add_argument("--margins-from", default=None, metavar="TABLES_JSON",
                     help="each policy with its Table II margin from a cbf-marl table tables.json")
     args = ap.parse_args()
-    batch_filters.solve_stack = _timed_solve_stack  # the batch's DAQP time (same answers)
+    # the batch's DAQP time (same answers), in both modules that call it
+    batch_filters.solve_stack = batch_joint.solve_stack = _timed_solve_stack
     margins = {}
     if args.margins_from:
         with open(args.margins_from, encoding="utf-8") as fh:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from cbf_marl.montecarlo.tables import TrialSpec, run_trials
+from cbf_marl.montecarlo.runner import TrialSpec, run_trials
 from cbf_marl.montecarlo.tables import summarize as table_row
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import POLICIES, display_name

@@ -28,7 +28,8 @@ import numpy as np
 from cbf_marl.montecarlo.cache import TrialCache
 from cbf_marl.montecarlo.config import TableConfig
 from cbf_marl.montecarlo.outcomes import SERIOUS_H_MIN, classify
-from cbf_marl.montecarlo.tables import TrialSpec, iter_trials, run_tables
+from cbf_marl.montecarlo.runner import TrialSpec, iter_trials
+from cbf_marl.montecarlo.tables import run_tables
 from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.policies import POLICIES
 from cbf_marl.scenarios import sample_trials

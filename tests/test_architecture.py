@@ -157,7 +157,7 @@ def test_the_checker_sees_the_package():
     assert "cbf_marl.montecarlo.trial" in MODULES and "cbf_marl.policies.pcca" in MODULES
     g = _graph()
     assert "cbf_marl.qp" in g["cbf_marl.policies.base"]
-    assert "cbf_marl.montecarlo.trial" in g["cbf_marl.montecarlo.tables"]
+    assert "cbf_marl.montecarlo.trial" in g["cbf_marl.montecarlo.runner"]
     assert "cbf_marl.rl.training" in HEAVY_MODULES and "cbf_marl.qp" not in HEAVY_MODULES
 
 

@@ -11,7 +11,7 @@ import pytest
 from cbf_marl import qp
 from cbf_marl.montecarlo.batch import batchable, simulate_batch
 from cbf_marl.montecarlo.parallel import make_batches
-from cbf_marl.montecarlo.tables import TrialSpec, lockstep_key, run_trials
+from cbf_marl.montecarlo.runner import TrialSpec, lockstep_key, run_trials
 from cbf_marl.montecarlo.trial import result_dict, run_trial
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import POLICIES, make_policy

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 import cbf_marl
-import cbf_marl.montecarlo.tables as tables
+import cbf_marl.montecarlo.runner as runner
 from cbf_marl.cli import main
 from cbf_marl.montecarlo import TableConfig, run_trial
 from cbf_marl.montecarlo.batch import simulate_batch
@@ -76,8 +76,8 @@ class CountingRunTrial:
         return self._real_batch(policy, scenarios, *args, **kwargs)
 
     def install(self, monkeypatch) -> CountingRunTrial:
-        monkeypatch.setattr(tables, "run_trial", self)
-        monkeypatch.setattr(tables, "simulate_batch", self.batch)
+        monkeypatch.setattr(runner, "run_trial", self)
+        monkeypatch.setattr(runner, "simulate_batch", self.batch)
         return self
 
 
@@ -455,7 +455,7 @@ def test_backends_without_result_generators_fall_back_to_rounds():
 
 def test_stale_loaded_code_is_refused(tmp_path, monkeypatch, capsys):
     """A process whose loaded code differs from the source on disk must not fill the cache."""
-    monkeypatch.setattr(tables, "loaded_code_version", lambda: "0.0.0+stale")
+    monkeypatch.setattr(runner, "loaded_code_version", lambda: "0.0.0+stale")
     assert table_cli(tmp_path / "stale") == 2
     err = capsys.readouterr().err
     assert "source on disk" in err and len(err.strip().splitlines()) == 1

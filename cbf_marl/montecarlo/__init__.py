@@ -2,8 +2,10 @@
 
 * :mod:`~cbf_marl.montecarlo.trial`: one closed-loop trial (:func:`run_trial`,
   :class:`TrialResult`, the ``on_step`` hook);
-* :mod:`~cbf_marl.montecarlo.tables`: many trials (:func:`run_trials`, :func:`summarize`) and
-  Tables I/II against the cache (:func:`run_tables`);
+* :mod:`~cbf_marl.montecarlo.runner`: many trials (:class:`TrialSpec`, :func:`run_trials`), in
+  parallel and in lock step;
+* :mod:`~cbf_marl.montecarlo.tables`: a table row (:func:`summarize`) and Tables I/II against
+  the cache (:func:`run_tables`);
 * :mod:`~cbf_marl.montecarlo.config`: :class:`TableConfig`, what a table run computes;
 * :mod:`~cbf_marl.montecarlo.parallel`: the one door to joblib / loky / Ray / Dask;
 * :mod:`~cbf_marl.montecarlo.cache`: the per-trial result cache and its code version;
@@ -12,7 +14,8 @@
 """
 
 from cbf_marl.montecarlo.config import TableConfig, TablesRun
-from cbf_marl.montecarlo.tables import TrialSpec, run_tables, run_trials, summarize
+from cbf_marl.montecarlo.runner import TrialSpec, run_trials
+from cbf_marl.montecarlo.tables import run_tables, summarize
 from cbf_marl.montecarlo.trial import StepInfo, TrialResult, clip_accel, run_trial
 
 __all__ = [

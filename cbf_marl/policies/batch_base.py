@@ -1,0 +1,108 @@
+"""The batched filters' common part (:mod:`cbf_marl.policies.batch`): :class:`BatchFilter`, its
+output :class:`BatchStep` and the constraint terms of B trials at once (:func:`batch_terms`,
+the per-trial floats of :func:`cbf_marl.barriers.pair_terms` and ``wall_terms``)."""
+
+from __future__ import annotations
+
+import abc
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbf_marl.barriers import PairTerms, WallTerms, pair_index
+from cbf_marl.policies.base import SafetyFilter
+from cbf_marl.qp import get_backend
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+
+
+class BatchStep(NamedTuple):
+    """What the batched filter returns for B trials (the per-trial FilterResult fields the
+    trial loop reads). u (B, N, 2); status (B, N) int8; infeasible (B, N) bool; wall_slack
+    (B, N)."""
+
+    u: FloatArray
+    status: NDArray[np.int8]
+    infeasible: NDArray[np.bool_]
+    wall_slack: FloatArray
+
+
+def batch_terms(
+    p: FloatArray,
+    v: FloatArray,
+    X: FloatArray,
+    xx: FloatArray,
+    r_sq: float,
+    l0: float,
+    l1: float,
+    wall_radius: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`cbf_marl.barriers.pair_terms` and ``wall_terms`` of B trials, the per-trial
+    floats: p, v (B, N, 2); X (B, P, 4) the pairs' (xi_ij, v_ij) and xx (B, P) = |xi_ij|^2 as
+    pair_terms computes them. Returns (h, a (B, P), b (B, P, 2), wall h, a (B, N), b (B, N, 2))."""
+    xi, vij = X[..., :2], X[..., 2:]
+    h = xx - r_sq
+    a = np.add.reduce(vij * (2.0 * vij + (2.0 * l1) * xi), axis=2) + l0 * h
+    hw = wall_radius * wall_radius - np.add.reduce(p * p, axis=2)
+    aw = l0 * hw - np.add.reduce(v * (2.0 * v + (2.0 * l1) * p), axis=2)
+    return h, a, 2.0 * xi, hw, aw, -2.0 * p
+
+
+def pair_differences(p: FloatArray, v: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(X, xx) of :func:`batch_terms`: rows (xi_ij, v_ij) gathered as pair_terms does."""
+    iu, ju = pair_index(p.shape[1])
+    X = np.concatenate([p, v], axis=2)
+    X = X[:, iu] - X[:, ju]
+    xi = X[..., :2]
+    return X, np.add.reduce(xi * xi, axis=2)
+
+
+class BatchFilter(abc.ABC):
+    """One policy's filter over B trials in lock step (module docstring).
+
+    ``reset(B)`` at the start, ``step(p, v, a_prev, u_nom, k, X, xx)`` each sample (k: the
+    sample index, the same for all B; X, xx: :func:`pair_differences` of p, v), ``keep(rows)``
+    when trials finish (memory of the kept trials, in that order).
+    """
+
+    def __init__(self, filt: SafetyFilter, n_agents: int) -> None:
+        self.filt = filt
+        self.params = filt.params
+        self.n = n_agents
+        get_backend(filt.solver)  # fail early on an unknown solver
+        filt.reset(n_agents)  # the per-trial objects the exceptional cases are handed to
+        self.iu, self.ju = pair_index(n_agents)
+
+    def reset(self, batch: int) -> None:
+        self.batch = batch
+
+    def keep(self, rows: IntArray) -> None:
+        self.batch = rows.size
+
+    def _terms(self, p: FloatArray, v: FloatArray, X: FloatArray, xx: FloatArray) -> None:
+        prm = self.params
+        self.h, self.a, self.b, self.hw, self.aw, self.bw = batch_terms(
+            p, v, X, xx, prm.r_sq, prm.l0, prm.l1, prm.wall_radius
+        )
+
+    def item_terms(self, t: int) -> tuple[PairTerms, WallTerms]:
+        """Trial t's PairTerms and WallTerms (contiguous copies, the per-trial floats)."""
+        pairs = PairTerms(
+            self.iu, self.ju, self.h[t].copy(), self.a[t].copy(), self.b[t].copy()
+        )
+        return pairs, WallTerms(self.hw[t].copy(), self.aw[t].copy(), self.bw[t].copy())
+
+    @abc.abstractmethod
+    def step(
+        self,
+        p: FloatArray,
+        v: FloatArray,
+        a_prev: FloatArray,
+        u_nom: FloatArray,
+        k: int,
+        X: FloatArray,
+        xx: FloatArray,
+    ) -> BatchStep:
+        """The B trials' filter outputs at sample k."""
