@@ -13,7 +13,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from cbf_marl.barriers import pair_index
+from cbf_marl.barriers import pair_h, pair_index
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -73,3 +73,39 @@ def neighbour_lists(p: FloatArray, radius: float) -> list[IntArray]:
 
     lists = cKDTree(p).query_ball_point(p, radius, return_sorted=True)
     return [np.asarray(nb, dtype=np.intp) for nb in lists]
+
+
+#: below this many agents :func:`min_pair_h_below` computes every pair (cheaper than a tree)
+MIN_TREE_AGENTS = 128
+#: relative and absolute slack on the tree's query radius: pairs within round-off of the bound
+#: are computed too, so the tree's own float distances cannot drop the minimising pair
+_TREE_SLACK = 1e-9
+
+
+def min_pair_h_below(p: FloatArray, r_sq: float, bound: float) -> float:
+    """min over pairs i < j of h_ij = |p_i - p_j|^2 - r_sq (:func:`cbf_marl.barriers.pair_h`),
+    exact where it matters for a running minimum: when that minimum is below ``bound`` the very
+    same float is returned (bit for bit, the same expression on the same pair), otherwise some
+    value >= ``bound`` (inf when no pair is close).
+
+    From ``MIN_TREE_AGENTS`` agents on, with a finite ``bound`` and finite positions, only the
+    pairs with centre distance <= sqrt(bound + r_sq) (plus round-off slack) are computed, found
+    with a k-d tree in O(N log N) instead of all N (N - 1) / 2 pairs.
+    """
+    n = p.shape[0]
+    if n < 2:
+        return math.inf
+    if n < MIN_TREE_AGENTS or not math.isfinite(bound) or not np.isfinite(p).all():
+        return float(pair_h(p, r_sq).min())
+    reach_sq = bound + r_sq
+    if reach_sq <= 0.0:  # every h_ij >= -r_sq >= bound
+        return math.inf
+    from scipy.spatial import cKDTree  # slow to import (0.3 s), only for many agents
+
+    reach = math.sqrt(reach_sq) * (1.0 + _TREE_SLACK) + _TREE_SLACK
+    pairs = cKDTree(p).query_pairs(reach, output_type="ndarray")
+    if pairs.size == 0:
+        return math.inf
+    i, j = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
+    xi = p[i] - p[j]  # as pair_h: the first index of the pair minus the second
+    return float((np.add.reduce(xi * xi, axis=1) - r_sq).min())

@@ -32,6 +32,7 @@ from cbf_marl.dynamics import clip_accel
 from cbf_marl.dynamics import step as zoh_step
 from cbf_marl.metrics import agents_converged
 from cbf_marl.montecarlo.outcomes import trajectory_extras
+from cbf_marl.neighbors import min_pair_h_below
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import SafetyFilter, make_policy
 from cbf_marl.policies.base import LEAST_INFEASIBLE, NOMINAL, FilterResult, PublicState
@@ -292,7 +293,8 @@ def _simulate(
         p = p_next
         a_prev = u
         if n > 1:
-            h = float(pair_h(p, true_r_sq).min())
+            # only a pair below the running minimum can change it (exact; a k-d tree at large N)
+            h = min_pair_h_below(p, true_r_sq, h_after)
             if h < h_after:
                 h_after = h
                 if h < h_min:
