@@ -3,8 +3,8 @@
 * ``python benchmarks/radius_report.py compare REF_DIR RUN_DIR``: Table I of a run (e.g. with
   ``--sensing-radius 10``) next to a reference run (e.g. the paper's infinite radius), per policy.
 * ``python benchmarks/radius_report.py mc DIR [DIR ...]``: per run and policy, trials,
-  converged, gridlock, h_min, trials with an infeasible QP, mean agents at their goal
-  (from ``trials.csv``).
+  converged, gridlock, still moving, h_min (worst, and per trial), trials with an infeasible
+  QP, mean agents at their goal, mean steps (from ``trials.csv``).
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ def compare(ref: str, run: str) -> str:
 def mc(dirs: list[str]) -> str:
     out = [
         "| N | policy | trials | converged | gridlock | still moving | h_min | "
-        "trials with an infeasible QP | mean agents at goal | mean steps |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "trials with an infeasible QP | mean agents at goal | mean steps | h_min per trial |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for d in dirs:
         with open(Path(d) / "trials.csv") as fh:
@@ -52,13 +52,14 @@ def mc(dirs: list[str]) -> str:
             conv = sum(r["outcome"] == "converged" for r in rs)
             grid = sum(r["outcome"] == "gridlock" for r in rs)
             mov = sum(r["outcome"] == "moving" for r in rs)
-            hmin = min(float(r["h_min"]) for r in rs)
+            per = [float(r["h_min"]) for r in rs]
+            hmin = min(per)
             inf = sum(r["infeasible"] in ("1", "True") for r in rs)
             reach = sum(float(r["n_reached"]) for r in rs) / k
             steps = sum(float(r["steps"]) for r in rs) / k
             out.append(
                 f"| {n} | {pol} | {k} | {conv} | {grid} | {mov} | {hmin:.3g} | {inf} | "
-                f"{reach:.1f} | {steps:.0f} |"
+                f"{reach:.1f} | {steps:.0f} | {', '.join(f'{h:.3g}' for h in per)} |"
             )
     return "\n".join(out)
 
