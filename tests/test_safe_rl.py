@@ -11,7 +11,7 @@ import pytest
 
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.nominal import LQR, lqr_gain
-from cbf_marl.rl.features import RLSpec, lqr_axis_gains, nominal_accel
+from cbf_marl.rl.features import RLSpec, contact_gate, lqr_axis_gains, nominal_accel
 from cbf_marl.rl.safe import LagrangeMultiplier
 
 
@@ -175,7 +175,7 @@ def _curve(out):
     "method",
     [
         ["--shield", "pcca,centralized", "--residual", "--residual-q", "5",
-         "--checkpoint-every", "1280"],
+         "--residual-contact", "0.3", "--checkpoint-every", "1280"],
         ["--shield", "none", "--cost-penalty", "2"],
         ["--shield", "none", "--lagrangian", "--cost-limit", "0", "--lagrange-lr", "0.5"],
     ],
@@ -226,6 +226,10 @@ def test_each_method_trains_end_to_end(method, tmp_path):
         )
         lqr = LQR(ArenaParams(lqr_q=5.0))
         lqr.reset(g)
-        np.testing.assert_allclose(
-            nom(p, v), lqr(p, v) + 3.0 * np.clip(act, -1, 1), rtol=1e-5, atol=1e-5
+        assert spec.residual_contact == 0.3 and cfg["spec"]["residual_contact"] == 0.3
+        p[1] = p[0] + [3.99, 0.0]  # agents 0 and 1 in contact (h = -0.08 < 0.3): gated
+        act, _ = policy.predict(
+            rl_features(p, v, g, np.zeros((5, 2)), ArenaParams(), spec), deterministic=True
         )
+        residual = contact_gate(3.0 * np.clip(act, -1, 1), p, spec, ArenaParams())
+        np.testing.assert_allclose(nom(p, v), lqr(p, v) + residual, rtol=1e-5, atol=1e-5)

@@ -70,6 +70,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument(
         "--residual-gate", type=float, default=0.3, help="gate radius around the goal, m (0.3)"
     )
+    g.add_argument(
+        "--residual-contact",
+        type=float,
+        default=None,
+        metavar="EPS",
+        help="contact gate: remove the residual's component into every observed neighbour j "
+        "with h_ij = |p_j - p_i|^2 - (2 r0)^2 < EPS (m^2), in training and evaluation alike "
+        "(default: off)",
+    )
     p.add_argument(
         "--accel-scale",
         type=float,
@@ -155,11 +164,14 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise ValueError(f"training needs the rl extra: pip install -e '.[rl]' ({exc})") from None
 
+    if args.residual_contact is not None and not args.residual:
+        raise ValueError("--residual-contact needs --residual (it gates the residual)")
     if args.residual:
         spec = RLSpec(
             accel_scale=args.residual_scale,
             residual_q=args.residual_q,
             residual_gate=args.residual_gate,
+            residual_contact=args.residual_contact,
         )
     else:
         spec = RLSpec() if args.accel_scale is None else RLSpec(accel_scale=args.accel_scale)

@@ -182,7 +182,7 @@ class RLNominal:
             a_prev = np.zeros_like(p)
         obs = rl_features(p, v, self.goals, a_prev, self.params, self.spec)
         actions = predict_deterministic(self._policy, obs)
-        return nominal_accel(actions, p, v, self.goals, self.spec)  # residual: + the LQR
+        return nominal_accel(actions, p, v, self.goals, self.spec, self.params)  # residual: + LQR
 
 
 def predict_deterministic(policy: Any, obs: NDArray[np.float32]) -> NDArray[np.float32]:

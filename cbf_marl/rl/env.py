@@ -222,7 +222,9 @@ class SharedPolicyEnv(ParallelEnv):
         if not a.agents:
             raise RuntimeError("the episode is over (all agents are done); call reset()")
         names = self.possible_agents
-        u_nom = nominal_accel(a.actions_to_array(actions), a.p, a.v, a.goals, self.spec)
+        u_nom = nominal_accel(
+            a.actions_to_array(actions), a.p, a.v, a.goals, self.spec, a.params
+        )
         _, rew, term, trunc, infos = self.shield.step(dict(zip(names, u_nom, strict=True)))
         self.agents = list(a.agents)
         cost = np.array([infos[name]["cost"] for name in names], dtype=np.float64)

@@ -65,6 +65,11 @@ class RLSpec:
             (:func:`nominal_accel`).
         residual_gate: the residual is scaled by gate_i = min(1, |e_i|^2 / residual_gate^2),
             so it vanishes near the goal, where the parking is the LQR's (m).
+        residual_contact: None (off), or the contact gate's threshold eps (m^2, in units of
+            h_ij = |p_j - p_i|^2 - (2 r0)^2): for every observed neighbour j (the K nearest)
+            with h_ij < eps, the residual may not point into j; it is projected onto
+            {r : (p_j - p_i) . r <= 0 for all such j} (:func:`contact_gate`). Only the
+            residual is gated, never the LQR part.
     """
 
     k_neighbors: int = 4
@@ -76,13 +81,24 @@ class RLSpec:
     clip: float = 10.0
     residual_q: float | None = None
     residual_gate: float = 0.3
+    residual_contact: float | None = None
 
     def __post_init__(self) -> None:
         k = self.k_neighbors
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
             raise ValueError(f"k_neighbors must be an integer >= 0, got {k!r}")
+        eps = self.residual_contact
+        if eps is not None:
+            if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps >= 0:
+                raise ValueError(f"residual_contact must be a number >= 0 or None, got {eps!r}")
+            if not math.isfinite(eps):
+                raise ValueError(f"residual_contact must be finite, got {eps!r}")
+            if self.residual_q is None:
+                raise ValueError("residual_contact needs a residual policy (residual_q)")
         for f in dataclasses.fields(self):
-            if f.name == "k_neighbors" or (f.name == "residual_q" and self.residual_q is None):
+            if f.name in ("k_neighbors", "residual_contact") or (
+                f.name == "residual_q" and self.residual_q is None
+            ):
                 continue
             x = getattr(self, f.name)
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
@@ -151,18 +167,14 @@ def rl_features(
     m = min(K, n - 1)
     contact = 2.0 * params.agent_radius
     if m > 0:
-        D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
-        dist = np.sqrt(np.einsum("ijk,ijk->ij", D, D))
-        ranked = dist + np.diag(np.full(n, np.inf))  # never oneself
-        order = np.argsort(ranked, axis=1, kind="stable")[:, :m]  # nearest first
-        rows = np.arange(n)[:, None]
+        order, off, dist = nearest_others(p, K)  # nearest first
         # per pair (present, p_j - p_i, v_j - v_i, gap), gathered in distance order
         pair = np.concatenate(
             [
                 np.ones((n, m, 1)),
-                D[rows, order] * ips,
+                off * ips,
                 (v[order] - v[:, None, :]) * ivs,
-                ((dist[rows, order] - contact) * ips)[:, :, None],
+                ((dist - contact) * ips)[:, :, None],
             ],
             axis=2,
         )
@@ -189,8 +201,62 @@ def lqr_axis_gains(q: float) -> tuple[float, float]:
     return kp, math.sqrt(q + 2.0 * kp)
 
 
+def nearest_others(p: FloatArray, k: int) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
+    """The ``m = min(k, N - 1)`` nearest others of every agent, nearest first (the order of
+    :func:`rl_features`): indices (N, m), offsets p_j - p_i (N, m, 2), distances (N, m)."""
+    n = p.shape[0]
+    m = min(k, n - 1)
+    D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", D, D))
+    ranked = dist + np.diag(np.full(n, np.inf))  # never oneself
+    order = np.argsort(ranked, axis=1, kind="stable")[:, :m]
+    rows = np.arange(n)[:, None]
+    return order, D[rows, order], dist[rows, order]
+
+
+def project_cone(r: FloatArray, normals: FloatArray) -> FloatArray:
+    """Euclidean projection of a 2-vector ``r`` onto the cone {x : n_k . x <= 0 for all k}
+    (``normals`` (M, 2), unit rows), exactly: in 2-D the nearest point of the cone is ``r``
+    itself, its projection onto one face's line n_k . x = 0 that satisfies the others, or 0."""
+    tol = 1e-12
+    if np.all(normals @ r <= tol):
+        return r
+    best, best_d = np.zeros(2), float(r @ r)  # the apex is always in the cone
+    for n_k in normals:
+        x = r - (n_k @ r) * n_k
+        if np.all(normals @ x <= tol) and float((x - r) @ (x - r)) < best_d:
+            best, best_d = x, float((x - r) @ (x - r))
+    return best
+
+
+def contact_gate(
+    residual: FloatArray, p: FloatArray, spec: RLSpec, params: ArenaParams
+) -> FloatArray:
+    """The residuals (N, 2) with no component into a neighbour in contact: for agent i and
+    each of its K nearest others j with h_ij = |p_j - p_i|^2 - (2 r0)^2 < eps
+    (``spec.residual_contact``), ``residual_i`` is projected onto {r : (p_j - p_i) . r <= 0}
+    (all such j at once, :func:`project_cone`). Uses only what agent i observes (positions of
+    its K nearest), so it is valid behind the decentralized filters. One contact: exactly
+    ``r - max(0, n . r) n`` with n the unit vector from i to j."""
+    eps = spec.residual_contact
+    out = np.array(residual, dtype=np.float64)
+    if eps is None or p.shape[0] < 2:
+        return out
+    _, off, dist = nearest_others(p, spec.k_neighbors)
+    touching = (dist**2 - params.true_r_sq < eps) & (dist > 0.0)
+    for i in np.flatnonzero(touching.any(axis=1)):
+        normals = off[i, touching[i]] / dist[i, touching[i]][:, None]
+        out[i] = project_cone(out[i], normals)
+    return out
+
+
 def nominal_accel(
-    actions: NDArray[Any], p: FloatArray, v: FloatArray, goals: FloatArray, spec: RLSpec
+    actions: NDArray[Any],
+    p: FloatArray,
+    v: FloatArray,
+    goals: FloatArray,
+    spec: RLSpec,
+    params: ArenaParams | None = None,
 ) -> FloatArray:
     """The nominal accelerations u_0 (N, 2) of normalized actions (N, 2): the one place that
     turns the policy's output into u_0, for the training env and :class:`RLNominal` alike.
@@ -198,7 +264,9 @@ def nominal_accel(
     Plain: ``accel_scale * clip(a_i, -1, 1)``. Residual (``spec.residual_q``): the LQR's
     ``k_p e_i - k_v v_i`` (e_i = g_i - p_i) plus ``gate_i * accel_scale * clip(a_i, -1, 1)``
     with ``gate_i = min(1, |e_i|^2 / residual_gate^2)``: quadratic in e_i near the goal, so
-    the LQR's linear parking dominates there and the goal stays the resting point.
+    the LQR's linear parking dominates there and the goal stays the resting point; with
+    ``spec.residual_contact`` the residual then passes :func:`contact_gate` (``params``: the
+    arena whose r0 defines contact, default :class:`ArenaParams()`).
     """
     u = actions_to_accel(actions, spec)
     if spec.residual_q is None:
@@ -206,4 +274,8 @@ def nominal_accel(
     kp, kv = lqr_axis_gains(spec.residual_q)
     e = np.asarray(goals, dtype=np.float64) - np.asarray(p, dtype=np.float64)
     gate = np.minimum(np.einsum("ij,ij->i", e, e) / spec.residual_gate**2, 1.0)[:, None]
-    return kp * e - kv * np.asarray(v, dtype=np.float64) + gate * u
+    residual = gate * u
+    if spec.residual_contact is not None:
+        p = np.asarray(p, dtype=np.float64)
+        residual = contact_gate(residual, p, spec, params or ArenaParams())
+    return kp * e - kv * np.asarray(v, dtype=np.float64) + residual

@@ -1,0 +1,66 @@
+"""A copy of a trained model with fields of its RLSpec changed (evaluation-only experiments).
+
+    python scripts/rl_respec.py --model runs/E_s0 --set residual_contact=0.3 --out runs/E_s0_c0.3
+
+The policy network is untouched; only the interface stored in ``model.zip`` (and in the copied
+``train_config.json``) changes, so ``nominal="rl:OUT"`` runs the same network with, e.g., the
+contact gate of ``cbf-marl train --residual-contact`` switched on at test time. Used to measure
+a change cheaply before training with it (docs/rl_front.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import zipfile
+from pathlib import Path
+
+from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR, read_spec, resolve_model_path
+from cbf_marl.rl.features import RLSpec
+
+
+def parse_sets(items: list[str]) -> dict[str, float | None]:
+    out: dict[str, float | None] = {}
+    for item in items:
+        key, eq, val = item.partition("=")
+        if not eq:
+            raise SystemExit(f"--set needs FIELD=NUMBER (or FIELD=none), got {item!r}")
+        out[key.strip()] = None if val.strip().lower() == "none" else float(val)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True, help="a model.zip or a cbf-marl train directory")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", required=True)
+    ap.add_argument("--out", required=True, help="output directory (model.zip, train_config.json)")
+    args = ap.parse_args()
+    src = resolve_model_path(args.model)
+    spec = RLSpec.from_dict({**read_spec(src).to_dict(), **parse_sets(args.set)})  # validates
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(out / MODEL_FILE, "w") as zout:
+        for item in zin.infolist():
+            raw = zin.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(raw.decode())
+                data[SPEC_ATTR] = spec.to_dict()
+                raw = json.dumps(data, indent=4).encode()
+            zout.writestr(item, raw)
+    cfg = src.parent / CONFIG_FILE
+    if cfg.is_file():
+        record = json.loads(cfg.read_text())
+        record["spec"] = spec.to_dict()
+        record["respec"] = {"from": str(src), "set": args.set}
+        (out / CONFIG_FILE).write_text(json.dumps(record, indent=2) + "\n")
+    for extra in ("training_curve.csv", "training_curve.png"):
+        if (src.parent / extra).is_file():
+            shutil.copy2(src.parent / extra, out / extra)
+    print(f"wrote {out / MODEL_FILE}: {spec}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
