@@ -21,13 +21,19 @@ from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR, read_spec, 
 from cbf_marl.rl.features import RLSpec
 
 
-def parse_sets(items: list[str]) -> dict[str, float | None]:
-    out: dict[str, float | None] = {}
+def parse_sets(items: list[str]) -> dict[str, float | bool | None]:
+    """``FIELD=VALUE`` items: a number, ``true``/``false`` or ``none``."""
+    words = {"none": None, "true": True, "false": False}
+    out: dict[str, float | bool | None] = {}
     for item in items:
         key, eq, val = item.partition("=")
+        v = val.strip().lower()
+        try:
+            out[key.strip()] = words[v] if v in words else float(v)
+        except ValueError:
+            raise SystemExit(f"--set needs FIELD=NUMBER|true|false|none, got {item!r}") from None
         if not eq:
-            raise SystemExit(f"--set needs FIELD=NUMBER (or FIELD=none), got {item!r}")
-        out[key.strip()] = None if val.strip().lower() == "none" else float(val)
+            raise SystemExit(f"--set needs FIELD=NUMBER|true|false|none, got {item!r}")
     return out
 
 

@@ -125,3 +125,25 @@ def test_residual_contact_is_validated_and_round_trips():
             RLSpec(residual_q=2.0, residual_contact=bad)
     with pytest.raises(ValueError, match="residual_contact needs a residual"):
         RLSpec(residual_contact=0.3)
+
+
+def test_residual_contact_lqr_gates_the_whole_nominal():
+    p = _pair_in_contact()
+    v = np.zeros((5, 2))
+    g = p.copy()
+    g[0] = [9.0, 1.0]  # agent 0's goal is behind agent 1: its LQR pushes into it
+    a = np.zeros((5, 2))
+    a[0] = [0.2, -0.6]
+    whole = RLSpec(accel_scale=5.0, residual_q=2.0, residual_contact=0.3, residual_contact_lqr=True)
+    u_plain = nominal_accel(a, p, v, g, RLSpec(accel_scale=5.0, residual_q=2.0), P)
+    u = nominal_accel(a, p, v, g, whole, P)
+    assert u_plain[0, 0] > 0  # the ungated nominal pushes into agent 1 ...
+    np.testing.assert_allclose(u[0], [0.0, u_plain[0, 1]])  # ... the gated one only slides
+    np.testing.assert_allclose(u[1:], u_plain[1:])
+    # the residual-only gate leaves the LQR's push
+    u_res = nominal_accel(a, p, v, g, SPEC, P)
+    assert u_res[0, 0] == pytest.approx(np.sqrt(2.0) * 9.0)
+    with pytest.raises(ValueError, match="residual_contact_lqr needs"):
+        RLSpec(residual_q=2.0, residual_contact_lqr=True)
+    with pytest.raises(ValueError, match="residual_contact_lqr must be"):
+        RLSpec(residual_q=2.0, residual_contact=0.3, residual_contact_lqr=1.0)  # type: ignore[arg-type]

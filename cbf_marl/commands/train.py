@@ -79,6 +79,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "with h_ij = |p_j - p_i|^2 - (2 r0)^2 < EPS (m^2), in training and evaluation alike "
         "(default: off)",
     )
+    g.add_argument(
+        "--residual-contact-lqr",
+        action="store_true",
+        help="the contact gate acts on the whole nominal u_LQR + residual, not the residual "
+        "alone: u_0 never pushes into a neighbour in contact (needs --residual-contact)",
+    )
     p.add_argument(
         "--accel-scale",
         type=float,
@@ -166,12 +172,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.residual_contact is not None and not args.residual:
         raise ValueError("--residual-contact needs --residual (it gates the residual)")
+    if args.residual_contact_lqr and args.residual_contact is None:
+        raise ValueError("--residual-contact-lqr needs --residual-contact EPS")
     if args.residual:
         spec = RLSpec(
             accel_scale=args.residual_scale,
             residual_q=args.residual_q,
             residual_gate=args.residual_gate,
             residual_contact=args.residual_contact,
+            residual_contact_lqr=args.residual_contact_lqr,
         )
     else:
         spec = RLSpec() if args.accel_scale is None else RLSpec(accel_scale=args.accel_scale)

@@ -69,7 +69,10 @@ class RLSpec:
             h_ij = |p_j - p_i|^2 - (2 r0)^2): for every observed neighbour j (the K nearest)
             with h_ij < eps, the residual may not point into j; it is projected onto
             {r : (p_j - p_i) . r <= 0 for all such j} (:func:`contact_gate`). Only the
-            residual is gated, never the LQR part.
+            residual is gated, never the LQR part, unless ``residual_contact_lqr``.
+        residual_contact_lqr: the contact gate acts on the whole nominal u_0 = u_LQR +
+            residual instead of the residual alone, so u_0 itself never pushes into a
+            neighbour in contact (needs ``residual_contact``).
     """
 
     k_neighbors: int = 4
@@ -82,6 +85,7 @@ class RLSpec:
     residual_q: float | None = None
     residual_gate: float = 0.3
     residual_contact: float | None = None
+    residual_contact_lqr: bool = False
 
     def __post_init__(self) -> None:
         k = self.k_neighbors
@@ -95,8 +99,14 @@ class RLSpec:
                 raise ValueError(f"residual_contact must be finite, got {eps!r}")
             if self.residual_q is None:
                 raise ValueError("residual_contact needs a residual policy (residual_q)")
+        if not isinstance(self.residual_contact_lqr, (bool, np.bool_)):
+            raise ValueError(
+                f"residual_contact_lqr must be True or False, got {self.residual_contact_lqr!r}"
+            )
+        if self.residual_contact_lqr and eps is None:
+            raise ValueError("residual_contact_lqr needs residual_contact (the gate's threshold)")
         for f in dataclasses.fields(self):
-            if f.name in ("k_neighbors", "residual_contact") or (
+            if f.name in ("k_neighbors", "residual_contact", "residual_contact_lqr") or (
                 f.name == "residual_q" and self.residual_q is None
             ):
                 continue
@@ -265,8 +275,9 @@ def nominal_accel(
     ``k_p e_i - k_v v_i`` (e_i = g_i - p_i) plus ``gate_i * accel_scale * clip(a_i, -1, 1)``
     with ``gate_i = min(1, |e_i|^2 / residual_gate^2)``: quadratic in e_i near the goal, so
     the LQR's linear parking dominates there and the goal stays the resting point; with
-    ``spec.residual_contact`` the residual then passes :func:`contact_gate` (``params``: the
-    arena whose r0 defines contact, default :class:`ArenaParams()`).
+    ``spec.residual_contact`` the residual (with ``residual_contact_lqr`` the whole u_0) then
+    passes :func:`contact_gate` (``params``: the arena whose r0 defines contact, default
+    :class:`ArenaParams()`).
     """
     u = actions_to_accel(actions, spec)
     if spec.residual_q is None:
@@ -274,8 +285,12 @@ def nominal_accel(
     kp, kv = lqr_axis_gains(spec.residual_q)
     e = np.asarray(goals, dtype=np.float64) - np.asarray(p, dtype=np.float64)
     gate = np.minimum(np.einsum("ij,ij->i", e, e) / spec.residual_gate**2, 1.0)[:, None]
+    u_lqr = kp * e - kv * np.asarray(v, dtype=np.float64)
     residual = gate * u
-    if spec.residual_contact is not None:
-        p = np.asarray(p, dtype=np.float64)
-        residual = contact_gate(residual, p, spec, params or ArenaParams())
-    return kp * e - kv * np.asarray(v, dtype=np.float64) + residual
+    if spec.residual_contact is None:
+        return u_lqr + residual
+    p = np.asarray(p, dtype=np.float64)
+    params = params or ArenaParams()
+    if spec.residual_contact_lqr:  # the whole nominal may not push into a contact
+        return contact_gate(u_lqr + residual, p, spec, params)
+    return u_lqr + contact_gate(residual, p, spec, params)

@@ -216,6 +216,8 @@ class TrainConfig:
             parts.append(f"--residual-gate {sp.residual_gate:g}")
             if sp.residual_contact is not None:
                 parts.append(f"--residual-contact {sp.residual_contact:g}")
+            if sp.residual_contact_lqr:
+                parts.append("--residual-contact-lqr")
         elif sp.accel_scale != RLSpec().accel_scale:
             parts.append(f"--accel-scale {sp.accel_scale:g}")
         if self.cost_penalty:
