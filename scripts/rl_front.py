@@ -47,17 +47,22 @@ def table_row(trials: int, seed: int, nominal: str, q: float, cache: Path, jobs:
 
 
 def verdict(model: dict, front: dict[float, dict], trials: int) -> dict:
+    """The bar against the front: the reference is the fastest gain whose h_min is at least as
+    good as the model's; when the model is safer than every gain (``safer_than_front``), the
+    safest gain, which the model must then beat by 1 s as well (a strict Pareto improvement on
+    the front's safe end; before this the case counted as not met, with no reference)."""
     ok_h = [q for q in GAINS if front[q]["h_min"] >= model["h_min"]]
-    best = min(ok_h, key=lambda q: front[q]["t_mean"]) if ok_h else None
-    t_best = None if best is None else front[best]["t_mean"]
+    pool = ok_h or [max(GAINS, key=lambda q: front[q]["h_min"])]
+    best = min(pool, key=lambda q: front[q]["t_mean"])
+    t_best = front[best]["t_mean"]
     t = model["t_mean"]  # None: no trial converged
     return {
         "reference_gain": best,
         "reference_t_mean": t_best,
+        "safer_than_front": not ok_h,
         "margin_s": None if t_best is None or t is None else t_best - t,
         "meets_bar": bool(
             model["success"] >= 0.99 * trials
-            and t_best is not None
             and t is not None
             and t <= t_best - 1.0
         ),
@@ -113,7 +118,7 @@ def main() -> int:
             f"Model `rl:{args.model}`:",
             "",
             "| filter | converged | t_mean (s) | h_min | fastest LQR gain with h_min at "
-            "least as good | its t_mean | margin (s) | bar met |",
+            "least as good (else the safest) | its t_mean | margin (s) | bar met |",
             "|---|---:|---:|---:|---:|---:|---:|---|",
         ]
         record["verdict"] = {}
@@ -121,8 +126,8 @@ def main() -> int:
             v = verdict(model[f], {q: front[q][f] for q in GAINS}, args.trials)
             record["verdict"][f] = v
             m = model[f]
-            ref = "none" if v["reference_gain"] is None else f"{v['reference_gain']:g}"
-            t_ref = "–" if v["reference_t_mean"] is None else f"{v['reference_t_mean']:.2f}"
+            ref = f"{v['reference_gain']:g}" + (" (safer than every gain)" * v["safer_than_front"])
+            t_ref = f"{v['reference_t_mean']:.2f}"
             margin = "–" if v["margin_s"] is None else f"{v['margin_s']:.2f}"
             lines.append(
                 f"| {LABEL[f]} | {m['success']}/{args.trials} | "

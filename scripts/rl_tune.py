@@ -7,7 +7,9 @@ gain whose h_min is at least as good) is a worst-case statistic of 100 trials, s
 100 says little about the next. This runs the front and the model on ``--trials`` trials of
 ``--seed`` once (cached, the same Monte Carlo as ``rl_front.py``) and applies the bar to every
 consecutive block of ``--block`` trials (trial k depends only on (seed, k)), printing per filter
-the margin of each block, the smallest, and the model's 5 % quantile of per-trial h_min. Tune
+the margin of each block (``ref Q*``: the model is safer than every gain, so the reference is
+the safest gain Q), the smallest, how many blocks meet the whole bar (convergence included),
+and the model's 5 % quantile of per-trial h_min. Tune
 on a seed the final evaluation does not use (issue 11: seed 2; seeds 1 and 3 are held out).
 """
 
@@ -79,15 +81,17 @@ def main() -> int:
         out[f] = {
             "blocks": rows,
             "min_margin": min(margins),
+            "blocks_met": sum(r["meets_bar"] for r in rows),
             "h_min_q05": float(np.quantile(h, 0.05)),
             "all": block_row(model[f], args.trials),
         }
         cells = ", ".join(
             f"{r['success']}/{args.block} {fmt(r['t_mean'])}/{r['h_min']:.3f} "
-            f"ref {r['reference_gain']} {fmt(r['margin_s'])}"
+            f"ref {r['reference_gain']}{'*' * r['safer_than_front']} {fmt(r['margin_s'])}"
             for r in rows
         )
-        print(f"{f:12s} min margin {min(margins):+.2f}  h_min q05 {out[f]['h_min_q05']:.3f}  "
+        print(f"{f:12s} bar met in {out[f]['blocks_met']}/{len(rows)} blocks, "
+              f"min margin {min(margins):+.2f}  h_min q05 {out[f]['h_min_q05']:.3f}  "
               f"[{cells}]")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
