@@ -6,8 +6,9 @@ For every gain lqr_q in 0.2 ... 20 and every filter this is the Table I row of
 ``cbf-marl table --policies pcca,centralized --tables 1 --trials N --seed S --param lqr_q=Q``
 (the same cached Monte Carlo); the model's row is the same with ``--nominal rl:MODEL``. The bar
 (per filter): the model converges in >= 99 % of the trials and its mean convergence time is at
-least 1 s below that of the fastest gain whose h_min is at least as good as the model's.
-Writes docs/rl_front.md and docs/rl_front.json.
+least 1 s below that of the fastest gain whose h_min is at least as good as the model's (when
+the model is safer than every gain: 1 s below the safest gain, see ``verdict``).
+Writes docs/rl_front.md and docs/rl_front.json (``--out``); caches under ``--cache``/seedS.
 """
 
 from __future__ import annotations
