@@ -125,9 +125,9 @@ def fmt(m: float | None, s: float | None, digits: int) -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", default="runs/safe_rl")
-    ap.add_argument("--timesteps", type=int, default=100_000)
+    ap.add_argument("--timesteps", type=int, default=200_000)
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--eval-seed", type=int, default=1)
     ap.add_argument("--out", default="docs")
     ap.add_argument("--no-train", action="store_true")
