@@ -85,7 +85,7 @@ from cbf_marl.cli import main  # noqa: E402
 from cbf_marl.policies.rl import RLNominal, load_policy  # noqa: E402
 from cbf_marl.rl.env import SharedPolicyEnv  # noqa: E402
 from cbf_marl.rl.features import rl_features  # noqa: E402
-from cbf_marl.rl.training import TrainConfig  # noqa: E402
+from cbf_marl.rl.training import TrainConfig, make_env  # noqa: E402
 from cbf_marl.scenarios import Scenario  # noqa: E402
 
 #: two agents 0.2 m from contact closing at 6 m/s: unshielded, they overlap after one step
@@ -151,6 +151,22 @@ def test_train_config_rejects_inconsistent_safe_rl_settings():
         TrainConfig(cost_limit=1.0)
     with pytest.raises(ValueError, match="eval shield"):
         TrainConfig(eval_shields=("warp",))
+
+
+def test_a_test_only_contact_gate_trains_without_it_and_ships_with_it():
+    gated = RLSpec(residual_q=2.0, residual_contact=0.3, residual_contact_lqr=True)
+    both = TrainConfig(spec=gated, shield="pcca")
+    test_only = TrainConfig(spec=gated, shield="pcca", contact_gate_in_training=False)
+    assert make_env(both).spec == gated
+    assert make_env(test_only).spec == RLSpec(residual_q=2.0)  # the training env: no gate
+    assert test_only.spec == gated  # what model.zip stores
+    assert "--residual-contact 0.3 --residual-contact-lqr --residual-contact-test-only" in (
+        test_only.command("runs/x")
+    )
+    assert "--residual-contact-test-only" not in both.command("runs/x")
+    with pytest.raises(ValueError, match="needs a contact gate"):
+        TrainConfig(spec=RLSpec(residual_q=2.0), contact_gate_in_training=False)
+    assert main(["train", "--residual-contact-test-only", "--out", "runs/never"]) == 2
 
 
 TINY = [

@@ -1,30 +1,42 @@
 """The shipped learned nominal (``rl:shipped``) on fixed unseen trials: success, speed, safety.
 
-Paper-scale (full 100 s horizon, two filters, RL and LQR): ``python -m pytest -m slow``.
-On ``sample_trials(10, seed=1)`` (not used in training) the shipped model measured 10/10
-converged, 9.07 s / 9.15 s mean under Centralized / PCCA against the paper's LQR's
-11.51 s / 11.46 s, h_min -0.049 / -0.055 (grazes, not overlaps).
+Paper-scale (full 100 s horizon, two filters, the model and two LQR gains):
+``python -m pytest -m slow``. The shipped model is the residual PPO on LQR(q = 2) deployed with
+the whole-nominal contact gate (docs/rl.md, "The shipped model"); on ``sample_trials(10,
+seed=1)`` (not used in training or tuning) it measured MEASURED.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import pytest
 
 pytest.importorskip("stable_baselines3")
 
 from cbf_marl.params import ArenaParams  # noqa: E402
+from cbf_marl.policies.rl import read_spec, shipped_model_path  # noqa: E402
 from cbf_marl.rl.evaluation import evaluate_nominal  # noqa: E402
 from cbf_marl.scenarios import sample_trials  # noqa: E402
 
 
+def test_shipped_model_carries_its_contact_gate():
+    spec = read_spec(shipped_model_path())
+    assert spec.residual_q == 2.0
+    assert spec.residual_contact == 0.3 and spec.residual_contact_lqr
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("shield", ["centralized", "pcca"])
-def test_shipped_model_converges_faster_than_the_lqr_and_only_grazes(shield):
+def test_shipped_model_is_faster_than_its_lqr_and_safer_than_the_papers(shield):
     params = ArenaParams()
     trials = sample_trials(10, 1, params)
     rl = evaluate_nominal("rl:shipped", shield, trials, params)
-    lqr = evaluate_nominal("lqr", shield, trials, params)
-    assert rl["success_rate"] >= 0.9  # the 100-trial rate is 0.88-0.92 (docs/rl.md)
-    assert rl["converge_time_mean"] < lqr["converge_time_mean"] - 1.0
-    assert rl["h_min"] > -0.2  # shielded: a few hundredths below contact at worst
-    assert rl["episode_cost_mean"] < 50  # agent-steps in contact, per trial
+    paper = evaluate_nominal("lqr", shield, trials, params)  # q = 0.2, the front's safest gain
+    base = evaluate_nominal("lqr", shield, trials, replace(params, lqr_q=2.0))  # its base LQR
+    assert rl["success_rate"] == 1.0  # 100/100 on every unseen seed of 100 trials
+    assert rl["converge_time_mean"] < paper["converge_time_mean"] - 3.0
+    assert rl["converge_time_mean"] < base["converge_time_mean"] - 0.4
+    assert rl["h_min"] >= paper["h_min"]  # safer than the slowest, safest gain
+    assert rl["h_min"] > base["h_min"]
+    assert rl["episode_cost_mean"] <= paper["episode_cost_mean"]

@@ -85,6 +85,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="the contact gate acts on the whole nominal u_LQR + residual, not the residual "
         "alone: u_0 never pushes into a neighbour in contact (needs --residual-contact)",
     )
+    g.add_argument(
+        "--residual-contact-test-only",
+        action="store_true",
+        help="train without the contact gate and store it in the model: it acts at evaluation "
+        "and deployment only, like a shield added at test time (needs --residual-contact)",
+    )
     p.add_argument(
         "--accel-scale",
         type=float,
@@ -172,8 +178,12 @@ def run(args: argparse.Namespace) -> int:
 
     if args.residual_contact is not None and not args.residual:
         raise ValueError("--residual-contact needs --residual (it gates the residual)")
-    if args.residual_contact_lqr and args.residual_contact is None:
-        raise ValueError("--residual-contact-lqr needs --residual-contact EPS")
+    if (args.residual_contact_lqr or args.residual_contact_test_only) and (
+        args.residual_contact is None
+    ):
+        raise ValueError(
+            "--residual-contact-lqr and --residual-contact-test-only need --residual-contact EPS"
+        )
     if args.residual:
         spec = RLSpec(
             accel_scale=args.residual_scale,
@@ -209,6 +219,7 @@ def run(args: argparse.Namespace) -> int:
         eval_shields=eval_shields,
         max_accel=args.max_accel,
         checkpoint_every=args.checkpoint_every,
+        contact_gate_in_training=not args.residual_contact_test_only,
     )
     out = args.out or f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
     res = train(config, out, progress=not args.no_progress)

@@ -32,7 +32,7 @@ FloatArray = NDArray[np.float64]
 #: the spec string (after ``rl:``) naming the model shipped in ``cbf_marl/data``
 SHIPPED = "shipped"
 #: where the shipped model lives inside the package
-SHIPPED_DIR = "data/rl_centralized"
+SHIPPED_DIR = "data/rl_shipped"
 #: the file name ``cbf-marl train`` writes its model to
 MODEL_FILE = "model.zip"
 #: the file name ``cbf-marl train`` writes its configuration to
@@ -45,7 +45,7 @@ _RL_EXTRA_HINT = "the learned nominal needs the rl extra: pip install -e '.[rl]'
 
 # ----- model files -----------------------------------------------------------------------------
 def shipped_model_path() -> Path:
-    """Path of the model shipped with cbf_marl (``cbf_marl/data/rl_centralized/model.zip``)."""
+    """Path of the model shipped with cbf_marl (``cbf_marl/data/rl_shipped/model.zip``)."""
     path = Path(str(resources.files("cbf_marl").joinpath(SHIPPED_DIR, MODEL_FILE)))
     if not path.is_file():
         raise FileNotFoundError(

@@ -12,6 +12,7 @@ per contact, plus agent-steps outside the arena).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,8 @@ from cbf_marl.metrics import safety_cost
 from cbf_marl.montecarlo.trial import TrialResult, run_trial
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.nominal import NominalController, make_nominal
-from cbf_marl.scenarios import Scenario
+from cbf_marl.policies.rl import RLNominal
+from cbf_marl.scenarios import Scenario, sample_trials
 
 #: the keys of :func:`evaluate_nominal`'s result (plain Python numbers)
 EVAL_KEYS = (
@@ -77,4 +79,26 @@ def evaluate_nominal(
         "collisions": collisions,
         "infeasible": infeasible,
         "episode_cost_mean": float(np.mean(costs)) if costs else 0.0,
+    }
+
+
+def evaluate(
+    model_path: str | Path,
+    shields: Sequence[str],
+    n_trials: int,
+    seed: int = 10_000,
+    n_agents: int = 5,
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Deterministic RL and LQR nominals under each of ``shields`` on
+    ``sample_trials(n_trials, seed)``, over the paper's full horizon:
+    ``{shield: {"rl": summary, "lqr": summary}}`` (see :func:`evaluate_nominal`)."""
+    params = ArenaParams(n_agents=n_agents)
+    trials = sample_trials(n_trials, seed, params)
+    rl = RLNominal(model_path, params)
+    return {
+        shield: {
+            "rl": {"seed": seed, **evaluate_nominal(rl, shield, trials, params)},
+            "lqr": {"seed": seed, **evaluate_nominal("lqr", shield, trials, params)},
+        }
+        for shield in shields
     }

@@ -46,7 +46,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 import cbf_marl
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import EXTRA_FILTERS, POLICIES
-from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR, RLNominal
+from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR
 from cbf_marl.rl.algos import ALGOS
 from cbf_marl.rl.callbacks import (
     CURVE_COLUMNS,
@@ -58,11 +58,10 @@ from cbf_marl.rl.callbacks import (
     rich_available,
 )
 from cbf_marl.rl.env import DEFAULT_MAX_CYCLES, SharedPolicyEnv
-from cbf_marl.rl.evaluation import evaluate_nominal
+from cbf_marl.rl.evaluation import evaluate
 from cbf_marl.rl.features import RLSpec
 from cbf_marl.rl.safe import LagrangeMultiplier
 from cbf_marl.rl.vec_env import SuperSuitVecEnv
-from cbf_marl.scenarios import sample_trials
 
 logger = logging.getLogger(__name__)
 
@@ -117,6 +116,9 @@ class TrainConfig:
         checkpoint_every: also save the model every this many timesteps (rounded down to
             whole vector steps) as ``checkpoints/model_T_steps.zip`` (0: never); each is a
             usable ``rl:`` model. Training is the same with or without them.
+        contact_gate_in_training: False: the spec's contact gate (``residual_contact``) is
+            stored in the model and applied at evaluation and deployment only; the training env
+            runs without it (``--residual-contact-test-only``; like a shield added at test time).
     """
 
     algo: str = "ppo"
@@ -138,6 +140,7 @@ class TrainConfig:
     eval_shields: tuple[str, ...] = ()
     max_accel: float | None = None
     checkpoint_every: int = 0
+    contact_gate_in_training: bool = True
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -149,6 +152,10 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if not self.contact_gate_in_training and self.spec.residual_contact is None:
+            raise ValueError(
+                "contact_gate_in_training=False needs a contact gate (spec.residual_contact)"
+            )
         ce = self.checkpoint_every
         if isinstance(ce, bool) or not isinstance(ce, int) or ce < 0:
             raise ValueError(f"checkpoint_every must be an integer >= 0, got {ce!r}")
@@ -218,6 +225,8 @@ class TrainConfig:
                 parts.append(f"--residual-contact {sp.residual_contact:g}")
             if sp.residual_contact_lqr:
                 parts.append("--residual-contact-lqr")
+            if not self.contact_gate_in_training:
+                parts.append("--residual-contact-test-only")
         elif sp.accel_scale != RLSpec().accel_scale:
             parts.append(f"--accel-scale {sp.accel_scale:g}")
         if self.cost_penalty:
@@ -246,9 +255,12 @@ class TrainConfig:
 def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPolicyEnv:
     """One training arena of ``config`` (PettingZoo ParallelEnv)."""
     weights: dict[str, Any] = config.reward_weights
+    spec = config.spec
+    if not config.contact_gate_in_training:  # the gate is the deployed model's only
+        spec = dataclasses.replace(spec, residual_contact=None, residual_contact_lqr=False)
     return SharedPolicyEnv(
         shield=config.shield,
-        spec=config.spec,
+        spec=spec,
         params=params,
         n_agents=config.n_agents,
         max_cycles=config.max_cycles,
@@ -316,28 +328,6 @@ def write_curve(rows: Sequence[dict[str, float]], out_dir: Path) -> tuple[Path, 
     fig.savefig(png_path, dpi=100)
     plt.close(fig)
     return csv_path, png_path
-
-
-def evaluate(
-    model_path: str | Path,
-    shields: Sequence[str],
-    n_trials: int,
-    seed: int = 10_000,
-    n_agents: int = 5,
-) -> dict[str, dict[str, dict[str, Any]]]:
-    """Deterministic RL and LQR nominals under each of ``shields`` on
-    ``sample_trials(n_trials, seed)``, over the paper's full horizon:
-    ``{shield: {"rl": summary, "lqr": summary}}`` (see :func:`evaluate_nominal`)."""
-    params = ArenaParams(n_agents=n_agents)
-    trials = sample_trials(n_trials, seed, params)
-    rl = RLNominal(model_path, params)
-    return {
-        shield: {
-            "rl": {"seed": seed, **evaluate_nominal(rl, shield, trials, params)},
-            "lqr": {"seed": seed, **evaluate_nominal("lqr", shield, trials, params)},
-        }
-        for shield in shields
-    }
 
 
 def fit_batch_size(hp: dict[str, Any], n_slots: int) -> dict[str, Any]:
