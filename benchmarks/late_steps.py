@@ -9,7 +9,10 @@ counted: dense DAQP calls by size, sparse (Clarabel + polish) calls by status, a
 DAQP calls that follow a sparse solve that was neither optimal nor infeasible (the fallback of
 ``rows._solve_blocks``). Last, the running h_min of ``run_trial`` on every ``--every``-th
 sample of the trajectory: all pairs (``barriers.pair_h``) against the k-d tree
-(``neighbors.min_pair_h_below``) on the same samples, the same floats checked.
+(``neighbors.min_pair_h_below``) on the same samples, the same floats checked. With
+``--failed-blocks K`` the first K such failed sparse blocks are solved again: cold dense DAQP
+(what the fallback does), DAQP warm-started from Clarabel's active rows, and Clarabel's own
+answer compared with DAQP's.
 """
 
 from __future__ import annotations
@@ -19,7 +22,9 @@ import collections
 import time
 from dataclasses import replace
 
+import clarabel
 import numpy as np
+import scipy.sparse as sp
 
 import cbf_marl.policies.rows as rows
 import cbf_marl.qp as qp
@@ -29,8 +34,11 @@ from cbf_marl.neighbors import min_pair_h_below
 from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.scenarios import sample_trials
 
-#: (kind, n variables, seconds, status) per solver call; the step it belongs to
+#: (kind, n variables, seconds, status) per solver call
 CALLS: list[tuple[str, int, float, str]] = []
+#: (diag H, f, A, lb) of the first sparse blocks that were neither optimal nor infeasible
+FAILED: list[tuple[np.ndarray, np.ndarray, sp.csr_matrix, np.ndarray]] = []
+KEEP = [0]
 
 
 def _instrument() -> None:
@@ -46,6 +54,8 @@ def _instrument() -> None:
         t = time.process_time()
         sol = sparse(hdiag, f, A, lb)
         CALLS.append(("sparse", A.shape[1], time.process_time() - t, sol.status))
+        if sol.status not in ("optimal", "infeasible") and len(FAILED) < KEEP[0]:
+            FAILED.append((hdiag, f, sp.csr_matrix(A), lb))
         return sol
 
     qp.SOLVERS["daqp"] = timed_dense  # before make_policy: get_backend reads the registry
@@ -75,6 +85,39 @@ def _solver_report() -> None:
         print(f"  dense DAQP after a failed sparse solve: {len(fallback)} calls, {ft:.1f} s "
               f"({ft / tot:.0%} of the solver time), {ft / len(fallback) * 1e3:.0f} ms each, "
               f"{np.mean([c[1] for c in fallback]):.0f} variables on average")
+
+
+def _failed_report() -> None:
+    """Each kept block: dense DAQP cold (the fallback), DAQP warm-started from Clarabel's
+    active rows, and Clarabel's own answer against the cold one."""
+    for hdiag, f, A, lb in FAILED:
+        Ad, H, scale = A.toarray(), np.diag(hdiag), 1.0 + np.abs(lb)
+        t = time.process_time()
+        cold = qp._solve_daqp(H, f, Ad, lb)
+        t_cold = time.process_time() - t
+        s = clarabel.DefaultSolver(
+            sp.diags(hdiag, format="csc"), f, sp.csc_matrix(-A), -lb,
+            [clarabel.NonnegativeConeT(lb.size)], qp._clarabel_settings(),
+        )
+        r = s.solve()
+        x, y = np.asarray(r.x), np.asarray(r.z)
+        guess = y > A @ x - lb
+        t = time.process_time()
+        xw, _ = qp.solve_daqp_warm(H, f, Ad, lb, np.where(guess, 3, 0).astype(np.int32))
+        t_warm = time.process_time() - t
+        if cold.x is None:
+            print(f"  block {A.shape}: cold DAQP {cold.status}")
+            continue
+        act = Ad @ cold.x - lb <= 1e-9 * scale
+        warm = "failed" if xw is None else f"{np.abs(xw - cold.x).max():.1e} from cold"
+        print(
+            f"  block {A.shape[0]} rows x {A.shape[1]} variables, {int(act.sum())} active at "
+            f"the optimum: Clarabel {r.status} ({r.iterations} it.), its guess misses "
+            f"{int((act ^ guess).sum())} rows, |x - x_cold| {np.abs(x - cold.x).max():.1e}, "
+            f"worst row {((A @ x - lb) / scale).min():.1e} (cold DAQP's "
+            f"{((Ad @ cold.x - lb) / scale).min():.1e}); cold DAQP {t_cold * 1e3:.0f} ms "
+            f"({cold.iterations} it.), warm-started {t_warm * 1e3:.0f} ms ({warm})"
+        )
 
 
 def _h_min_report(p: np.ndarray, r_sq: float, every: int) -> None:
@@ -108,7 +151,10 @@ def main() -> None:
     ap.add_argument("--lqr-max-speed", type=float, default=6.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--every", type=int, default=10, help="h_min timing: every k-th sample")
+    ap.add_argument("--failed-blocks", type=int, default=0,
+                    help="analyse the first K sparse blocks Clarabel neither solved nor refuted")
     a = ap.parse_args()
+    KEEP[0] = a.failed_blocks
     _instrument()
     params = scaled_params(a.n_agents, replace(ArenaParams(), lqr_max_speed=a.lqr_max_speed))
     (sc,) = sample_trials(1, seed=a.seed, params=params, n_agents=a.n_agents)
@@ -134,6 +180,8 @@ def main() -> None:
               f"{w.mean() * 1e3:.1f} ms, sum {w.sum():.1f} s")
     if CALLS:
         _solver_report()
+    if FAILED:
+        _failed_report()
     _h_min_report(res.trajectory()[0], params.true_r_sq, a.every)
 
 
