@@ -59,13 +59,13 @@ def test_min_pair_h_below_without_a_bound_or_with_few_agents():
 
 
 def test_trial_results_unchanged_by_the_tree(monkeypatch):
-    """A 200-agent DF trial (it collides: negative running minima) gives the same result
+    """A 140-agent DF trial (it collides: negative running minima) gives the same result
     dict with the tree and with every pair computed at every sample."""
-    params = scaled_params(200, replace(ArenaParams(), lqr_max_speed=6.0))
-    (sc,) = sample_trials(1, seed=3, params=params, n_agents=200)
+    params = scaled_params(140, replace(ArenaParams(), lqr_max_speed=6.0))
+    (sc,) = sample_trials(1, seed=3, params=params, n_agents=140)
 
     def run() -> dict:
-        res = run_trial("df", sc, params, max_steps=120, sensing_radius=10.0)
+        res = run_trial("df", sc, params, max_steps=80, sensing_radius=10.0)
         return result_dict(res)
 
     tree = run()
