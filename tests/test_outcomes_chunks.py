@@ -22,3 +22,19 @@ def test_pair_h_min_in_chunks_equals_the_whole_array(monkeypatch):
     assert whole["pair_h_min"] == list(expected)
     assert chunked["pair_h_min"] == list(expected)
     assert chunked5["pair_h_min"] == list(expected)
+
+
+def test_pair_h_min_by_slices_equals_the_gathered_pairs(monkeypatch):
+    """Agent i's pairs are computed as one broadcast of slices: the same floats as gathering
+    every pair by pair_index, for crowded and spread-out agents and every chunking."""
+    rng = np.random.default_rng(7)
+    for n, T in ((2, 5), (13, 40), (60, 31)):
+        p = rng.uniform(-30.0, 30.0, size=(T, n, 2))
+        p[:, : n // 2] = rng.normal(scale=2.0, size=(T, n // 2, 2))  # overlaps
+        iu, ju = pair_index(n)
+        xi = p[:, iu] - p[:, ju]
+        expected = list((np.einsum("tpk,tpk->tp", xi, xi) - 16.0).min(axis=0))
+        for elements in (1, 7, 100, 2_000_000):
+            monkeypatch.setattr(outcomes, "_CHUNK_ELEMENTS", elements)
+            got = outcomes.trajectory_extras(p, p, p[0], 16.0)["pair_h_min"]
+            assert got == expected, (n, T, elements)

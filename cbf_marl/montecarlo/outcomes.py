@@ -108,15 +108,22 @@ def trajectory_extras(
     v = np.asarray(v, dtype=float)
     n = p.shape[1]
     if n > 1:
-        iu, ju = pair_index(n)
-        pair_min = np.full(len(iu), np.inf)
-        # in chunks of samples: the whole (T, P, 2) array is 8 GB at N = 1000 over 2000 steps
-        chunk = max(1, _CHUNK_ELEMENTS // max(len(iu), 1))
-        for t0 in range(0, p.shape[0], chunk):
-            pt = p[t0 : t0 + chunk]
-            xi = pt[:, iu, :] - pt[:, ju, :]  # (chunk, P, 2)
-            np.minimum(pair_min, (np.einsum("tpk,tpk->tp", xi, xi) - true_r_sq).min(axis=0),
-                       out=pair_min)
+        pair_min = np.full(n * (n - 1) // 2, np.inf)
+        # pair_index order: agent i's pairs (i, i+1..n-1) are one contiguous run, so
+        # p_i - p_j is a broadcast of slices (the same subtraction as gathering by pair_index,
+        # without the gathers: 2.1x at N = 1000), in chunks of samples (the whole (T, P, 2)
+        # array is 8 GB at N = 1000 over 2000 steps)
+        s = 0
+        for i in range(n - 1):
+            m = n - 1 - i
+            run = pair_min[s : s + m]
+            chunk = max(1, _CHUNK_ELEMENTS // m)
+            for t0 in range(0, p.shape[0], chunk):
+                pt = p[t0 : t0 + chunk]
+                xi = pt[:, i : i + 1, :] - pt[:, i + 1 :, :]  # (chunk, m, 2)
+                np.minimum(run, (np.einsum("tpk,tpk->tp", xi, xi) - true_r_sq).min(axis=0),
+                           out=run)
+            s += m
     else:
         pair_min = np.zeros(0)
     return {
