@@ -37,15 +37,12 @@ def parse_sets(items: list[str]) -> dict[str, float | bool | None]:
     return out
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", required=True, help="a model.zip or a cbf-marl train directory")
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", required=True)
-    ap.add_argument("--out", required=True, help="output directory (model.zip, train_config.json)")
-    args = ap.parse_args()
-    src = resolve_model_path(args.model)
-    spec = RLSpec.from_dict({**read_spec(src).to_dict(), **parse_sets(args.set)})  # validates
-    out = Path(args.out)
+def respec(model: str, sets: dict[str, float | bool | None], out: Path,
+           note: list[str] | None = None) -> RLSpec:
+    """Copy ``model`` (a model.zip or a train directory) to ``out`` with the RLSpec fields
+    ``sets`` changed; returns the new spec (validated)."""
+    src = resolve_model_path(model)
+    spec = RLSpec.from_dict({**read_spec(src).to_dict(), **sets})  # validates
     out.mkdir(parents=True, exist_ok=True)
     with zipfile.ZipFile(src) as zin, zipfile.ZipFile(out / MODEL_FILE, "w") as zout:
         for item in zin.infolist():
@@ -59,11 +56,22 @@ def main() -> int:
     if cfg.is_file():
         record = json.loads(cfg.read_text())
         record["spec"] = spec.to_dict()
-        record["respec"] = {"from": str(src), "set": args.set}
+        record["respec"] = {"from": str(src), "set": note or [f"{k}={v}" for k, v in sets.items()]}
         (out / CONFIG_FILE).write_text(json.dumps(record, indent=2) + "\n")
     for extra in ("training_curve.csv", "training_curve.png"):
         if (src.parent / extra).is_file():
             shutil.copy2(src.parent / extra, out / extra)
+    return spec
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", required=True, help="a model.zip or a cbf-marl train directory")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", required=True)
+    ap.add_argument("--out", required=True, help="output directory (model.zip, train_config.json)")
+    args = ap.parse_args()
+    out = Path(args.out)
+    spec = respec(args.model, parse_sets(args.set), out, args.set)
     print(f"wrote {out / MODEL_FILE}: {spec}")
     return 0
 
