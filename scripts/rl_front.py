@@ -54,6 +54,19 @@ def table_row(trials: int, seed: int, nominal: str, q: float, cache: Path, jobs:
     return out
 
 
+def gated_front_nominals(model: str, cache: Path) -> dict[float, tuple[str, Path]]:
+    """Per gain q, the gated front's nominal (``rl:DIR``: the model's interface with its
+    residual switched off, u_0 = u_LQR(q) + 1e-9 pi(o), then the model's contact gate) and its
+    cache directory; the respecified models are written under ``cache``."""
+    name = model.strip("/").replace("/", "_")
+    out = {}
+    for q in GAINS:
+        row_cache = cache / f"gated_{name}_q{q:g}"
+        respec(model, {"accel_scale": 1e-9, "residual_q": q}, row_cache / "model")
+        out[q] = (f"rl:{row_cache / 'model'}", row_cache)
+    return out
+
+
 def verdict(model: dict, front: dict[float, dict], trials: int) -> dict:
     """The bar against the front: the reference is the fastest gain whose h_min is at least as
     good as the model's; when the model is safer than every gain (``safer_than_front``), the
@@ -93,13 +106,10 @@ def main() -> int:
     # one cache directory per (seed, row): a table cache holds one entry per (policy, trial)
     cache = Path(args.cache) / f"seed{args.seed}"
     if args.gated_front:
-        name = args.model.strip("/").replace("/", "_")
-        front = {}
-        for q in GAINS:
-            gated = cache / f"gated_{name}_q{q:g}" / "model"
-            respec(args.model, {"accel_scale": 1e-9, "residual_q": q}, gated)
-            front[q] = table_row(args.trials, args.seed, f"rl:{gated}", 0.2,
-                                 cache / f"gated_{name}_q{q:g}", args.jobs)
+        front = {
+            q: table_row(args.trials, args.seed, nominal, 0.2, row_cache, args.jobs)
+            for q, (nominal, row_cache) in gated_front_nominals(args.model, cache).items()
+        }
     else:
         front = {
             q: table_row(args.trials, args.seed, "lqr", q, cache / f"lqr_q{q:g}", args.jobs)

@@ -11,6 +11,11 @@ the margin of each block (``ref Q*``: the model is safer than every gain, so the
 the safest gain Q), the smallest, how many blocks meet the whole bar (convergence included),
 and the model's 5 % quantile of per-trial h_min. Tune
 on a seed the final evaluation does not use (issue 11: seed 2; seeds 1 and 3 are held out).
+
+``--gated-front``: the front is the LQR(q) with the model's contact gate (``rl_front.py
+--gated-front``); ``--front-of MODEL`` takes that gate from another model, so candidates that
+carry the same gate share one cached front (the front's residual is 1e-9 pi(o), whichever
+network it is).
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from rl_front import FILTERS, GAINS, verdict
+from rl_front import FILTERS, GAINS, gated_front_nominals, verdict
 
 from cbf_marl.montecarlo import TableConfig, run_tables, summarize
 from cbf_marl.params import scaled_params
@@ -56,14 +61,29 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--cache", default="results/rl_tune")
     ap.add_argument("--json", default=None, help="also write the numbers to this file")
+    ap.add_argument("--gated-front", action="store_true",
+                    help="the front is LQR(q) with the contact gate (rl_front.py --gated-front)")
+    ap.add_argument("--front-of", default=None,
+                    help="with --gated-front: take the gate from this model instead of --model "
+                         "(one front shared by candidates with the same gate)")
     args = ap.parse_args()
+    if args.front_of and not args.gated_front:
+        raise SystemExit("--front-of needs --gated-front")
     if args.block < 1 or args.trials % args.block:
         raise SystemExit("--trials must be a positive multiple of --block")
     cache = Path(args.cache) / f"seed{args.seed}"
-    front = {
-        q: per_trial(args.trials, args.seed, "lqr", q, cache / f"lqr_q{q:g}", args.jobs)
-        for q in GAINS
-    }
+    if args.gated_front:
+        front = {
+            q: per_trial(args.trials, args.seed, nominal, 0.2, row_cache, args.jobs)
+            for q, (nominal, row_cache) in gated_front_nominals(
+                args.front_of or args.model, cache
+            ).items()
+        }
+    else:
+        front = {
+            q: per_trial(args.trials, args.seed, "lqr", q, cache / f"lqr_q{q:g}", args.jobs)
+            for q in GAINS
+        }
     name = args.model.strip("/").replace("/", "_")  # one cache directory per model
     model = per_trial(
         args.trials, args.seed, f"rl:{args.model}", 0.2, cache / f"model_{name}", args.jobs

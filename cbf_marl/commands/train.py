@@ -91,6 +91,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="train without the contact gate and store it in the model: it acts at evaluation "
         "and deployment only, like a shield added at test time (needs --residual-contact)",
     )
+    g.add_argument(
+        "--residual-park",
+        type=float,
+        default=None,
+        metavar="R",
+        help="park gate: within R m of the goal, the residual's push away from the goal is cut "
+        "in proportion as the agent is slower than --residual-park-speed, so no agent rests "
+        "off its goal by its own residual (default: off)",
+    )
+    g.add_argument(
+        "--residual-park-speed",
+        type=float,
+        default=0.5,
+        metavar="V",
+        help="park gate's speed scale, m/s (0.5)",
+    )
     p.add_argument(
         "--accel-scale",
         type=float,
@@ -184,6 +200,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(
             "--residual-contact-lqr and --residual-contact-test-only need --residual-contact EPS"
         )
+    if args.residual_park is not None and not args.residual:
+        raise ValueError("--residual-park needs --residual (it gates the residual)")
     if args.residual:
         spec = RLSpec(
             accel_scale=args.residual_scale,
@@ -191,6 +209,8 @@ def run(args: argparse.Namespace) -> int:
             residual_gate=args.residual_gate,
             residual_contact=args.residual_contact,
             residual_contact_lqr=args.residual_contact_lqr,
+            residual_park=args.residual_park,
+            residual_park_speed=args.residual_park_speed,
         )
     else:
         spec = RLSpec() if args.accel_scale is None else RLSpec(accel_scale=args.accel_scale)

@@ -73,6 +73,12 @@ class RLSpec:
         residual_contact_lqr: the contact gate acts on the whole nominal u_0 = u_LQR +
             residual instead of the residual alone, so u_0 itself never pushes into a
             neighbour in contact (needs ``residual_contact``).
+        residual_park: None (off), or the park gate's radius (m): within it of the goal the
+            residual's component pointing away from the goal is scaled by
+            min(1, |v_i| / residual_park_speed), so a slow agent is never held off its goal
+            by its own residual (:func:`park_gate`; at v_i = 0 the LQR's pull k_p e_i is the
+            only radial term, so no rest point but the goal lies within the radius).
+        residual_park_speed: the park gate's speed scale (m/s).
     """
 
     k_neighbors: int = 4
@@ -86,6 +92,8 @@ class RLSpec:
     residual_gate: float = 0.3
     residual_contact: float | None = None
     residual_contact_lqr: bool = False
+    residual_park: float | None = None
+    residual_park_speed: float = 0.5
 
     def __post_init__(self) -> None:
         k = self.k_neighbors
@@ -105,9 +113,11 @@ class RLSpec:
             )
         if self.residual_contact_lqr and eps is None:
             raise ValueError("residual_contact_lqr needs residual_contact (the gate's threshold)")
+        if self.residual_park is not None and self.residual_q is None:
+            raise ValueError("residual_park needs a residual policy (residual_q)")
         for f in dataclasses.fields(self):
             if f.name in ("k_neighbors", "residual_contact", "residual_contact_lqr") or (
-                f.name == "residual_q" and self.residual_q is None
+                f.name in ("residual_q", "residual_park") and getattr(self, f.name) is None
             ):
                 continue
             x = getattr(self, f.name)
@@ -260,6 +270,25 @@ def contact_gate(
     return out
 
 
+def park_gate(residual: FloatArray, e: FloatArray, v: FloatArray, spec: RLSpec) -> FloatArray:
+    """The park gate (``spec.residual_park``): for every agent within ``residual_park`` of its
+    goal (0 < |e_i| < radius) the residual's radial component away from the goal,
+    min(0, residual_i . e_i / |e_i|), is scaled by w_i = min(1, |v_i| / residual_park_speed),
+    i.e. removed in the fraction 1 - w_i; braking at speed stays possible, holding off the goal
+    at rest does not. Returns a new array."""
+    dist = np.sqrt(np.einsum("ij,ij->i", e, e))
+    near = (dist > 0.0) & (dist < spec.residual_park)
+    if not near.any():
+        return residual
+    out = residual.copy()
+    ehat = e[near] / dist[near, None]
+    away = np.minimum(np.einsum("ij,ij->i", out[near], ehat), 0.0)
+    speed = np.sqrt(np.einsum("ij,ij->i", v[near], v[near]))
+    cut = 1.0 - np.minimum(speed / spec.residual_park_speed, 1.0)
+    out[near] -= (cut * away)[:, None] * ehat
+    return out
+
+
 def nominal_accel(
     actions: NDArray[Any],
     p: FloatArray,
@@ -277,7 +306,8 @@ def nominal_accel(
     the LQR's linear parking dominates there and the goal stays the resting point; with
     ``spec.residual_contact`` the residual (with ``residual_contact_lqr`` the whole u_0) then
     passes :func:`contact_gate` (``params``: the arena whose r0 defines contact, default
-    :class:`ArenaParams()`).
+    :class:`ArenaParams()`); with ``spec.residual_park`` the residual first passes
+    :func:`park_gate`.
     """
     u = actions_to_accel(actions, spec)
     if spec.residual_q is None:
@@ -287,6 +317,8 @@ def nominal_accel(
     gate = np.minimum(np.einsum("ij,ij->i", e, e) / spec.residual_gate**2, 1.0)[:, None]
     u_lqr = kp * e - kv * np.asarray(v, dtype=np.float64)
     residual = gate * u
+    if spec.residual_park is not None:
+        residual = park_gate(residual, e, np.asarray(v, dtype=np.float64), spec)
     if spec.residual_contact is None:
         return u_lqr + residual
     p = np.asarray(p, dtype=np.float64)

@@ -227,6 +227,10 @@ class TrainConfig:
                 parts.append("--residual-contact-lqr")
             if not self.contact_gate_in_training:
                 parts.append("--residual-contact-test-only")
+            if sp.residual_park is not None:
+                parts.append(f"--residual-park {sp.residual_park:g}")
+                if sp.residual_park_speed != RLSpec().residual_park_speed:
+                    parts.append(f"--residual-park-speed {sp.residual_park_speed:g}")
         elif sp.accel_scale != RLSpec().accel_scale:
             parts.append(f"--accel-scale {sp.accel_scale:g}")
         if self.cost_penalty:
