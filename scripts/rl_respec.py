@@ -12,29 +12,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import zipfile
 from pathlib import Path
 
 from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR, read_spec, resolve_model_path
-from cbf_marl.rl.features import RLSpec
+from cbf_marl.rl.features import RLSpec, parse_spec_fields
 
 
 def parse_sets(items: list[str]) -> dict[str, float | bool | None]:
     """``FIELD=VALUE`` items: a number, ``true``/``false`` or ``none``."""
-    words = {"none": None, "true": True, "false": False}
-    out: dict[str, float | bool | None] = {}
-    for item in items:
-        key, eq, val = item.partition("=")
-        v = val.strip().lower()
-        try:
-            out[key.strip()] = words[v] if v in words else float(v)
-        except ValueError:
-            raise SystemExit(f"--set needs FIELD=NUMBER|true|false|none, got {item!r}") from None
-        if not eq:
-            raise SystemExit(f"--set needs FIELD=NUMBER|true|false|none, got {item!r}")
-    return out
+    try:
+        return parse_spec_fields(items, "--set")
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def respec(model: str, sets: dict[str, float | bool | None], out: Path,
@@ -44,7 +37,10 @@ def respec(model: str, sets: dict[str, float | bool | None], out: Path,
     src = resolve_model_path(model)
     spec = RLSpec.from_dict({**read_spec(src).to_dict(), **sets})  # validates
     out.mkdir(parents=True, exist_ok=True)
-    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(out / MODEL_FILE, "w") as zout:
+    # written aside and renamed: runs that share a respecified model (rl_tune.py --front-of)
+    # never read a half-written zip
+    tmp = out / f"{MODEL_FILE}.{os.getpid()}.tmp"
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(tmp, "w") as zout:
         for item in zin.infolist():
             raw = zin.read(item.filename)
             if item.filename == "data":
@@ -52,12 +48,15 @@ def respec(model: str, sets: dict[str, float | bool | None], out: Path,
                 data[SPEC_ATTR] = spec.to_dict()
                 raw = json.dumps(data, indent=4).encode()
             zout.writestr(item, raw)
+    os.replace(tmp, out / MODEL_FILE)
     cfg = src.parent / CONFIG_FILE
     if cfg.is_file():
         record = json.loads(cfg.read_text())
         record["spec"] = spec.to_dict()
         record["respec"] = {"from": str(src), "set": note or [f"{k}={v}" for k, v in sets.items()]}
-        (out / CONFIG_FILE).write_text(json.dumps(record, indent=2) + "\n")
+        tmp_cfg = out / f"{CONFIG_FILE}.{os.getpid()}.tmp"
+        tmp_cfg.write_text(json.dumps(record, indent=2) + "\n")
+        os.replace(tmp_cfg, out / CONFIG_FILE)
     for extra in ("training_curve.csv", "training_curve.png"):
         if (src.parent / extra).is_file():
             shutil.copy2(src.parent / extra, out / extra)

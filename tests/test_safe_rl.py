@@ -249,3 +249,34 @@ def test_each_method_trains_end_to_end(method, tmp_path):
         )
         residual = contact_gate(3.0 * np.clip(act, -1, 1), p, spec, ArenaParams())
         np.testing.assert_allclose(nom(p, v), lqr(p, v) + residual, rtol=1e-5, atol=1e-5)
+
+
+def test_deploy_spec_trains_with_the_flags_and_ships_the_deployed_interface(tmp_path):
+    base = RLSpec(residual_q=2.0, residual_gate=0.1, residual_park=1.0)
+    cfg = TrainConfig(spec=base, shield="pcca", deploy={"residual_q": 7.0, "residual_park": 2.0})
+    assert make_env(cfg).spec == base  # the training env: the flags' interface
+    assert cfg.deployed_spec == RLSpec(residual_q=7.0, residual_gate=0.1, residual_park=2.0)
+    assert "--deploy-spec residual_park=2 --deploy-spec residual_q=7" in cfg.command("runs/x")
+    for bad, match in (
+        ({"k_neighbors": 3}, "k_neighbors"),
+        ({"residual_q": None}, "plain policy"),
+        ({"warp": 1.0}, "unknown RLSpec fields"),
+        ({"residual_park": -1.0}, "residual_park"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            TrainConfig(spec=RLSpec(residual_q=2.0), deploy=bad)
+    out = tmp_path / "run"
+    argv = ["train", "--shield", "pcca", "--residual", "--residual-q", "2", "--residual-gate",
+            "0.1", "--residual-park", "1", "--deploy-spec", "residual_q=7",
+            "--deploy-spec", "residual_park_speed=5", *TINY, "--eval-trials", "0",
+            "--checkpoint-every", "1280", "--out", str(out)]
+    assert main(argv) == 0
+    rec = json.loads((out / "train_config.json").read_text())
+    assert rec["spec"]["residual_q"] == 2.0 and rec["deploy"] == {
+        "residual_q": 7.0, "residual_park_speed": 5.0
+    }
+    assert "--deploy-spec residual_park_speed=5 --deploy-spec residual_q=7" in rec["command"]
+    for zip_path in (out / "model.zip", out / "checkpoints" / "model_1280_steps.zip"):
+        _, spec = load_policy(zip_path)
+        assert (spec.residual_q, spec.residual_park, spec.residual_park_speed) == (7.0, 1.0, 5.0)
+    assert main([*argv[:-2], "--deploy-spec", "residual_q", "--out", str(out)]) == 2

@@ -6,7 +6,7 @@ import argparse
 
 from cbf_marl.policies import EXTRA_FILTERS, POLICIES
 from cbf_marl.rl.algos import ALGOS
-from cbf_marl.rl.features import RLSpec
+from cbf_marl.rl.features import RLSpec, parse_spec_fields
 
 _SHIELDS = [*EXTRA_FILTERS, *POLICIES]
 
@@ -106,6 +106,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=0.5,
         metavar="V",
         help="park gate's speed scale, m/s (0.5)",
+    )
+    g.add_argument(
+        "--deploy-spec",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="RLSpec field set in the saved model only, e.g. residual_q=7: the network is "
+        "trained with the flags above and evaluated and deployed with this (repeatable; a "
+        "number, true, false or none)",
     )
     p.add_argument(
         "--accel-scale",
@@ -240,6 +249,7 @@ def run(args: argparse.Namespace) -> int:
         max_accel=args.max_accel,
         checkpoint_every=args.checkpoint_every,
         contact_gate_in_training=not args.residual_contact_test_only,
+        deploy=parse_spec_fields(args.deploy_spec, "--deploy-spec"),
     )
     out = args.out or f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
     res = train(config, out, progress=not args.no_progress)

@@ -143,6 +143,28 @@ class RLSpec:
         return cls(**d)
 
 
+def parse_spec_fields(items: list[str], flag: str = "--set") -> dict[str, float | bool | None]:
+    """``FIELD=VALUE`` items (``cbf-marl train --deploy-spec``, ``scripts/rl_respec.py --set``)
+    as a dict: VALUE is a number, ``true``/``false`` or ``none``; FIELD must be an RLSpec
+    field. Errors name ``flag``."""
+    words = {"none": None, "true": True, "false": False}
+    names = {f.name for f in dataclasses.fields(RLSpec)}
+    out: dict[str, float | bool | None] = {}
+    for item in items:
+        key, eq, val = item.partition("=")
+        key, v = key.strip(), val.strip().lower()
+        if not eq:
+            raise ValueError(f"{flag} needs FIELD=NUMBER|true|false|none, got {item!r}")
+        if key not in names:
+            known = ", ".join(sorted(names))
+            raise ValueError(f"{flag}: unknown RLSpec field {key!r}; known: {known}")
+        try:
+            out[key] = words[v] if v in words else float(v)
+        except ValueError:
+            raise ValueError(f"{flag} needs FIELD=NUMBER|true|false|none, got {item!r}") from None
+    return out
+
+
 #: features of the agent itself, and per observed neighbour (module docstring)
 OWN_DIM = 13
 NEIGHBOR_DIM = 6

@@ -119,6 +119,10 @@ class TrainConfig:
         contact_gate_in_training: False: the spec's contact gate (``residual_contact``) is
             stored in the model and applied at evaluation and deployment only; the training env
             runs without it (``--residual-contact-test-only``; like a shield added at test time).
+        deploy: RLSpec fields set in the saved model only (``--deploy-spec FIELD=VALUE``): the
+            network is trained with ``spec`` and deployed (model.zip, its checkpoints and the
+            final evaluation) with :attr:`deployed_spec`, e.g. a stiffer base LQR at test time.
+            ``k_neighbors`` (the network's input size) cannot change.
     """
 
     algo: str = "ppo"
@@ -141,6 +145,12 @@ class TrainConfig:
     max_accel: float | None = None
     checkpoint_every: int = 0
     contact_gate_in_training: bool = True
+    deploy: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def deployed_spec(self) -> RLSpec:
+        """The interface stored in the model: ``spec`` with the ``deploy`` fields set."""
+        return RLSpec.from_dict({**self.spec.to_dict(), **self.deploy})
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -156,6 +166,10 @@ class TrainConfig:
             raise ValueError(
                 "contact_gate_in_training=False needs a contact gate (spec.residual_contact)"
             )
+        if "k_neighbors" in self.deploy:
+            raise ValueError("deploy cannot change k_neighbors (the network's input size)")
+        if (self.spec.residual_q is None) != (self.deployed_spec.residual_q is None):
+            raise ValueError("deploy cannot turn a plain policy into a residual one or back")
         ce = self.checkpoint_every
         if isinstance(ce, bool) or not isinstance(ce, int) or ce < 0:
             raise ValueError(f"checkpoint_every must be an integer >= 0, got {ce!r}")
@@ -242,6 +256,9 @@ class TrainConfig:
         for k, v in sorted(self.rewards.items()):
             if v != DEFAULT_REWARDS[k]:
                 parts.append(f"--reward {k}={v:g}")
+        for k, v in sorted(self.deploy.items()):
+            word = str(v).lower() if v is None or isinstance(v, bool) else f"{v:g}"
+            parts.append(f"--deploy-spec {k}={word}")
         lsi = self.hyperparameters.get("policy_kwargs", {}).get("log_std_init")
         if lsi is not None:
             parts.append(f"--log-std-init {lsi:g}")
@@ -251,6 +268,7 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["spec"] = self.spec.to_dict()
+        d["deployed_spec"] = self.deployed_spec.to_dict()
         d["rewards"] = self.reward_weights
         d["hyperparameters"] = self.algo_hyperparameters
         return d
@@ -371,7 +389,8 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
         verbose=0,
         **hp,
     )
-    setattr(model, SPEC_ATTR, config.spec.to_dict())  # saved in model.zip's data
+    # saved in model.zip's data (and the checkpoints'): the interface it is deployed with
+    setattr(model, SPEC_ATTR, config.deployed_spec.to_dict())
     curve = CurveCallback(config.n_agents, out_dir / CURVE_FILE)
     curve.cost_weight = -config.cost_penalty
     callbacks: list[BaseCallback] = [curve]
