@@ -147,3 +147,19 @@ def test_residual_contact_lqr_gates_the_whole_nominal():
         RLSpec(residual_q=2.0, residual_contact_lqr=True)
     with pytest.raises(ValueError, match="residual_contact_lqr must be"):
         RLSpec(residual_q=2.0, residual_contact=0.3, residual_contact_lqr=1.0)  # type: ignore[arg-type]
+
+
+def test_residual_contact_off_zeroes_the_residual_of_agents_in_contact_only():
+    p = _pair_in_contact()
+    v = np.zeros((5, 2))
+    g = p + np.array([[-3.0, 5.0], [4.0, 2.0], [1.0, 1.0], [2.0, -1.0], [-1.0, 3.0]])
+    a = np.array([[0.2, -0.6], [-0.5, 0.3], [0.4, 0.4], [-0.2, 0.9], [0.7, -0.1]])
+    off = RLSpec(accel_scale=5.0, residual_q=2.0, residual_contact=0.3, residual_contact_off=True)
+    plain = RLSpec(accel_scale=5.0, residual_q=2.0)
+    u = nominal_accel(a, p, v, g, off, P)
+    np.testing.assert_allclose(u[:2], np.sqrt(2.0) * (g - p)[:2])  # agents 0, 1: the LQR alone
+    np.testing.assert_allclose(u[2:], nominal_accel(a, p, v, g, plain, P)[2:])  # + residual
+    with pytest.raises(ValueError, match="residual_contact_off needs"):
+        RLSpec(residual_q=2.0, residual_contact_off=True)
+    with pytest.raises(ValueError, match="residual_contact_off must be"):
+        RLSpec(residual_q=2.0, residual_contact=0.3, residual_contact_off=1)  # type: ignore[arg-type]

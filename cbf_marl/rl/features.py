@@ -73,6 +73,10 @@ class RLSpec:
         residual_contact_lqr: the contact gate acts on the whole nominal u_0 = u_LQR +
             residual instead of the residual alone, so u_0 itself never pushes into a
             neighbour in contact (needs ``residual_contact``).
+        residual_contact_off: in contact (some observed neighbour j with h_ij <
+            ``residual_contact``) agent i's residual is zero, so its nominal there is the
+            (gated) LQR's alone and cannot cancel the LQR's slide around j (needs
+            ``residual_contact``).
         residual_park: None (off), or the park gate's radius (m): within it of the goal the
             residual's component pointing away from the goal is scaled by
             min(1, |v_i| / residual_park_speed), so a slow agent is never held off its goal
@@ -92,6 +96,7 @@ class RLSpec:
     residual_gate: float = 0.3
     residual_contact: float | None = None
     residual_contact_lqr: bool = False
+    residual_contact_off: bool = False
     residual_park: float | None = None
     residual_park_speed: float = 0.5
 
@@ -107,16 +112,17 @@ class RLSpec:
                 raise ValueError(f"residual_contact must be finite, got {eps!r}")
             if self.residual_q is None:
                 raise ValueError("residual_contact needs a residual policy (residual_q)")
-        if not isinstance(self.residual_contact_lqr, (bool, np.bool_)):
-            raise ValueError(
-                f"residual_contact_lqr must be True or False, got {self.residual_contact_lqr!r}"
-            )
-        if self.residual_contact_lqr and eps is None:
-            raise ValueError("residual_contact_lqr needs residual_contact (the gate's threshold)")
+        for flag in ("residual_contact_lqr", "residual_contact_off"):
+            if not isinstance(getattr(self, flag), (bool, np.bool_)):
+                raise ValueError(f"{flag} must be True or False, got {getattr(self, flag)!r}")
+            if getattr(self, flag) and eps is None:
+                raise ValueError(f"{flag} needs residual_contact (the gate's threshold)")
         if self.residual_park is not None and self.residual_q is None:
             raise ValueError("residual_park needs a residual policy (residual_q)")
         for f in dataclasses.fields(self):
-            if f.name in ("k_neighbors", "residual_contact", "residual_contact_lqr") or (
+            if f.name in (
+                "k_neighbors", "residual_contact", "residual_contact_lqr", "residual_contact_off"
+            ) or (
                 f.name in ("residual_q", "residual_park") and getattr(self, f.name) is None
             ):
                 continue
@@ -271,6 +277,17 @@ def project_cone(r: FloatArray, normals: FloatArray) -> FloatArray:
     return best
 
 
+def _touching(
+    p: FloatArray, spec: RLSpec, params: ArenaParams
+) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+    """Offsets and distances of every agent's K nearest, and which are in contact
+    (h_ij < ``spec.residual_contact``)."""
+    _, off, dist = nearest_others(p, spec.k_neighbors)
+    assert spec.residual_contact is not None
+    touching = (dist**2 - params.true_r_sq < spec.residual_contact) & (dist > 0.0)
+    return off, dist, touching
+
+
 def contact_gate(
     residual: FloatArray, p: FloatArray, spec: RLSpec, params: ArenaParams
 ) -> FloatArray:
@@ -280,12 +297,10 @@ def contact_gate(
     (all such j at once, :func:`project_cone`). Uses only what agent i observes (positions of
     its K nearest), so it is valid behind the decentralized filters. One contact: exactly
     ``r - max(0, n . r) n`` with n the unit vector from i to j."""
-    eps = spec.residual_contact
     out = np.array(residual, dtype=np.float64)
-    if eps is None or p.shape[0] < 2:
+    if spec.residual_contact is None or p.shape[0] < 2:
         return out
-    _, off, dist = nearest_others(p, spec.k_neighbors)
-    touching = (dist**2 - params.true_r_sq < eps) & (dist > 0.0)
+    off, dist, touching = _touching(p, spec, params)
     for i in np.flatnonzero(touching.any(axis=1)):
         normals = off[i, touching[i]] / dist[i, touching[i]][:, None]
         out[i] = project_cone(out[i], normals)
@@ -345,6 +360,8 @@ def nominal_accel(
         return u_lqr + residual
     p = np.asarray(p, dtype=np.float64)
     params = params or ArenaParams()
+    if spec.residual_contact_off and p.shape[0] > 1:  # in contact: the LQR's nominal alone
+        residual = np.where(_touching(p, spec, params)[2].any(axis=1)[:, None], 0.0, residual)
     if spec.residual_contact_lqr:  # the whole nominal may not push into a contact
         return contact_gate(u_lqr + residual, p, spec, params)
     return u_lqr + contact_gate(residual, p, spec, params)
