@@ -361,7 +361,8 @@ def nominal_accel(
     p = np.asarray(p, dtype=np.float64)
     params = params or ArenaParams()
     if spec.residual_contact_off and p.shape[0] > 1:  # in contact: the LQR's nominal alone
-        residual = np.where(_touching(p, spec, params)[2].any(axis=1)[:, None], 0.0, residual)
+        touching = np.any(_touching(p, spec, params)[2], axis=1)
+        residual = np.where(touching[:, None], 0.0, residual)
     if spec.residual_contact_lqr:  # the whole nominal may not push into a contact
         return contact_gate(u_lqr + residual, p, spec, params)
     return u_lqr + contact_gate(residual, p, spec, params)
