@@ -279,7 +279,9 @@ def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPo
     weights: dict[str, Any] = config.reward_weights
     spec = config.spec
     if not config.contact_gate_in_training:  # the gate is the deployed model's only
-        spec = dataclasses.replace(spec, residual_contact=None, residual_contact_lqr=False)
+        spec = dataclasses.replace(
+            spec, residual_contact=None, residual_contact_lqr=False, residual_contact_off=False
+        )
     return SharedPolicyEnv(
         shield=config.shield,
         spec=spec,
