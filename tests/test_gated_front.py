@@ -51,3 +51,29 @@ def test_the_gated_front_is_the_lqr_through_the_contact_gate(gated):
     np.testing.assert_allclose(got, expected, atol=1e-7)  # the residual is 1e-9 * pi(o)
     # the pair in contact lost its inward components, so the gate did act here
     assert not np.allclose(expected, u_lqr)
+
+
+def test_rl_tune_gated_front_shares_one_front_between_models(tmp_path, monkeypatch):
+    import json
+
+    import rl_tune
+
+    other = tmp_path / "other"
+    respec("shipped", {"residual_park_speed": 1.0}, other)  # another model, the same gate
+    cache = tmp_path / "cache"
+    out = tmp_path / "tune.json"
+    argv = ["rl_tune.py", "--model", str(other), "--gated-front", "--front-of", "shipped",
+            "--trials", "1", "--block", "1", "--seed", "2", "--cache", str(cache),
+            "--json", str(out)]
+    monkeypatch.setattr(sys, "argv", argv)
+    assert rl_tune.main() == 0
+    rows = sorted(p.name for p in (cache / "seed2").iterdir())
+    assert [r for r in rows if r.startswith("gated_")] == sorted(
+        f"gated_shipped_q{q:g}" for q in rl_tune.GAINS
+    )  # the front is built from --front-of, not from --model
+    res = json.loads(out.read_text())
+    assert set(res) >= {"pcca", "centralized"}
+    assert res["pcca"]["blocks"][0]["reference_gain"] in rl_tune.GAINS
+    monkeypatch.setattr(sys, "argv", ["rl_tune.py", "--model", "shipped", "--front-of", "x"])
+    with pytest.raises(SystemExit, match="--front-of needs --gated-front"):
+        rl_tune.main()
