@@ -289,20 +289,25 @@ def _touching(
 
 
 def contact_gate(
-    residual: FloatArray, p: FloatArray, spec: RLSpec, params: ArenaParams
+    residual: FloatArray,
+    p: FloatArray,
+    spec: RLSpec,
+    params: ArenaParams,
+    touching: tuple[FloatArray, FloatArray, NDArray[np.bool_]] | None = None,
 ) -> FloatArray:
     """The residuals (N, 2) with no component into a neighbour in contact: for agent i and
     each of its K nearest others j with h_ij = |p_j - p_i|^2 - (2 r0)^2 < eps
     (``spec.residual_contact``), ``residual_i`` is projected onto {r : (p_j - p_i) . r <= 0}
     (all such j at once, :func:`project_cone`). Uses only what agent i observes (positions of
     its K nearest), so it is valid behind the decentralized filters. One contact: exactly
-    ``r - max(0, n . r) n`` with n the unit vector from i to j."""
+    ``r - max(0, n . r) n`` with n the unit vector from i to j. ``touching``: this step's
+    ``_touching(p, spec, params)`` when the caller has it already."""
     out = np.array(residual, dtype=np.float64)
     if spec.residual_contact is None or p.shape[0] < 2:
         return out
-    off, dist, touching = _touching(p, spec, params)
-    for i in np.flatnonzero(touching.any(axis=1)):
-        normals = off[i, touching[i]] / dist[i, touching[i]][:, None]
+    off, dist, contact = touching or _touching(p, spec, params)
+    for i in np.flatnonzero(contact.any(axis=1)):
+        normals = off[i, contact[i]] / dist[i, contact[i]][:, None]
         out[i] = project_cone(out[i], normals)
     return out
 
@@ -360,9 +365,9 @@ def nominal_accel(
         return u_lqr + residual
     p = np.asarray(p, dtype=np.float64)
     params = params or ArenaParams()
-    if spec.residual_contact_off and p.shape[0] > 1:  # in contact: the LQR's nominal alone
-        touching = np.any(_touching(p, spec, params)[2], axis=1)
-        residual = np.where(touching[:, None], 0.0, residual)
+    near = _touching(p, spec, params) if p.shape[0] > 1 else None  # once per call
+    if spec.residual_contact_off and near is not None:  # in contact: the LQR's nominal alone
+        residual = np.where(np.any(near[2], axis=1)[:, None], 0.0, residual)
     if spec.residual_contact_lqr:  # the whole nominal may not push into a contact
-        return contact_gate(u_lqr + residual, p, spec, params)
-    return u_lqr + contact_gate(residual, p, spec, params)
+        return contact_gate(u_lqr + residual, p, spec, params, near)
+    return u_lqr + contact_gate(residual, p, spec, params, near)
