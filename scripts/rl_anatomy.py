@@ -29,20 +29,18 @@ from cbf_marl.scenarios import sample_trials
 
 
 def free(args: argparse.Namespace) -> None:
+    from cbf_marl.rl.evaluation import evaluate_nominal
+
     trials = sample_trials(args.trials, seed=args.seed)
     params = replace(scaled_params(5), lqr_q=args.q)
     for nominal in args.nominal:
         cells = []
         for policy in ("none", *args.filter):
-            t, h = [], []
-            for s in trials:
-                r = run_trial(policy, s, params=params, nominal=nominal, record=False)
-                t.append(np.nan if r.converge_time is None else r.converge_time)
-                h.append(r.h_min)
-            t_arr = np.array(t)
+            r = evaluate_nominal(nominal, policy, trials, params)
+            t = r["converge_time_mean"]
             cells.append(
-                f"{policy} {np.nanmean(t_arr):.2f} s ({np.sum(~np.isnan(t_arr))}/{len(t)}, "
-                f"h_min {min(h):+.3f})"
+                f"{policy} {'none' if t is None else f'{t:.2f}'} s "
+                f"({round(r['success_rate'] * len(trials))}/{len(trials)}, h_min {r['h_min']:+.3f})"
             )
         label = f"lqr(q={args.q:g})" if nominal == "lqr" else nominal
         print(f"{label:24s} " + "; ".join(cells))

@@ -317,7 +317,7 @@ def park_gate(residual: FloatArray, e: FloatArray, v: FloatArray, spec: RLSpec) 
     goal (0 < |e_i| < radius) the residual's radial component away from the goal,
     min(0, residual_i . e_i / |e_i|), is scaled by w_i = min(1, |v_i| / residual_park_speed),
     i.e. removed in the fraction 1 - w_i; braking at speed stays possible, holding off the goal
-    at rest does not. Returns a new array."""
+    at rest does not. Returns a new array, or ``residual`` itself when no agent is near."""
     dist = np.sqrt(np.einsum("ij,ij->i", e, e))
     near = (dist > 0.0) & (dist < spec.residual_park)
     if not near.any():
