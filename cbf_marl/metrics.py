@@ -20,10 +20,11 @@ GRIDLOCK_SPEED = 0.05
 def agents_converged(
     p: FloatArray, v: FloatArray, goals: FloatArray, params: ArenaParams
 ) -> NDArray[np.bool_]:
-    """Per agent: within ``goal_pos_tol`` of its goal and slower than ``goal_vel_tol``."""
+    """Per agent: within ``goal_pos_tol`` of its goal and slower than ``goal_vel_tol``
+    (arrays (..., N, 2), leading batch axes allowed)."""
     dp = p - goals
-    pos_ok = np.add.reduce(dp * dp, axis=1) < params.goal_pos_tol**2
-    vel_ok = np.add.reduce(v * v, axis=1) < params.goal_vel_tol**2
+    pos_ok = np.add.reduce(dp * dp, axis=-1) < params.goal_pos_tol**2
+    vel_ok = np.add.reduce(v * v, axis=-1) < params.goal_vel_tol**2
     return pos_ok & vel_ok
 
 
@@ -69,33 +70,36 @@ def safety_violations(
     env, the shield and RL training. A constraint type is one term of ``cost`` and ``depth``;
     new types (e.g. static obstacles) are added here as further terms.
 
+    Broadcasts over leading batch axes (the vector env's (B, N, 2)), with the same floats.
+
     Args:
-        p: positions, shape (N, 2).
+        p: positions, shape (N, 2) (or (..., N, 2)).
         params: the arena (``agent_radius``, ``arena_radius``).
         d2: optional precomputed squared centre distances, shape (N, N) (diagonal ignored).
         obstacles: static obstacles, shape (M, 3) rows [x, y, radius] (None: none).
     """
     p = np.asarray(p, dtype=np.float64)
     if d2 is None:
-        D = p[None, :, :] - p[:, None, :]
-        d2 = np.einsum("ijk,ijk->ij", D, D)
+        D = p[..., None, :, :] - p[..., :, None, :]
+        d2 = np.einsum("...ijk,...ijk->...ij", D, D)
     contact = d2 < params.true_r_sq  # h_ij < 0 against the true size 2 r0
-    np.fill_diagonal(contact, False)
-    n_contacts = contact.sum(axis=1)
+    diag = np.arange(p.shape[-2])
+    contact[..., diag, diag] = False
+    n_contacts = contact.sum(axis=-1)
     gap = np.where(contact, 2.0 * params.agent_radius - np.sqrt(np.where(contact, d2, 0.0)), 0.0)
     # arena wall: |p_i| <= R0 - r0 (the soft barrier h_w,i >= 0 of cbf_marl.barriers)
-    excess = np.sqrt(np.einsum("ij,ij->i", p, p)) - params.wall_radius
+    excess = np.sqrt(np.einsum("...j,...j->...", p, p)) - params.wall_radius
     outside = excess > 0.0
     cost = n_contacts + outside.astype(np.float64)
-    depth = gap.sum(axis=1) + np.maximum(excess, 0.0)
-    n_obst = np.zeros(p.shape[0], dtype=np.int64)
+    depth = gap.sum(axis=-1) + np.maximum(excess, 0.0)
+    n_obst = np.zeros(p.shape[:-1], dtype=np.int64)
     if obstacles is not None and len(obstacles):  # static obstacles: h_ik < 0
-        dc = p[:, None, :] - obstacles[None, :, :2]
-        dist = np.sqrt(np.einsum("nmk,nmk->nm", dc, dc))  # |p_i - c_k|
+        dc = p[..., :, None, :] - obstacles[:, :2]
+        dist = np.sqrt(np.einsum("...mk,...mk->...m", dc, dc))  # |p_i - c_k|
         inside = np.maximum(params.agent_radius + obstacles[:, 2] - dist, 0.0)
-        n_obst = np.count_nonzero(inside > 0.0, axis=1).astype(np.int64)
+        n_obst = np.count_nonzero(inside > 0.0, axis=-1).astype(np.int64)
         cost = cost + n_obst
-        depth = depth + inside.sum(axis=1)
+        depth = depth + inside.sum(axis=-1)
     return SafetyViolations(n_contacts.astype(np.int64), outside, cost, depth, n_obst)
 
 

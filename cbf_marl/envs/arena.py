@@ -7,7 +7,7 @@ PettingZoo's ``OrderEnforcingWrapper``; ``raw_env(**kw)`` is the AEC conversion 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from gymnasium import spaces
@@ -32,14 +32,22 @@ from cbf_marl.envs.setup import (
     env_params,
 )
 from cbf_marl.envs.viewing import RenderMixin
-from cbf_marl.metrics import agents_converged, safety_violations
+from cbf_marl.metrics import SafetyViolations, agents_converged, safety_violations
 from cbf_marl.neighbors import check_sensing_radius
 from cbf_marl.params import ArenaParams
 from cbf_marl.scenarios import Scenario, sample_scenario
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["DEFAULT_MAX_ACCEL", "ArenaEnv", "env", "parallel_env", "raw_env"]
+__all__ = [
+    "DEFAULT_MAX_ACCEL",
+    "ArenaEnv",
+    "env",
+    "measure",
+    "observations",
+    "parallel_env",
+    "raw_env",
+]
 
 
 class ArenaEnv(RenderMixin, ParallelEnv):
@@ -163,16 +171,8 @@ class ArenaEnv(RenderMixin, ParallelEnv):
             params, self.max_accel, observed_obstacles, self.possible_agents
         )
         self.observation_spaces = obs_space
-        m = n - 1
 
-        # precomputed indices: others[i] = [j != i, ascending]; flat index into an (N, N) grid
-        others = np.array([[j for j in range(n) if j != i] for i in range(n)], dtype=np.intp)
-        self._others = others.reshape(n, m)
-        self._others_flat = (np.arange(n)[:, None] * n + self._others).ravel()
-        self._diag = np.arange(n) * (n + 1)
-        self._sl_rp = slice(6, 6 + 2 * m)
-        self._sl_rv = slice(6 + 2 * m, 6 + 4 * m)
-        self._sl_a = slice(6 + 4 * m, 6 + 6 * m)
+        self._others = others_index(n)
 
         self.np_random: np.random.Generator | None = None
         self._np_random_seed: int | None = None
@@ -204,39 +204,16 @@ class ArenaEnv(RenderMixin, ParallelEnv):
 
     def _measure(self) -> None:
         """Pair distances, per-agent h and convergence at the current state."""
-        p, v = self.p, self.v
-        n = self.n
-        D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
-        self._D = D
-        d2 = np.einsum("ijk,ijk->ij", D, D)
-        self.violations = safety_violations(p, self.params, d2, self.scenario.obstacles)
-        d2 = d2.ravel()
-        d2[self._diag] = np.inf
-        d2_min = d2.reshape(n, n).min(axis=1)
-        self.h_agents = d2_min - self._true_r_sq
-        self.min_distance = np.sqrt(d2_min)
-        e = p - self.goals
-        self._goal_d2 = np.einsum("ij,ij->i", e, e)
-        self.converged = agents_converged(p, v, self.goals, self.params)  # as in run_trial
+        m = measure(self.p, self.v, self.goals, self.params, self.scenario.obstacles)
+        self._D, self.violations, self.h_agents, self.min_distance, self._goal_d2 = m[:5]
+        self.converged = m.converged
 
     def _observations_array(self) -> NDArray[np.float32]:
         """Every agent's observation, shape (N, 6 + 6 (N - 1)), float32 (class docstring)."""
-        n = self.n
-        obs = np.empty((n, self.obs_dim), dtype=np.float32)
-        obs[:, 0:2] = self.p
-        obs[:, 2:4] = self.v
-        obs[:, 4:6] = self.goals
-        if n > 1:
-            idx = self._others_flat
-            obs[:, self._sl_rp] = self._D.reshape(n * n, 2)[idx].reshape(n, -1)
-            V = self.v[None, :, :] - self.v[:, None, :]
-            obs[:, self._sl_rv] = V.reshape(n * n, 2)[idx].reshape(n, -1)
-            obs[:, self._sl_a] = self.a_prev[self._others].reshape(n, -1)
-        if self.observed_obstacles:
-            obs[:, 6 + 6 * (n - 1) :] = nearest_obstacles(
-                self.p, self.scenario.obstacles, self.observed_obstacles
-            ).reshape(n, -1)
-        return obs
+        return observations(
+            self.p, self.v, self.goals, self.a_prev, self._D, self._others, self.obs_dim,
+            self.observed_obstacles, self.scenario.obstacles,
+        )
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         return arena_infos(self)
@@ -389,6 +366,78 @@ class ArenaEnv(RenderMixin, ParallelEnv):
     def state(self) -> NDArray[np.float32]:
         """Global state: (p_i, v_i, g_i, a_i) for every agent i, shape (8 N,), float32."""
         return np.hstack([self.p, self.v, self.goals, self.a_prev]).astype(np.float32).ravel()
+
+
+class Measures(NamedTuple):
+    """What the arena measures at a state (:func:`measure`); arrays (..., N, ...)."""
+
+    D: FloatArray  # D[..., i, j] = p_j - p_i
+    violations: SafetyViolations
+    h_agents: FloatArray  # min_j |xi_ij|^2 - (2 r0)^2
+    min_distance: FloatArray
+    goal_d2: FloatArray  # |p_i - g_i|^2
+    converged: NDArray[np.bool_]
+
+
+def measure(
+    p: FloatArray, v: FloatArray, goals: FloatArray, params: ArenaParams, obstacles: FloatArray
+) -> Measures:
+    """Pair offsets, safety violations, per-agent h, nearest distance, goal distance and
+    convergence of positions p (..., N, 2): the arena's and the vector env's (leading batch
+    axes broadcast, the same floats)."""
+    n = p.shape[-2]
+    D = p[..., None, :, :] - p[..., :, None, :]  # D[i, j] = p_j - p_i
+    d2 = np.einsum("...ijk,...ijk->...ij", D, D)
+    violations = safety_violations(p, params, d2, obstacles)
+    diag = np.arange(n)
+    d2[..., diag, diag] = np.inf
+    d2_min = d2.min(axis=-1)
+    e = p - goals
+    goal_d2 = np.einsum("...j,...j->...", e, e)
+    converged = agents_converged(p, v, goals, params)  # as in run_trial
+    return Measures(
+        D, violations, d2_min - params.true_r_sq, np.sqrt(d2_min), goal_d2, converged
+    )
+
+
+def others_index(n: int) -> NDArray[np.intp]:
+    """others[i] = the agents j != i in ascending order, shape (N, N - 1)."""
+    return np.array(
+        [[j for j in range(n) if j != i] for i in range(n)], dtype=np.intp
+    ).reshape(n, n - 1)
+
+
+def observations(
+    p: FloatArray,
+    v: FloatArray,
+    goals: FloatArray,
+    a_prev: FloatArray,
+    D: FloatArray,
+    others: NDArray[np.intp],
+    obs_dim: int,
+    observed_obstacles: int,
+    obstacles: FloatArray,
+) -> NDArray[np.float32]:
+    """Every agent's observation (ArenaEnv's docstring), float32 (..., N, obs_dim), from the
+    state arrays (..., N, 2), D of :func:`measure` and ``others`` of :func:`others_index`."""
+    n = p.shape[-2]
+    m = n - 1
+    obs = np.empty((*p.shape[:-1], obs_dim), dtype=np.float32)
+    obs[..., 0:2] = p
+    obs[..., 2:4] = v
+    obs[..., 4:6] = goals
+    if n > 1:
+        lead = p.shape[:-2]
+        rows = np.arange(n)[:, None]
+        obs[..., 6 : 6 + 2 * m] = D[..., rows, others, :].reshape(*lead, n, 2 * m)
+        V = v[..., None, :, :] - v[..., :, None, :]
+        obs[..., 6 + 2 * m : 6 + 4 * m] = V[..., rows, others, :].reshape(*lead, n, 2 * m)
+        obs[..., 6 + 4 * m : 6 + 6 * m] = a_prev[..., others, :].reshape(*lead, n, 2 * m)
+    if observed_obstacles:
+        flat = p.reshape(-1, 2)
+        near = nearest_obstacles(flat, obstacles, observed_obstacles)
+        obs[..., 6 + 6 * m :] = near.reshape(*p.shape[:-1], 3 * observed_obstacles)
+    return obs
 
 
 def parallel_env(**kwargs: Any) -> ArenaEnv:

@@ -47,11 +47,12 @@ class RewardWeights:
         arrival: NDArray[np.bool_],
         u: FloatArray,
     ) -> FloatArray:
-        """Per-agent rewards (N,) from the terms of one step (class docstring)."""
+        """Per-agent rewards (N,) from the terms of one step (class docstring); leading batch
+        axes broadcast (the vector env's (B, N))."""
         return (
             self.reward_progress * progress
             + self.reward_collision * contact
             + self.reward_wall * outside
             + self.reward_arrival * arrival
-            + self.reward_effort * np.einsum("ij,ij->i", u, u)
+            + self.reward_effort * np.einsum("...j,...j->...", u, u)
         )

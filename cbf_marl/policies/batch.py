@@ -72,6 +72,7 @@ class BatchHostOnly(BatchFilter):
         status = np.zeros((B, n), np.int8)
         infeasible = np.zeros((B, n), bool)
         slack = np.zeros((B, n))
+        viol = np.zeros((B, n))
         t, i = np.nonzero(~exact)
         if t.size:  # the filter's screen (certain_nominal) would not ask these either
             A_ti, u_ti = A[t, i], u_nom[t, i]
@@ -94,9 +95,10 @@ class BatchHostOnly(BatchFilter):
                 assert isinstance(agent, HostOnlyAgent)
                 agent.A[:, :2] = Aq[q, :, :2]
                 agent.f[:2] = f[q, :2]
-                ui, st, inf, _, sl = agent.infeasible(lb[tq, iq].copy(), v[tq, iq].copy())
+                ui, st, inf, vi, sl = agent.infeasible(lb[tq, iq].copy(), v[tq, iq].copy())
                 u[tq, iq], status[tq, iq], infeasible[tq, iq], slack[tq, iq] = ui, st, inf, sl
-        return BatchStep(u, status, infeasible, slack)
+                viol[tq, iq] = vi
+        return BatchStep(u, status, infeasible, slack, viol)
 
 
 #: largest N batched: DF/DR's rows are (B, N, N, 2) arrays (16 MB per trial at N = 1000), and

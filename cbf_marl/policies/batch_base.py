@@ -19,14 +19,15 @@ IntArray = NDArray[np.intp]
 
 
 class BatchStep(NamedTuple):
-    """What the batched filter returns for B trials (the per-trial FilterResult fields the
-    trial loop reads). u (B, N, 2); status (B, N) int8; infeasible (B, N) bool; wall_slack
-    (B, N)."""
+    """What the batched filter returns for B trials (the per-trial FilterResult fields).
+    u (B, N, 2); status (B, N) int8; infeasible (B, N) bool; wall_slack (B, N); violation
+    (B, N), FilterResult.violation (non-zero only where the per-trial code ran)."""
 
     u: FloatArray
     status: NDArray[np.int8]
     infeasible: NDArray[np.bool_]
     wall_slack: FloatArray
+    violation: FloatArray
 
 
 def batch_terms(
@@ -63,8 +64,10 @@ class BatchFilter(abc.ABC):
     """One policy's filter over B trials in lock step (module docstring).
 
     ``reset(B)`` at the start, ``step(p, v, a_prev, u_nom, k, X, xx)`` each sample (k: the
-    sample index, the same for all B; X, xx: :func:`pair_differences` of p, v), ``keep(rows)``
-    when trials finish (memory of the kept trials, in that order).
+    sample index, an int for all B or an int array (B,) of each trial's own index; X, xx:
+    :func:`pair_differences` of p, v), ``keep(rows)`` when trials finish (memory of the kept
+    trials, in that order), ``reset_at(mask)`` when the trials ``mask`` (B,) bool start again
+    (their memory as after ``reset``; the vector env's autoreset).
     """
 
     def __init__(self, filt: SafetyFilter, n_agents: int) -> None:
@@ -80,6 +83,10 @@ class BatchFilter(abc.ABC):
 
     def keep(self, rows: IntArray) -> None:
         self.batch = rows.size
+
+    def reset_at(self, mask: NDArray[np.bool_]) -> None:
+        """Forget the memory of the trials ``mask`` (B,) (none here: memoryless filters)."""
+        del mask
 
     def _terms(self, p: FloatArray, v: FloatArray, X: FloatArray, xx: FloatArray) -> None:
         prm = self.params
@@ -101,8 +108,8 @@ class BatchFilter(abc.ABC):
         v: FloatArray,
         a_prev: FloatArray,
         u_nom: FloatArray,
-        k: int,
+        k: int | IntArray,
         X: FloatArray,
         xx: FloatArray,
     ) -> BatchStep:
-        """The B trials' filter outputs at sample k."""
+        """The B trials' filter outputs at sample k (an int, or (B,) per trial)."""

@@ -80,6 +80,7 @@ class BatchCentralized(BatchFilter):
         status = np.zeros((B, n), np.int8)
         infeasible = np.zeros((B, n), bool)
         slack = np.zeros((B, n))
+        viol = np.zeros((B, n))
         t = np.flatnonzero(~(r0.min(axis=1) >= 0.0))
         if t.size:
             found, Z = self.J.solve(t, zr[t, 0], r0[t], self.filt.solver)
@@ -89,12 +90,12 @@ class BatchCentralized(BatchFilter):
             status[tf] = QP
             for tk in t[~found]:
                 pairs, wall = self.item_terms(tk)
-                z, sl, st, inf, _ = self.filt.qp.solve(
+                z, sl, st, inf, vi = self.filt.qp.solve(
                     pairs, wall, u_nom[tk].copy(), self.filt._zero, self.filt._zero, None
                 )
                 u[tk] = -self.params.lambda1 * v[tk] if st == BRAKE else z
-                slack[tk], status[tk], infeasible[tk] = sl, st, inf
-        return BatchStep(u, status, infeasible, slack)
+                slack[tk], status[tk], infeasible[tk], viol[tk] = sl, st, inf, vi
+        return BatchStep(u, status, infeasible, slack, viol)
 
 
 class _BatchJointHosts(BatchFilter):
@@ -139,6 +140,7 @@ class BatchCCS2(_BatchJointHosts):
         status = np.zeros((B, n), np.int8)
         infeasible = np.zeros((B, n), bool)
         slack = np.zeros((B, n))
+        viol = np.zeros((B, n))
         tf, i_f = t[found], i[found]
         Zf = Z[found]
         zc = Zf[:, : 2 * n].reshape(-1, n, 2)[np.arange(tf.size), i_f]  # z_ii
@@ -147,14 +149,14 @@ class BatchCCS2(_BatchJointHosts):
         slack[tf, i_f] = np.maximum(Zf[:, 2 * n :], 0.0)[np.arange(tf.size), i_f]
         for tq, iq in zip(t[~found], i[~found], strict=True):
             pairs, wall = self.item_terms(tq)
-            zz, sl, st, inf, _ = self.qp.solve(pairs, wall, zr[tq, iq], c[tq, iq], cw[tq, iq])
-            status[tq, iq] = st
+            zz, sl, st, inf, vi = self.qp.solve(pairs, wall, zr[tq, iq], c[tq, iq], cw[tq, iq])
+            status[tq, iq], viol[tq, iq] = st, vi
             if st == BRAKE:
                 u[tq, iq], infeasible[tq, iq] = -self.params.lambda1 * v[tq, iq], True
             else:
                 u[tq, iq] = zz[iq] + u_nom[tq, iq]
                 infeasible[tq, iq], slack[tq, iq] = inf, sl[iq]
-        return BatchStep(u, status, infeasible, slack)
+        return BatchStep(u, status, infeasible, slack, viol)
 
 
 class BatchPCCA(_BatchJointHosts):
@@ -176,9 +178,15 @@ class BatchPCCA(_BatchJointHosts):
         super().keep(rows)
         self.w_hat, self.u_star = self.w_hat[rows], self.u_star[rows]
 
+    def reset_at(self, mask: NDArray[np.bool_]) -> None:
+        self.w_hat[mask] = 0.0
+        self.u_star[mask] = 0.0
+
     def step(self, p, v, a_prev, u_nom, k, X, xx):  # noqa: ANN001, ANN201
         B, n, d = self.batch, self.n, self.diag
-        if k > 0:  # eq. hatwj, one sample late (PCCAAgent.act)
+        if np.ndim(k):  # each trial's own sample index (the vector env's autoreset)
+            self._update_w_hat_at(a_prev, np.asarray(k))
+        elif k > 0:  # eq. hatwj, one sample late (PCCAAgent.act)
             e = a_prev[:, None] - self.u_star
             if self.alpha is None or (k == 1 and self.first):
                 self.w_hat = e
@@ -195,6 +203,7 @@ class BatchPCCA(_BatchJointHosts):
         status = np.zeros((B, n), np.int8)
         infeasible = np.zeros((B, n), bool)
         slack = np.zeros((B, n))
+        viol = np.zeros((B, n))
         tf, i_f = t[found], i[found]
         Zf = Z[found]
         u_star[tf, i_f] = Zf[:, : 2 * n].reshape(-1, n, 2)
@@ -203,8 +212,8 @@ class BatchPCCA(_BatchJointHosts):
         for tq, iq in zip(t[~found], i[~found], strict=True):
             pairs, wall = self.item_terms(tq)
             wk = w[tq, iq].copy()
-            zz, sl, st, inf, _ = self.qp.solve(pairs, wall, zr[tq, iq].copy(), wk, wk)
-            status[tq, iq] = st
+            zz, sl, st, inf, vi = self.qp.solve(pairs, wall, zr[tq, iq].copy(), wk, wk)
+            status[tq, iq], viol[tq, iq] = st, vi
             if st == BRAKE:
                 u_star[tq, iq] = -self.params.lambda1 * v[tq]
                 infeasible[tq, iq] = True
@@ -212,4 +221,22 @@ class BatchPCCA(_BatchJointHosts):
                 u_star[tq, iq] = zz
                 infeasible[tq, iq], slack[tq, iq] = inf, sl[iq]
         self.u_star = u_star
-        return BatchStep(u_star[:, d, d].copy(), status, infeasible, slack)
+        return BatchStep(u_star[:, d, d].copy(), status, infeasible, slack, viol)
+
+    def _update_w_hat_at(self, a_prev: FloatArray, k: IntArray) -> None:
+        """eq. hatwj with a sample index k (B,) per trial: the floats of the scalar-k update
+        on each trial with k > 0 (trials at k = 0 keep w_hat = 0 of their reset)."""
+        on = k > 0
+        if not on.any():
+            return
+        e = a_prev[on][:, None] - self.u_star[on]
+        if self.alpha is None:
+            w = e
+        else:
+            w = self.w_hat[on]
+            w += self.alpha * (e - w)
+            if self.first:
+                first = k[on] == 1
+                w[first] = e[first]
+        w[:, self.diag, self.diag] = 0.0
+        self.w_hat[on] = w
