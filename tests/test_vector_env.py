@@ -1,4 +1,4 @@
-"""The vector envs (cbf_marl.arena_v0.vector_env, arena_rl_v0.vector_env) against the single ones."""
+"""The vector envs (arena_v0.vector_env, arena_rl_v0.vector_env) against the single envs."""
 
 from __future__ import annotations
 
