@@ -11,7 +11,7 @@ becomes hopeless, so ``method="sequential"`` redraws one agent at a time instead
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,6 +42,9 @@ class Scenario:
         name: optional label (named scenarios).
         obstacles: static circular obstacles, shape (M, 3), rows [x, y, radius] with
             radius > 0; none by default (shape (0, 3)).
+        arena_radius: the arena R0 the scenario was made for (named scenes set it), or None
+            (the paper's 11). ``run_trial`` without ``params`` uses it
+            (:meth:`default_params`); explicit params win.
     """
 
     starts: FloatArray
@@ -49,6 +52,7 @@ class Scenario:
     velocities: FloatArray = field(default_factory=lambda: _NO_VELOCITIES)
     name: str = ""
     obstacles: FloatArray = field(default_factory=lambda: _NO_OBSTACLES)
+    arena_radius: float | None = None
     _checked: bool = field(default=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -81,6 +85,13 @@ class Scenario:
         if bad.size:
             k = int(bad[0])
             raise ValueError(f"obstacles: radius must be > 0, got {obst[k, 2]:g} in row {k}")
+        if self.arena_radius is not None:
+            R0 = self.arena_radius
+            if isinstance(R0, bool) or not isinstance(R0, (int, float)) or not (
+                math.isfinite(R0) and R0 > 0
+            ):
+                raise ValueError(f"arena_radius must be a finite number > 0 or None, got {R0!r}")
+            object.__setattr__(self, "arena_radius", float(R0))
         object.__setattr__(self, "obstacles", obst)
         object.__setattr__(self, "starts", starts)
         object.__setattr__(self, "goals", goals)
@@ -93,6 +104,13 @@ class Scenario:
     @property
     def n_obstacles(self) -> int:
         return int(self.obstacles.shape[0])
+
+    def default_params(self) -> ArenaParams:
+        """The paper's parameters with this scenario's agents and arena (``arena_radius``)."""
+        base = ArenaParams(n_agents=self.n_agents)
+        if self.arena_radius is None:
+            return base
+        return replace(base, arena_radius=self.arena_radius)
 
     def validate(self, params: ArenaParams) -> Scenario:
         """Check the scenario fits ``params``: every agent inside the arena, no overlaps, no

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -248,7 +249,8 @@ def named_scenario(
         sc = Scenario(
             sc.starts + shift[0], sc.goals + shift[1], name=sc.name, obstacles=sc.obstacles
         )
-    return sc.validate(params)
+    # the scene carries its arena: run_trial(policy, named_scenario(...)) needs no params
+    return replace(sc, arena_radius=params.arena_radius).validate(params)
 
 
 def _unit_many(rng: np.random.Generator, n: int) -> tuple[FloatArray, FloatArray]:

@@ -168,3 +168,39 @@ def test_fig1_snapshot_of_a_scene_run_draws_its_trial():
     ax = fig1_snapshot(scaled_params(2), 0, 2, scene="doorway").axes[0]
     assert "doorway trial 0" in ax.get_title()
     assert sum(pt.get_fill() and pt.radius == 1.0 for pt in ax.patches) == 8  # the door's wall
+
+
+def test_a_scene_carries_its_arena():
+    sc = named_scenario("antipodal", 8)
+    assert sc.arena_radius == scaled_params(8).arena_radius
+    res = run_trial("pcca", sc, record=False, max_steps=5)  # no hand-made params
+    assert res.steps == 5
+    # explicit params win: the paper's R0 = 11 is too small for this ring
+    with pytest.raises(ValueError, match="not fully inside the arena"):
+        run_trial("pcca", sc, scaled_params(5), record=False, max_steps=5)
+    assert sample_trials(1, 0)[0].arena_radius is None  # the paper's trials: R0 = 11
+    assert sample_trials(1, 0)[0].default_params().arena_radius == 11.0
+    with pytest.raises(ValueError, match="arena_radius must be a finite number > 0"):
+        type(sc)(sc.starts, sc.goals, arena_radius=-1.0)
+
+
+def test_scenario_file_keeps_its_arena(tmp_path):
+    from cbf_marl.montecarlo.report import load_scenario, save_scenario
+
+    sc = named_scenario("doorway", 6, seed=2)
+    back = load_scenario(save_scenario(tmp_path / "d.json", sc))
+    assert back.arena_radius == sc.arena_radius
+    np.testing.assert_array_equal(back.obstacles, sc.obstacles)
+
+
+def test_animate_a_scene(tmp_path, capsys):
+    from cbf_marl.cli import main
+
+    gif = tmp_path / "door.gif"
+    rc = main(["animate", "--scene", "doorway", "--n-agents", "4", "--trial", "1",
+               "--policy-option", "deadlock_resolution=True", "--horizon", "1",
+               "--stride", "10", "--out", str(gif)])
+    assert rc == 0 and gif.is_file()
+    assert "doorway trial 1" in capsys.readouterr().out
+    assert main(["animate", "--scene-jitter", "0", "--out", str(gif)]) != 0
+    assert "--scene-jitter needs --scene" in capsys.readouterr().err

@@ -6,12 +6,14 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+from cbf_marl.commands.table import parse_option_value
 from cbf_marl.montecarlo.report import load_scenario, load_tables_json
 from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import ArenaParams, apply_param_overrides, scaled_params
 from cbf_marl.policies import make_policy
 from cbf_marl.policies.spec import canonical_row, row_label
 from cbf_marl.scenarios import sample_trials
+from cbf_marl.scenes import SCENES, scene_trials
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,13 +31,23 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="registry key or mix spec, e.g. pcca:4,none:1 (default pcca)")
     p.add_argument("--scenario", default=None, metavar="FILE.json",
                    help="a scenario file (Scenario(**json)) instead of a trial of the seed")
+    p.add_argument("--scene", default=None, choices=list(SCENES),
+                   help="a named benchmark scene (docs/scenes.md) instead of the paper's random "
+                   "trials: trial TRIAL of `cbf-marl table --scene NAME --seed SEED`")
+    p.add_argument("--scene-jitter", type=float, default=None,
+                   help="the scene's start/goal perturbation radius (default 0.1; 0: exact)")
+    p.add_argument("--policy-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a filter option as in `cbf-marl table --policy-option`, e.g. "
+                   "deadlock_resolution=True; repeatable")
     p.add_argument("--trial", type=int, default=0, help="trial index (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trial set (default 0)")
-    p.add_argument("--n-agents", type=int, default=5, help="agents per trial (default 5)")
+    p.add_argument("--n-agents", type=int, default=None,
+                   help="agents per trial (default 5; 8 with --scene)")
     p.add_argument("--table", type=int, default=1, help="1: no margin; 2: Table II margin")
     p.add_argument("--from", dest="from_dir", default="results",
                    help="table run holding the Table II margins (default results)")
-    p.add_argument("--nominal", default="lqr", help="nominal controller: lqr or rl:PATH")
+    p.add_argument("--nominal", default="lqr",
+                   help="nominal controller: lqr, path (around the obstacles) or rl:PATH")
     p.add_argument("--vs", default=None, metavar="NOMINAL",
                    help="a second nominal (lqr or rl:PATH) on the same trial under the same "
                    "policy, drawn in a panel to the right (e.g. --nominal rl:shipped --vs lqr)")
@@ -71,7 +83,19 @@ def run(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     from cbf_marl.envs.rendering import save_panels_animation  # matplotlib, after Agg
 
-    make_policy(args.policy)  # unknown names, centralized in a mix: ValueError
+    options = {}
+    for item in args.policy_option:
+        key, eq, val = item.partition("=")
+        if not eq or not key.strip().isidentifier():
+            raise ValueError(f"--policy-option needs KEY=VALUE, got {item!r}")
+        options[key.strip()] = parse_option_value(val)
+    make_policy(args.policy, **options)  # unknown names or options: ValueError
+    if args.scenario is not None and args.scene is not None:
+        raise ValueError("--scenario and --scene exclude each other")
+    if args.scene_jitter is not None and args.scene is None:
+        raise ValueError("--scene-jitter needs --scene")
+    if args.n_agents is None:
+        args.n_agents = 8 if args.scene is not None else 5
     sc = None
     if args.scenario is not None:
         sc = load_scenario(args.scenario)
@@ -94,9 +118,14 @@ def run(args: argparse.Namespace) -> int:
     params = apply_param_overrides(params, args.param, forbidden=("n_agents", "barrier_margin"))
     margin = 0.0
     if args.table == 2:
-        seed = None if sc is not None else args.seed  # a scenario file is not of the seed
+        seed = None if sc is not None or args.scene else args.seed  # not the paper's trials
         margin = _table2_margin(args.from_dir, args.policy, seed, args.n_agents, args.nominal)
-    if sc is None:
+    if args.scene is not None:
+        sc = scene_trials(args.scene, args.trial + 1, args.seed, params, args.n_agents,
+                          args.scene_jitter)[args.trial]
+        what = f"{args.scene} trial {args.trial} (seed {args.seed}, table {args.table})"
+        default_out = f"{args.scene}_{args.policy}_trial{args.trial}.gif"
+    elif sc is None:
         sc = sample_trials(args.trial + 1, args.seed, params, args.n_agents)[args.trial]
         what = f"trial {args.trial} (seed {args.seed}, table {args.table}, margin {margin:.4g})"
         default_out = f"{args.policy}_trial{args.trial}.gif"
@@ -105,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
         default_out = f"{args.policy}_{Path(args.scenario).stem}.gif"
     nominals = [args.nominal] + ([args.vs] if args.vs is not None else [])
     runs = [run_trial(args.policy, sc, replace(params, barrier_margin=margin), nominal=nom,
-                      record=True) for nom in nominals]
+                      record=True, **options) for nom in nominals]
     out = args.out or default_out.replace(":", "-").replace(",", "+")
     label = row_label(args.policy)
     if args.vs is None:
@@ -127,5 +156,7 @@ def nominal_label(nominal: str, params: ArenaParams) -> str:
     """A panel's name for a nominal: ``LQR q=0.2`` (the gain of ``params``), ``RL NAME``."""
     if nominal == "lqr":
         return f"LQR q={params.lqr_q:g}"
+    if nominal == "path":
+        return f"path LQR q={params.lqr_q:g}"
     path = Path(nominal.removeprefix("rl:"))
     return "RL " + (path.parent.name if path.name == "model.zip" else path.name)

@@ -55,7 +55,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="a filter option for every row that accepts it, e.g. accel_source=velocity_diff, "
         "vel_noise=0.01, lowpass_tau=0.1 (VALUE: a Python literal, else a string; repeatable)",
     )
-    p.add_argument("--nominal", default="lqr", help="nominal controller: lqr or rl:PATH")
+    p.add_argument("--nominal", default="lqr",
+                   help="nominal controller: lqr, path (around the obstacles) or rl:PATH")
     p.add_argument(
         "--scene",
         default=None,

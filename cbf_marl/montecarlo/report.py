@@ -392,6 +392,8 @@ def save_scenario(path: str | Path, scenario: Scenario) -> Path:
     d["velocities"] = np.asarray(scenario.velocities).tolist()
     if scenario.n_obstacles:  # [x, y, radius] rows; absent for the paper's open arena
         d["obstacles"] = np.asarray(scenario.obstacles).tolist()
+    if scenario.arena_radius is not None:  # the arena it was made for (named scenes)
+        d["arena_radius"] = scenario.arena_radius
     return atomic_write_text(path, json.dumps(d, indent=1) + "\n")
 
 
@@ -401,5 +403,5 @@ def load_scenario(path: str | Path) -> Scenario:
     d = read_json(path, f"scenario file {path} not found")
     if not isinstance(d, dict) or "starts" not in d or "goals" not in d:
         raise ValueError(f"{path}: expected a JSON object with 'starts' and 'goals'")
-    keys = ("starts", "goals", "velocities", "name", "obstacles")
+    keys = ("starts", "goals", "velocities", "name", "obstacles", "arena_radius")
     return Scenario(**{k: d[k] for k in keys if k in d and d[k] is not None})

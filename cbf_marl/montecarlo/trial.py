@@ -36,7 +36,7 @@ from cbf_marl.neighbors import min_pair_h_below
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import SafetyFilter, make_policy
 from cbf_marl.policies.base import LEAST_INFEASIBLE, NOMINAL, FilterResult, PublicState
-from cbf_marl.policies.nominal import NominalController, make_nominal
+from cbf_marl.policies.nominal import NominalController, make_nominal, reset_nominal
 from cbf_marl.scenarios import Scenario
 
 FloatArray = NDArray[np.float64]
@@ -188,8 +188,8 @@ def run_trial(
         policy: a registry key (``"centralized"``, ``"df"``, ``"dr"``, ``"ccs2"``, ``"pcca"``,
             ``"pcca_lpf"``, or ``"none"`` for no filter) or a SafetyFilter instance.
         scenario: starts and goals; the number of agents comes from it.
-        params: arena/controller parameters (paper defaults); ``n_agents`` is overridden by the
-            scenario's.
+        params: arena/controller parameters (default: the paper's with the scenario's arena,
+            :meth:`Scenario.default_params`); ``n_agents`` is overridden by the scenario's.
         nominal: ``"lqr"``, ``"rl:PATH"`` (a trained SB3 model) or a NominalController.
         record: keep the trajectory (p, v, u).
         max_steps: stop after this many samples (default: the horizon, ``params.max_cycles``).
@@ -197,9 +197,10 @@ def run_trial(
             timing); it must not change the arrays it is given.
         **policy_options: passed to the policy, e.g. ``lowpass_tau=0.1``.
     """
-    params = params or ArenaParams()
     if not isinstance(scenario, Scenario):
         raise ValueError(f"scenario must be a cbf_marl.scenarios.Scenario, got {type(scenario)}")
+    if params is None:
+        params = scenario.default_params()
     n = scenario.n_agents
     if params.n_agents != n:
         params = replace(params, n_agents=n)
@@ -234,7 +235,7 @@ def _simulate(
     v = scenario.velocities.copy()
     a_prev = np.zeros((n, 2))
     filt.reset(n)
-    nom.reset(goals)
+    reset_nominal(nom, goals, scenario.obstacles)
     dt, umax, true_r_sq = params.dt, params.max_accel, params.true_r_sq
 
     h_min = float(np.min(pair_h(p, true_r_sq))) if n > 1 else float("inf")

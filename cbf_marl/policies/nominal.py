@@ -34,6 +34,16 @@ class NominalController(Protocol):
         ...
 
 
+def reset_nominal(nominal: NominalController, goals: FloatArray, obstacles: FloatArray) -> None:
+    """Start of a trial: a map-aware nominal (one with ``set_obstacles(obstacles)``, e.g. the
+    path nominal) is first handed the static obstacles (public, shape (M, 3)), then every
+    nominal gets ``reset(goals)``."""
+    set_obstacles = getattr(nominal, "set_obstacles", None)
+    if set_obstacles is not None:
+        set_obstacles(np.asarray(obstacles, dtype=float).reshape(-1, 3))
+    nominal.reset(goals)
+
+
 def lqr_gain(q: float = 0.2, r: float = 1.0) -> FloatArray:
     """Continuous-time LQR gain K (shape (2, 4)) of one double-integrator agent, Q = q I4, R = r I2.
 
@@ -107,7 +117,10 @@ class LQR:
     ) -> FloatArray:
         if self.goals is None:
             raise RuntimeError("LQR.reset(goals) must be called before use")
-        err = p - self.goals
+        return self._control(p - self.goals, v)
+
+    def _control(self, err: FloatArray, v: FloatArray) -> FloatArray:
+        """u_0i = -K [e_i; v_i] for the position errors e_i (the LQR's: e_i = p_i - g_i)."""
         if self.max_error < np.inf:  # saturated LQR: |err_i| <= e_max
             e_max = self.max_error
             err = err * (e_max / np.maximum(np.linalg.norm(err, axis=1), e_max))[:, None]
@@ -121,8 +134,9 @@ class LQR:
 def make_nominal(
     spec: str | NominalController, params: ArenaParams | None = None
 ) -> NominalController:
-    """A nominal controller from a spec: ``"lqr"``, ``"lqr:discrete"``, ``"rl:PATH"`` (an SB3
-    model zip), or an object.
+    """A nominal controller from a spec: ``"lqr"``, ``"lqr:discrete"``, ``"path"`` (the LQR
+    along each agent's shortest path around the obstacles, :mod:`cbf_marl.policies.path`),
+    ``"rl:PATH"`` (an SB3 model zip), or an object.
 
     An object is returned as is (it must have ``reset(goals)`` and ``__call__(p, v, a_prev)``).
     """
@@ -138,10 +152,16 @@ def make_nominal(
         return LQR(params)
     if spec == "lqr:discrete":
         return LQR(params, discrete=True)
+    if spec == "path":
+        from cbf_marl.policies.path import PathNominal  # it subclasses LQR
+
+        return PathNominal(params)
     if spec.startswith("rl:"):
         path = spec[3:]
         if not path:
             raise ValueError("nominal 'rl:PATH' needs a model path after 'rl:'")
 
         return RLNominal(path, params)
-    raise ValueError(f"nominal must be 'lqr', 'lqr:discrete' or 'rl:PATH', got {spec!r}")
+    raise ValueError(
+        f"nominal must be 'lqr', 'lqr:discrete', 'path' or 'rl:PATH', got {spec!r}"
+    )

@@ -1,0 +1,341 @@
+"""The path nominal (issue 21): the LQR tracking each agent's shortest path around the obstacles.
+
+The LQR nominal steers straight at the goal, and a CBF filter stops an agent in front of an
+obstacle that lies on that line (the filter's local minimum; docs/scenes.md). The path nominal
+plans, once per trial (and again when a goal changes or an agent is pushed off its path), each
+agent's shortest collision-free path through the static map and hands the LQR a point on it.
+
+Planning (:func:`plan_paths`): every obstacle k is inflated to the radius
+R_k = rho_k + r0 + ``margin`` (the disc an agent's centre must stay out of, plus a margin) and
+approximated from outside by a regular polygon of ``n_sides`` vertices at radius
+R_k / cos(pi / n_sides), whose edges lie outside the inflated disc. The roadmap is the
+visibility graph of these vertices (those inside no other inflated disc and inside the arena's
+disc |p| <= R0 - r0), the start and the goal: an edge joins two nodes whose segment meets no
+inflated disc (:func:`segments_clear`), weighted by its length; the shortest path is
+:func:`scipy.sparse.csgraph.dijkstra` (the visibility-graph method of Lozano-Perez & Wesley,
+"An algorithm for planning collision-free paths among polyhedral obstacles", CACM 22(10), 1979,
+on polygons that contain the inflated circles; as n_sides grows it tends to the tangent graph of
+the circles). A start or goal inside an inflated disc (but outside the obstacle's r0 disc) may
+leave it: an edge from such a point is only blocked by the disc through the point itself.
+
+Tracking (:class:`PathNominal`): agent i's path is its waypoints w_1, ..., w_K = g_i (the corners
+after its start). With T_i the current corner, L_i the path length from T_i to the goal and n_i
+the unit vector from where the agent was when it took T_i towards T_i, the LQR (paper Sec. V,
+u_0i = -K (x_i - x_goal_i)) is handed the *virtual goal*
+
+    G_i = T_i + L_i n_i,
+
+the corner pushed on along the leg by the length of the rest of the path: the agent heads for
+its corner as the LQR would for a goal the remaining path length away (the same speeds), and the
+nominal costs what the LQR costs (u_0i = -K [p_i - G_i; v_i]). On the last leg (T_i = g_i,
+L_i = 0) G_i = g_i: the LQR itself; without obstacles every path is the straight line and the
+nominal *is* the LQR (the same floats: Tables I/II unchanged). Every ``check_every`` samples
+(default 2: 0.1 s) each agent checks whether it is past its corner, (p_i - T_i) . t_i >
+-``switch`` with t_i the unit direction of the next leg (then T_i becomes the next corner), and
+whether it has been pushed more than r0 further from T_i than the leg was long; every
+``check_every * 5`` samples whether its segment to T_i is still clear. A pushed or blocked agent
+is replanned from where it is.
+
+Row i depends only on agent i's own position, velocity and goal and on the static map (public):
+legal for the decentralized policies.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.sparse
+from numpy.typing import NDArray
+from scipy.sparse.csgraph import dijkstra
+
+from cbf_marl.params import ArenaParams
+from cbf_marl.policies.nominal import LQR
+
+FloatArray = NDArray[np.float64]
+
+#: default clearance added to r0 + rho_k when inflating the obstacles for planning
+DEFAULT_MARGIN = 0.3
+#: default number of polygon vertices per inflated obstacle
+DEFAULT_SIDES = 16
+_TOL = 1e-9
+
+
+def segments_clear(
+    a: FloatArray, b: FloatArray, centres: FloatArray, radii: FloatArray
+) -> NDArray[np.bool_]:
+    """Whether each segment a_p -> b_p (shape (P, 2) each) misses every disc (c_k, R_k).
+
+    A disc that contains an endpoint only blocks the segment where it comes closer to c_k than
+    that endpoint is (so a segment may leave a disc it starts in). Shape (P,).
+    """
+    if len(centres) == 0 or len(a) == 0:
+        return np.ones(len(a), dtype=bool)
+    ab = b - a  # (P, 2)
+    ac = centres[None, :, :] - a[:, None, :]  # (P, M, 2)
+    L2 = np.maximum(np.add.reduce(ab * ab, axis=1), 1e-300)[:, None]
+    t = np.clip(np.einsum("pmk,pk->pm", ac, ab) / L2, 0.0, 1.0)
+    closest = ac - t[..., None] * ab[:, None, :]  # c_k - (a + t (b - a))
+    d = np.sqrt(np.add.reduce(closest * closest, axis=2))  # (P, M)
+    bc = centres[None, :, :] - b[:, None, :]
+    da = np.sqrt(np.add.reduce(ac * ac, axis=2))
+    db = np.sqrt(np.add.reduce(bc * bc, axis=2))
+    r = np.minimum(radii[None, :], np.minimum(da, db))
+    return np.all(d >= r - _TOL * (1.0 + r), axis=1)
+
+
+def roadmap_nodes(
+    obstacles: FloatArray, inflate: float, wall_radius: float, n_sides: int = DEFAULT_SIDES
+) -> FloatArray:
+    """The polygon vertices around every inflated obstacle that lie in free space, shape (V, 2)."""
+    if len(obstacles) == 0:
+        return np.zeros((0, 2))
+    R = obstacles[:, 2] + inflate
+    th = 2.0 * np.pi * (np.arange(n_sides) + 0.5) / n_sides
+    ring = np.column_stack([np.cos(th), np.sin(th)])
+    pts = (obstacles[:, None, :2] + (R / math.cos(math.pi / n_sides))[:, None, None] * ring)
+    pts = pts.reshape(-1, 2)
+    d = np.linalg.norm(pts[:, None, :] - obstacles[None, :, :2], axis=2)
+    free = np.all(d >= R[None, :] * (1.0 - _TOL), axis=1)
+    free &= np.linalg.norm(pts, axis=1) <= wall_radius
+    return pts[free]
+
+
+class Roadmap:
+    """The visibility graph of a static map (module docstring), searched per start and goal.
+
+    Attributes:
+        nodes: the polygon vertices, shape (V, 2).
+        graph: their visibility edges, a (V, V) sparse matrix of segment lengths.
+    """
+
+    def __init__(
+        self,
+        obstacles: FloatArray,
+        params: ArenaParams,
+        margin: float = DEFAULT_MARGIN,
+        n_sides: int = DEFAULT_SIDES,
+    ) -> None:
+        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        self.centres = np.ascontiguousarray(self.obstacles[:, :2])
+        self.radii = self.obstacles[:, 2] + params.agent_radius + margin
+        self.nodes = roadmap_nodes(self.obstacles, params.agent_radius + margin,
+                                   params.wall_radius, n_sides)
+        V = len(self.nodes)
+        iu, ju = np.triu_indices(V, 1)
+        ok = segments_clear(self.nodes[iu], self.nodes[ju], self.centres, self.radii)
+        iu, ju = iu[ok], ju[ok]
+        w = np.linalg.norm(self.nodes[iu] - self.nodes[ju], axis=1)
+        self._edges = (np.concatenate([iu, ju]), np.concatenate([ju, iu]), np.concatenate([w, w]))
+        self.graph = scipy.sparse.csr_matrix((self._edges[2], self._edges[:2]), shape=(V, V))
+
+    def clear(self, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
+        """:func:`segments_clear` against this map's inflated discs."""
+        return segments_clear(a, b, self.centres, self.radii)
+
+    def plan(self, start: FloatArray, goal: FloatArray) -> FloatArray | None:
+        """The waypoints after ``start`` of the shortest path to ``goal`` (the last row is the
+        goal), shape (K, 2); ``[goal]`` when the straight segment is clear; None when the
+        roadmap does not connect them."""
+        start = np.asarray(start, dtype=float)
+        goal = np.asarray(goal, dtype=float)
+        if self.clear(start[None], goal[None])[0]:
+            return goal[None].copy()
+        V = len(self.nodes)
+        if V == 0:
+            return None
+        s_ok = self.clear(np.broadcast_to(start, (V, 2)), self.nodes)
+        g_ok = self.clear(self.nodes, np.broadcast_to(goal, (V, 2)))
+        s_idx, g_idx = np.flatnonzero(s_ok), np.flatnonzero(g_ok)
+        if s_idx.size == 0 or g_idx.size == 0:
+            return None
+        rows, cols, w = self._edges
+        ws = np.linalg.norm(self.nodes[s_idx] - start, axis=1)
+        wg = np.linalg.norm(self.nodes[g_idx] - goal, axis=1)
+        # node V: the start (edges out only), node V + 1: the goal (edges in only)
+        graph = scipy.sparse.csr_matrix(
+            (
+                np.concatenate([w, ws, wg]),
+                (
+                    np.concatenate([rows, np.full(s_idx.size, V), g_idx]),
+                    np.concatenate([cols, s_idx, np.full(g_idx.size, V + 1)]),
+                ),
+            ),
+            shape=(V + 2, V + 2),
+        )
+        dist, pred = dijkstra(graph, directed=True, indices=V, return_predecessors=True)
+        if not np.isfinite(dist[V + 1]):
+            return None
+        chain = []
+        k = int(pred[V + 1])
+        while k != V:
+            chain.append(k)
+            k = int(pred[k])
+        return np.vstack([self.nodes[chain[::-1]], goal[None]])
+
+
+def path_length(start: FloatArray, waypoints: FloatArray) -> float:
+    """Length of the polyline start -> waypoints."""
+    pts = np.vstack([np.asarray(start, float)[None], waypoints])
+    return float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
+
+
+class PathNominal(LQR):
+    """The LQR along each agent's shortest path around the inflated obstacles (module
+    docstring); without obstacles exactly :class:`~cbf_marl.policies.nominal.LQR`.
+
+    Args:
+        params: arena and LQR parameters.
+        margin: clearance added to r0 + rho_k for planning (default 0.3).
+        n_sides: polygon vertices per obstacle (default 16).
+        switch: how far before a corner (along the next leg) it counts as passed
+            (default r0 / 2).
+        check_every: samples between the corner checks (default 2).
+    """
+
+    def __init__(
+        self,
+        params: ArenaParams | None = None,
+        margin: float = DEFAULT_MARGIN,
+        n_sides: int = DEFAULT_SIDES,
+        switch: float | None = None,
+        check_every: int = 2,
+    ) -> None:
+        super().__init__(params)
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"path nominal: margin must be a number >= 0, got {margin!r}")
+        if isinstance(n_sides, bool) or not isinstance(n_sides, int) or n_sides < 6:
+            raise ValueError(f"path nominal: n_sides must be an integer >= 6, got {n_sides!r}")
+        if isinstance(check_every, bool) or not isinstance(check_every, int) or check_every < 1:
+            raise ValueError(
+                f"path nominal: check_every must be an integer >= 1, got {check_every!r}"
+            )
+        self.margin = float(margin)
+        self.n_sides = n_sides
+        self.switch = 0.5 * self.params.agent_radius if switch is None else float(switch)
+        if not (math.isfinite(self.switch) and self.switch > 0):
+            raise ValueError(f"path nominal: switch must be a number > 0, got {switch!r}")
+        self.check_every = check_every
+        self.obstacles: FloatArray = np.zeros((0, 3))
+        self.roadmap: Roadmap | None = None
+        self._planned = False
+        self._stale: list[int] = []
+        #: agent replans after the first plan (diagnostics) and plans that found no path
+        self.n_replans = 0
+        self.n_unplanned = 0
+
+    def set_obstacles(self, obstacles: FloatArray) -> None:
+        """The static map (public); the roadmap is rebuilt only when it changes."""
+        obst = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        if np.array_equal(obst, self.obstacles) and (self.roadmap is not None or not len(obst)):
+            return
+        self.obstacles = obst
+        self.roadmap = Roadmap(obst, self.params, self.margin, self.n_sides) if len(obst) else None
+
+    def reset(self, goals: FloatArray) -> None:
+        super().reset(goals)
+        self._planned = False  # planned at the first call, from the agents' positions
+        self._stale = []
+        self.n_replans = 0
+        self.n_unplanned = 0
+
+    def set_goal(self, i: int, goal: FloatArray) -> None:
+        """A new goal for agent i (replanned at the next call)."""
+        if self.goals is None:
+            raise RuntimeError("PathNominal.reset(goals) must be called before set_goal")
+        self.goals[i] = goal
+        if self._planned:
+            self._stale.append(i)
+
+    def waypoints(self, i: int) -> FloatArray:
+        """Agent i's remaining corners and goal, shape (K, 2) (after the first call)."""
+        return self._wp[i][self._idx[i]:].copy()
+
+    def _plan(self, i: int, p_i: FloatArray) -> None:
+        assert self.roadmap is not None and self.goals is not None
+        wp = self.roadmap.plan(p_i, self.goals[i])
+        if wp is None:  # no path on the roadmap: straight at the goal (the LQR), recorded
+            self.n_unplanned += 1
+            wp = self.goals[i][None].copy()
+        self._wp[i] = wp
+        legs = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+        self._rem_after[i] = np.concatenate([np.cumsum(legs[::-1])[::-1], [0.0]])
+        self._idx[i] = 0
+        self._set_target(i, p_i)
+
+    def _set_target(self, i: int, p_i: FloatArray) -> None:
+        k, wp = self._idx[i], self._wp[i]
+        T = wp[k]
+        self._target[i] = T
+        if k == len(wp) - 1:  # the last leg: the goal itself (the LQR)
+            self._vgoal[i] = T
+            self._tangent[i] = 0.0
+            self._c[i] = np.inf
+            self._leg2[i] = np.inf
+            self._direct[i] = True
+            return
+        self._direct[i] = False
+        to_T = T - p_i
+        dist = float(np.linalg.norm(to_T))
+        n_i = to_T / dist if dist > 1e-9 else (wp[k + 1] - T) / np.linalg.norm(wp[k + 1] - T)
+        self._vgoal[i] = T + self._rem_after[i][k] * n_i  # G_i = T_i + L_i n_i
+        t_i = (wp[k + 1] - T) / max(float(np.linalg.norm(wp[k + 1] - T)), 1e-12)
+        self._tangent[i] = t_i
+        self._c[i] = float(T @ t_i) - self.switch  # passed: p_i . t_i > T_i . t_i - switch
+        self._leg2[i] = (dist + self.params.agent_radius) ** 2
+
+    def _plan_all(self, p: FloatArray) -> None:
+        assert self.goals is not None
+        n = len(self.goals)
+        self._wp: list[FloatArray] = [self.goals[i][None] for i in range(n)]
+        self._rem_after: list[FloatArray] = [np.zeros(1)] * n
+        self._idx = [0] * n
+        self._target = self.goals.copy()
+        self._vgoal = self.goals.copy()
+        self._tangent = np.zeros((n, 2))
+        self._c = np.full(n, np.inf)
+        self._leg2 = np.full(n, np.inf)
+        self._direct = np.ones(n, dtype=bool)
+        for i in range(n):
+            self._plan(i, p[i])
+        #: whether any agent has a corner ahead (else the checks are skipped)
+        self._turning = not self._direct.all()
+        self._planned = True
+        self._k = 0
+
+    def __call__(
+        self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None
+    ) -> FloatArray:
+        if self.roadmap is None:  # no obstacles: the paper's LQR, the very same expression
+            return super().__call__(p, v, a_prev)
+        if self.goals is None:
+            raise RuntimeError("PathNominal.reset(goals) must be called before use")
+        if not self._planned:
+            self._plan_all(p)
+        while self._stale:
+            self.n_replans += 1
+            i = self._stale.pop()
+            self._plan(i, p[i])
+            self._turning = not self._direct.all()
+        self._k += 1
+        if self._k % self.check_every == 0 and self._turning:
+            self._check(p)
+        return self._control(p - self._vgoal, v)
+
+    def _check(self, p: FloatArray) -> None:
+        """Corners passed: next corner; pushed back or blocked: replan (module docstring)."""
+        passed = np.add.reduce(p * self._tangent, axis=1) > self._c
+        d = p - self._target
+        off = np.add.reduce(d * d, axis=1) > self._leg2
+        if self._k % (5 * self.check_every) == 0:
+            assert self.roadmap is not None
+            off |= ~(self._direct | self.roadmap.clear(p, self._target))
+        if not (passed.any() or off.any()):
+            return
+        for i in np.flatnonzero(off):
+            self.n_replans += 1
+            self._plan(int(i), p[i])
+        for i in np.flatnonzero(passed & ~off):
+            self._idx[i] += 1
+            self._set_target(int(i), p[i])
+        self._turning = not self._direct.all()
