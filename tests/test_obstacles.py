@@ -146,3 +146,26 @@ def test_shield_passes_obstacles_to_its_filter():
         h = min(h, obstacle_h(arena.p, sc.obstacles, 2.0).min())
     assert h < 1.0  # it was pushed right up to the obstacle
     assert touched == 0 and h > -0.05
+
+
+@pytest.mark.parametrize("policy", ["df", "dr"])
+@pytest.mark.parametrize("radius", [6.0, np.inf])
+def test_host_only_obstacle_row_stays_hard_with_n_minus_m_minus_1_neighbours(policy, radius):
+    """Issue 20 item 11: host 0 sees N - M - 1 = 1 neighbour within the radius, so its row
+    count (1 pair + 1 obstacle + wall) equals N, the count of the all-pairs block. The QP is
+    infeasible (obstacle ahead, agent 1 closing from behind); the least-infeasible fallback
+    must relax the pair row, never the obstacle row (old code: violated it by 103 / 69)."""
+    from cbf_marl.barriers import obstacle_terms as terms
+    from cbf_marl.policies import make_policy
+    from cbf_marl.policies.base import LEAST_INFEASIBLE, PublicState
+
+    prm = ArenaParams()
+    p = np.array([[0.0, 0.0], [-4.5, 0.0], [-5.0, 8.0]])
+    v = np.array([[3.0, 0.0], [8.0, 0.0], [0.0, 0.0]])
+    obst = np.array([[3.0, 0.0, 0.3]])
+    filt = make_policy(policy, prm, sensing_radius=radius)
+    filt.reset(3)
+    res = filt(PublicState(p, v, np.zeros((3, 2)), 0, obst), np.array([[5.0, 0], [5, 0], [0, 0]]))
+    assert res.status[0] == LEAST_INFEASIBLE and res.infeasible[0]
+    o = terms(p, v, obst, prm.agent_radius, prm.l0, prm.l1)
+    assert o.a[0, 0] + o.b[0, 0] @ res.u[0] >= -1e-6

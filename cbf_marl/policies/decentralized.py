@@ -183,6 +183,7 @@ class HostOnlyAgent(LocalAgent):
     def _allocate(self, n_rows: int, n_obstacles: int = 0) -> None:
         """Row arrays for n_rows = pair rows (N - 1, or one per neighbour) + n_obstacles
         obstacle rows + the wall row (last)."""
+        self._shape = (n_rows, n_obstacles)
         self.A = np.zeros((n_rows, 3))
         self.A[-1, 2] = 1.0  # the wall slack
         self.hard = np.ones(n_rows, dtype=bool)
@@ -194,8 +195,10 @@ class HostOnlyAgent(LocalAgent):
         i, u0 = self.i, obs.u0_i
         self.rows.update(obs.pairs, obs.wall, obs.obstacles)
         A2, lb = self.rows.host(i)
-        if A2.shape[0] != self.A.shape[0]:  # obstacles, or a sensing radius (neighbour count)
-            n_obst = 0 if obs.obstacles is None else obs.obstacles.a.shape[1]
+        n_obst = 0 if obs.obstacles is None else obs.obstacles.a.shape[1]
+        # rebuild on any change of (rows, obstacle rows): with a sensing radius the row count
+        # alone can stay N while M of them become obstacle rows (N - M - 1 neighbours)
+        if (A2.shape[0], n_obst) != self._shape:
             self._allocate(A2.shape[0], n_obst)
         # every row holds at u_i = u_0i (no slack): the nominal is the QP's solution
         if (A2 @ u0 - lb).min() >= 0.0:
