@@ -15,6 +15,7 @@ from typing import Any
 
 from cbf_marl.montecarlo.trial import TrialResult, run_trial
 from cbf_marl.params import ArenaParams, scaled_params
+from cbf_marl.policies.deadlock import deadlock_enabled
 from cbf_marl.policies.spec import row_label
 from cbf_marl.scenarios import Scenario
 from cbf_marl.scenes import scene_trials
@@ -38,7 +39,8 @@ def scene_run(
 def policy_label(policy: str, policy_options: dict[str, Any]) -> str:
     """``"PCCA"``, ``"PCCA + deadlock res."``."""
     label = row_label(policy)
-    return label + " + deadlock res." if policy_options.get("deadlock_resolution") else label
+    on = deadlock_enabled(policy_options.get("deadlock_resolution"))
+    return label + " + deadlock res." if on else label
 
 
 def scene_snapshot(

@@ -9,6 +9,7 @@ from cbf_marl.montecarlo import run_trial
 from cbf_marl.params import scaled_params
 from cbf_marl.policies import POLICIES, make_policy
 from cbf_marl.policies.deadlock import DeadlockResolution
+from cbf_marl.policies.nominal import make_nominal
 from cbf_marl.scenarios import sample_trials
 from cbf_marl.scenes import SCENE_N_RANGE, SCENES, named_scenario, scene_trials
 
@@ -72,15 +73,46 @@ def test_deadlock_resolution_only_acts_on_a_stalled_agent():
         assert dr(np.zeros((2, 2)), at_goal) is at_goal
 
 
+def _longest_stall(res, sc, params, dr):
+    """Longest run of samples in which some agent is still (|v_i| < stall_speed) while its own
+    LQR nominal asks to move (|u_0i| > stall_accel), from the recorded trajectory alone (not
+    from the resolver's counters)."""
+    lqr = make_nominal("lqr", params)
+    lqr.reset(sc.goals)
+    a_prev = np.zeros_like(res.v[0])
+    best = 0
+    run = np.zeros(sc.n_agents, dtype=int)
+    for k in range(res.u.shape[0]):
+        u0 = lqr(res.p[k], res.v[k], a_prev)
+        still = (np.linalg.norm(res.v[k], axis=1) < dr.stall_speed) & (
+            np.linalg.norm(u0, axis=1) > dr.stall_accel
+        )
+        run = np.where(still, run + 1, 0)
+        best = max(best, int(run.max()))
+        a_prev = res.u[k]
+    return best
+
+
 @pytest.mark.parametrize("policy", list(POLICIES))
 def test_deadlock_resolution_changes_nothing_when_no_agent_stalls(policy):
+    """Where no agent stalls (checked on the trajectory, independently of the resolver), the
+    trial with resolution is the same floats as without; the same comparison does see the
+    resolver where agents stall (the exact swap), so it can fail."""
     params = scaled_params(5)
     sc = sample_trials(1, 0, params, 5)[0]
-    filt = make_policy(policy, params, deadlock_resolution=True)
-    with_dr = run_trial(filt, sc, params, max_steps=400)
-    assert filt.deadlock.n_active == 0  # the premise: nobody stalled in this trial
     without = run_trial(policy, sc, params, max_steps=400)
+    dr = DeadlockResolution(params.dt)
+    assert _longest_stall(without, sc, params, dr) < dr._n_stall  # the premise
+    with_dr = run_trial(policy, sc, params, max_steps=400, deadlock_resolution=True)
     np.testing.assert_array_equal(with_dr.p, without.p)
+    assert with_dr.n_deadlock_active == 0
+    swap_params = scaled_params(4)
+    swap = named_scenario("swap", 4, jitter=0.0)
+    stuck = run_trial(policy, swap, swap_params, max_steps=200)
+    assert _longest_stall(stuck, swap, swap_params, dr) >= dr._n_stall  # agents do stall here
+    freed = run_trial(policy, swap, swap_params, max_steps=200, deadlock_resolution=True)
+    assert freed.n_deadlock_active > 0
+    assert not np.array_equal(freed.p, stuck.p)
 
 
 def test_antipodal_8_converges_under_pcca_with_deadlock_resolution():
@@ -204,3 +236,24 @@ def test_animate_a_scene(tmp_path, capsys):
     assert "doorway trial 1" in capsys.readouterr().out
     assert main(["animate", "--scene-jitter", "0", "--out", str(gif)]) != 0
     assert "--scene-jitter needs --scene" in capsys.readouterr().err
+
+
+def test_deadlock_resolution_empty_dict_is_on_and_reported(tmp_path):
+    """Issue 20 item 12: ``deadlock_resolution={}`` turns resolution on (defaults), so trials.csv
+    must carry n_deadlock_active, as with True (old code dropped it: ``{}`` is falsy)."""
+    import csv
+    from dataclasses import replace
+
+    from cbf_marl.montecarlo.config import TableConfig
+    from cbf_marl.montecarlo.tables import run_tables
+    from cbf_marl.scene_figures import policy_label
+
+    assert make_policy("pcca", deadlock_resolution={}).deadlock is not None
+    params = replace(scaled_params(4), horizon=3.0)
+    cfg = TableConfig(trials=1, policies=("pcca",), n_agents=4, tables=(1,), params=params,
+                      scene="swap", policy_options={"pcca": {"deadlock_resolution": {}}})
+    run_tables(cfg, tmp_path, n_jobs=1, progress=False)
+    with open(tmp_path / "trials.csv", newline="") as f:
+        assert "n_deadlock_active" in next(csv.reader(f))
+    assert policy_label("pcca", {"deadlock_resolution": {}}) == "PCCA + deadlock res."
+    assert policy_label("pcca", {"deadlock_resolution": False}) == "PCCA"

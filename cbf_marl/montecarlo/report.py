@@ -29,6 +29,7 @@ from cbf_marl.montecarlo.outcomes import (
 )
 from cbf_marl.paper import PAPER_TABLES, PAPER_TRIALS, TABLE_COLUMNS
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.deadlock import deadlock_enabled
 from cbf_marl.policies.spec import row_label
 from cbf_marl.scenarios import Scenario
 
@@ -66,7 +67,8 @@ def trial_csv_columns(config: Any, scenarios: Sequence[Any]) -> tuple[str, ...]:
     cols = TRIAL_CSV_COLUMNS
     if any(sc.n_obstacles for sc in scenarios):
         cols += OBSTACLE_COLUMNS
-    if any(config.options(p).get("deadlock_resolution") for p in config.policies):
+    if any(deadlock_enabled(config.options(p).get("deadlock_resolution"))
+           for p in config.policies):
         cols += DEADLOCK_COLUMNS
     return cols
 

@@ -104,10 +104,16 @@ class DeadlockResolution:
         return out
 
 
+def deadlock_enabled(option: object) -> bool:
+    """Whether the ``deadlock_resolution`` option turns resolution on, exactly as
+    :func:`make_deadlock_resolution` reads it: anything but None/False (``{}`` too: defaults)."""
+    return option is not None and option is not False
+
+
 def make_deadlock_resolution(option: object, dt: float) -> DeadlockResolution | None:
     """The ``deadlock_resolution`` filter option: False/None (the paper), True (defaults) or a
     dict of :class:`DeadlockResolution` fields (``angle`` in degrees)."""
-    if option is None or option is False:
+    if not deadlock_enabled(option):
         return None
     if option is True:
         return DeadlockResolution(dt)
