@@ -130,7 +130,9 @@ def test_proposition1_feasible_in_cstar(seed, n, vscale):
 @given(seed=st.integers(0, 10**6), n=st.integers(2, 5))
 @example(seed=381625, n=2)  # clarabel stops with InsufficientProgress; answers differ by 1.2e-4
 def test_daqp_agrees_with_clarabel(seed, n):
-    """The native DAQP answers match clarabel (through qpsolvers) to 1e-6."""
+    """The native DAQP answers match clarabel (through qpsolvers) to 1e-6 where both solvers
+    report the same status, to 1e-4 (relative) elsewhere; states outside C* are discarded
+    (``assume``: about 60 %). The rate of status agreement: the test below."""
     s = random_cstar_state(seed, n, 2.0)
     assume(s is not None)
     u0 = np.random.default_rng(seed).normal(0, 6, (n, 2))
@@ -156,6 +158,50 @@ def test_daqp_agrees_with_clarabel(seed, n):
         # 1.15e-4 on |u| = 7.6, i.e. 1.5e-5 relative)
         np.testing.assert_allclose(out[0].u, out[1].u, atol=1e-4, rtol=1e-4, err_msg=policy)
         np.testing.assert_array_equal(out[0].infeasible, out[1].infeasible)
+
+
+def test_daqp_clarabel_status_agreement_rate():
+    """DAQP vs clarabel on a fixed set (seeds 0..199, n = 2..5): how many random states are in
+    C* (the others are discarded), how often both solvers report the same per-agent status,
+    and the gaps with and without the same status (measured: 80 states, 1297 of 1302 agent
+    decisions the same status; gaps 9.8e-8 and 6.2e-5)."""
+    import warnings
+
+    valid = same = total = 0
+    gap_same = gap_other = 0.0
+    for seed in range(200):
+        n = 2 + seed % 4
+        s = random_cstar_state(seed, n, 2.0)
+        if s is None:
+            continue
+        valid += 1
+        u0 = np.random.default_rng(seed).normal(0, 6, (n, 2))
+        for policy in POLICIES:
+            filters = []
+            for solver in ("daqp", "clarabel"):
+                f = make_policy(policy, solver=solver)
+                f.reset(n)
+                f(s._replace(step=0), u0 * 0.5)
+                filters.append(f)
+            if policy.startswith("pcca"):
+                for a_d, a_c in zip(filters[0].agents, filters[1].agents, strict=True):
+                    a_c.u_star[:] = a_d.u_star
+                    a_c.w_hat[:] = a_d.w_hat
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # clarabel's InsufficientProgress, sparse hints
+                out = [f(s, u0) for f in filters]
+            ok = out[0].status == out[1].status
+            gap = np.abs(out[0].u - out[1].u).max(axis=1)
+            same += int(ok.sum())
+            total += n
+            gap_same = max(gap_same, float(gap[ok].max(initial=0.0)))
+            gap_other = max(gap_other, float(gap[~ok].max(initial=0.0)))
+    print(f"DAQP vs clarabel: {valid}/200 states in C*, same status {same}/{total} "
+          f"({same / total:.1%}), gap {gap_same:.2g} (same status), {gap_other:.2g} (other)")
+    assert valid >= 60
+    assert same / total >= 0.99
+    assert gap_same <= 1e-6
+    assert gap_other <= 1e-4 * 10  # |u| up to ~10 here: 1e-4 relative
 
 
 def test_df_squeeze_is_infeasible_and_least_infeasible():

@@ -62,23 +62,25 @@ def monolithic(rows, zref, c, cw):
     sparse=st.booleans(),
 )
 def test_blocks_and_constraint_generation_match_the_monolithic_qp(seed, n, radius, sparse):
-    rows_mod.BLOCK_MIN_AGENTS = 2  # split every reduced QP into its blocks
-    # sparse: every block of 2 agents or more to the sparse solver (Clarabel + polish)
-    rows_mod.SPARSE_MIN_AGENTS = 2 if sparse else SPARSE_MIN
-    prm, s, u0 = crowd(seed, n)
-    sel = None if math.isinf(radius) else radius_pairs(s.p, radius)
-    pairs = pair_terms(s.p, s.v, prm.r_sq, prm.l0, prm.l1, sel)
-    wall = wall_terms(s.p, s.v, prm.wall_radius, prm.l0, prm.l1)
-    rows = joint_rows(pairs, wall, np.arange(n), prm.wall_weight)
-    c = np.random.default_rng(seed + 1).normal(0, 1, (n, 2))
-    z, _, status, _, _ = solve_rows(rows, u0, c, c, DAQP, "daqp")
-    ref = monolithic(rows, u0, c, c)
+    # pytest's monkeypatch (a context: hypothesis runs many examples in one test call), so the
+    # module globals are restored whatever the example does
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rows_mod, "BLOCK_MIN_AGENTS", 2)  # split every reduced QP into its blocks
+        # sparse: every block of 2 agents or more to the sparse solver (Clarabel + polish)
+        mp.setattr(rows_mod, "SPARSE_MIN_AGENTS", 2 if sparse else SPARSE_MIN)
+        prm, s, u0 = crowd(seed, n)
+        sel = None if math.isinf(radius) else radius_pairs(s.p, radius)
+        pairs = pair_terms(s.p, s.v, prm.r_sq, prm.l0, prm.l1, sel)
+        wall = wall_terms(s.p, s.v, prm.wall_radius, prm.l0, prm.l1)
+        rows = joint_rows(pairs, wall, np.arange(n), prm.wall_weight)
+        c = np.random.default_rng(seed + 1).normal(0, 1, (n, 2))
+        z, _, status, _, _ = solve_rows(rows, u0, c, c, DAQP, "daqp")
+        ref = monolithic(rows, u0, c, c)
+    assert rows_mod.BLOCK_MIN_AGENTS == BLOCK_MIN and rows_mod.SPARSE_MIN_AGENTS == SPARSE_MIN
     if ref is None:  # infeasible: nothing to compare (least-infeasible tested elsewhere)
         return
     assert status in (NOMINAL, QP)
     np.testing.assert_allclose(z, ref, atol=1e-6)
-    rows_mod.BLOCK_MIN_AGENTS = BLOCK_MIN
-    rows_mod.SPARSE_MIN_AGENTS = SPARSE_MIN
 
 
 def test_blocks_split_far_apart_groups(monkeypatch):

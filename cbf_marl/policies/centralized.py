@@ -7,7 +7,7 @@
 
 Needs every agent's nominal control, i.e. communication; feasible in C* (Proposition 1).
 With a finite ``sensing_radius`` only the pairs within it are rows; the joint QP is then solved
-exactly by independent blocks (:mod:`cbf_marl.policies.rows`).
+by independent blocks (the same optimum to solver tolerance) (:mod:`cbf_marl.policies.rows`).
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ class Centralized(SafetyFilter):
                 pairs, wall, np.arange(self.n_agents), self.params.wall_weight, obstacles=obst
             )
             # warm start keyed by pair: the pairs (and agent rows) active at the last answer
-            # start this step's working set (exact: any start set is; fewer rounds)
+            # start this step's working set (same optimum to solver tolerance; fewer rounds)
             keys = rows.pair_i * self.n_agents + rows.pair_j
             warm = {"p": np.isin(keys, self._warm_keys), "a": self._warm_a}
             if warm["a"].size != rows.agent_j.size:

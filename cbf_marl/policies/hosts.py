@@ -12,9 +12,10 @@ exactly the algorithm of :func:`cbf_marl.policies.rows.solve_rows` for all hosts
   (one DAQP call per host; the dense matrices of all hosts are filled in one vectorised pass
   into one buffer), then all hosts' full row sets are checked at once and the rows an answer
   violates join the working set;
-* warm start, exact (any start set is): a host's working set starts from the rows active at
-  its previous answer (rows keyed by host and agents), and DAQP starts from the rows active at
-  the host's previous round or sample (``sense``, DAQP's own warm start);
+* warm start (the same optimum to solver tolerance: any start set reaches it): a host's
+  working set starts from the rows active at its previous answer (rows keyed by host and
+  agents), and DAQP starts from the rows active at the host's previous round or sample
+  (``sense``, DAQP's own warm start);
 * a host whose reduced QP is infeasible or fails, or that needs more than ``MAX_ROUNDS``
   rounds, is handed to :func:`~cbf_marl.policies.rows.solve_rows` on its full problem (its
   least-infeasible fallback), as before.

@@ -157,9 +157,9 @@ class JointQP:
 
     Small problems (the paper's N = 5: 15 rows) are solved as one dense QP. Large ones (more
     than ``WORKING_SET_MIN_ROWS`` rows, e.g. N = 50: 1275 rows) go to
-    :func:`cbf_marl.policies.rows.solve_rows`: exact constraint generation by independent blocks,
-    without the dense matrix. Most pairs are far apart, so a few small QPs replace one with 1275
-    rows.
+    :func:`cbf_marl.policies.rows.solve_rows`: constraint generation by independent blocks
+    (the same optimum to solver tolerance), without the dense matrix. Most pairs are far
+    apart, so a few small QPs replace one with 1275 rows.
     """
 
     WORKING_SET_MIN_ROWS: ClassVar[int] = 64

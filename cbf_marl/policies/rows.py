@@ -1,4 +1,4 @@
-"""Constraint rows of a joint QP as index arrays, and their exact solution by blocks.
+"""Constraint rows of a joint QP as index arrays, and their solution by blocks.
 
 A joint QP over n agents' controls z_j (Centralized, CCS2, PCCA) is
 
@@ -12,12 +12,18 @@ in the ``agent_*`` arrays of :class:`JointRows`, nothing else changes.
 
 :func:`solve_rows` solves it without ever forming the dense (rows x 2n) matrix:
 
-* exact "nominal" shortcut: when zref (s = 0) satisfies every row it is the solution;
-* exact constraint generation: solve with the rows violated at zref, add every row the answer
+* exact "nominal" shortcut: when zref (s = 0) satisfies every row it is the solution (the
+  same floats);
+* constraint generation: solve with the rows violated at zref, add every row the answer
   violates, repeat (the reduced QP's feasible set is a superset, so an answer that satisfies
   every row is the optimum of the full QP);
-* exact independent blocks: the cost is separable per agent, so the reduced QP splits into the
+* independent blocks: the cost is separable per agent, so the reduced QP splits into the
   connected components of the graph of agents that share a row, each solved alone.
+
+Constraint generation, blocks and warm starts reach the same optimum as the monolithic QP,
+but to the solver's tolerance, not bit for bit: DAQP stops at its own tolerance from another
+working set (tests/test_scale.py compares to 1e-6; ``benchmarks/warm_vs_cold.py`` prints the
+warm-vs-cold gap of Centralized).
 """
 
 from __future__ import annotations
@@ -175,7 +181,8 @@ def _block_qp_sparse(
 def _blocks(R: JointRows, rp: IntArray, ra: IntArray) -> list[tuple[IntArray, IntArray, IntArray]]:
     """(agents, pair rows, agent rows) of each independent block of the QP over rows rp, ra:
     the connected components of the graph of agents sharing a pair row (the cost is
-    separable, so solving them one by one is exact); one block below ``BLOCK_MIN_AGENTS``."""
+    separable, so solving them one by one gives the same optimum, to solver tolerance); one
+    block below ``BLOCK_MIN_AGENTS``."""
     agents = np.unique(np.concatenate([R.pair_i[rp], R.pair_j[rp], R.agent_j[ra]]))
     m = agents.size
     if m < BLOCK_MIN_AGENTS:
@@ -239,14 +246,14 @@ def solve_rows(
     solver: str,
     warm: dict | None = None,
 ) -> tuple[FloatArray, FloatArray, int, bool, float]:
-    """Solve the joint QP of ``R`` (module docstring) exactly.
+    """Solve the joint QP of ``R`` (module docstring), to the solver's tolerance.
 
     Args:
         zref: (n, 2) cost centre; c: (n, 2) offsets of the pair rows; cw: (n, 2) of the agent rows.
         warm: a dict kept by the caller between calls on rows with the same identity (the same
             pairs in the same order, e.g. all pairs): the rows active at the last answer start
-            the working set of the next call (still exact: any start set is; it only saves
-            rounds of constraint generation).
+            the working set of the next call (the same optimum to solver tolerance: any start
+            set reaches it; it only saves rounds of constraint generation).
 
     Returns:
         (z (n, 2), slack (n,) per agent the largest slack of its soft rows, status, infeasible,
