@@ -13,8 +13,11 @@ An entry is reused only when its stored key equals the key of the trial about to
 
 with code version = ``cbf_marl.__version__`` + a hash of the code (docstrings and comments
 stripped) of the modules that affect a trial's result, an explicit list (:data:`RESULT_MODULES`).
-An unparseable entry ("corrupt") or one whose key or fields do not match ("stale") is reported
-and recomputed, never reused.
+An entry that cannot be read (not UTF-8, not JSON, a directory in its place), lacks a field or
+holds a value the run's own parameters rule out (:func:`check_result`: converge_time beyond
+the horizon, h_min NaN or below -(2 r0)^2, a pair_h_min of the wrong length, ...) is "corrupt":
+named with its path in one warning line and recomputed. One whose key or identity does not
+match this run is "stale" and recomputed. Neither ever reaches a table.
 """
 
 from __future__ import annotations
@@ -210,17 +213,136 @@ def trial_key(
 
 
 # ----- the cache ------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class EntryBounds:
+    """What the run's own parameters allow in a cached result (:func:`check_result`).
+
+    Attributes:
+        n_agents: agents of the trial (the length of every per-agent list).
+        n_obstacles: static obstacles of the trial (h_obs_min is None without).
+        max_steps: the most control steps a trial can take (the horizon, or ``max_steps``).
+        dt: sample time (converge_time = steps dt).
+        true_r_sq: (2 r0)^2, so h = |xi|^2 - (2 r0)^2 >= -(2 r0)^2.
+        arena_radius: R0; no two centres start farther apart than 2 R0, so h_min <= (2 R0)^2.
+    """
+
+    n_agents: int
+    n_obstacles: int
+    max_steps: int
+    dt: float
+    true_r_sq: float
+    arena_radius: float
+
+    @classmethod
+    def of(cls, params: ArenaParams, scenario: Scenario, max_steps: int | None) -> EntryBounds:
+        steps = params.max_cycles if max_steps is None else int(max_steps)
+        return cls(scenario.n_agents, scenario.n_obstacles, steps, params.dt, params.true_r_sq,
+                   params.arena_radius)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _is_num(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _finite(x: Any) -> bool:
+    return _is_num(x) and math.isfinite(x)
+
+
+def check_result(r: Any, bounds: EntryBounds | None = None) -> str | None:
+    """Why a cached result cannot be a trial of this run, or None when it can.
+
+    Without ``bounds`` only the schema and the types are checked; with them also the ranges
+    and the cross-field identities of :func:`cbf_marl.montecarlo.trial.run_trial` (list
+    lengths, converge_time = steps dt within the horizon, collided = h_min < 0, -(2 r0)^2 <=
+    h <= (2 R0)^2, h_min = min of pair_h_min, infeasible = n_infeasible_steps > 0, ...).
+    """
+    if not isinstance(r, dict):
+        return "the result is not an object"
+    missing = [f for f in RESULT_FIELDS if f not in r]
+    if missing:
+        return f"missing fields {', '.join(missing)}"
+    ct, h, steps = r["converge_time"], r["h_min"], r["steps"]
+    if ct is not None and not _finite(ct):
+        return f"converge_time {ct!r} is not a finite number or null"
+    if not _is_num(h) or math.isnan(h):
+        return f"h_min {h!r} is not a number"
+    for f in ("infeasible", "collided"):
+        if not isinstance(r[f], bool):
+            return f"{f} {r[f]!r} is not a boolean"
+    for f in ("steps", "n_infeasible_steps", "n_least_infeasible", "n_clipped",
+              "n_deadlock_active"):
+        if not _is_int(r[f]) or r[f] < 0:
+            return f"{f} {r[f]!r} is not a non-negative integer"
+    for f in ("max_accel_used", "max_wall_slack"):
+        if not _finite(r[f]) or r[f] < 0:
+            return f"{f} {r[f]!r} is not a finite number >= 0"
+    hs = r["h_min_after_start"]
+    if not _is_num(hs) or math.isnan(hs):
+        return f"h_min_after_start {hs!r} is not a number"
+    if r["h_obs_min"] is not None and not _finite(r["h_obs_min"]):
+        return f"h_obs_min {r['h_obs_min']!r} is not a finite number or null"
+    lists = ("infeasible_per_agent", "time_to_goal", "path_length", "pair_h_min", "final_speed",
+             "final_dist")
+    for f in lists:
+        if not isinstance(r[f], list):
+            return f"{f} is not a list"
+    if not all(_is_int(x) and x >= 0 for x in r["infeasible_per_agent"]):
+        return "infeasible_per_agent holds a value that is not a non-negative integer"
+    if not all(x is None or (_finite(x) and x >= 0) for x in r["time_to_goal"]):
+        return "time_to_goal holds a value that is not null or a finite number >= 0"
+    for f in ("path_length", "final_speed", "final_dist"):
+        if not all(_finite(x) and x >= 0 for x in r[f]):
+            return f"{f} holds a value that is not a finite number >= 0"
+    if not all(_finite(x) for x in r["pair_h_min"]):
+        return "pair_h_min holds a value that is not a finite number"
+    if bounds is None:
+        return None
+    # ----- ranges against the run's own parameters
+    n, b = bounds.n_agents, bounds
+    for f in lists:
+        want = n * (n - 1) // 2 if f == "pair_h_min" else n
+        if len(r[f]) != want:
+            return f"{f} has {len(r[f])} entries, the trial has {want}"
+    if steps > b.max_steps:
+        return f"steps {steps} is beyond the horizon ({b.max_steps} steps)"
+    horizon = b.max_steps * b.dt
+    tol = 1e-9 * (1.0 + horizon)
+    if ct is not None and (ct < 0 or ct > horizon + tol or abs(ct - steps * b.dt) > tol):
+        return (f"converge_time {ct!r} is not steps * dt = {steps * b.dt:g} within the horizon "
+                f"{horizon:g} s")
+    if any(t is not None and t > steps * b.dt + tol for t in r["time_to_goal"]):
+        return "time_to_goal holds a time after the trial's end"
+    if ct is not None and any(t is None for t in r["time_to_goal"]):
+        return "converged, but an agent has no time_to_goal"
+    lo, hi = -b.true_r_sq, (2.0 * b.arena_radius) ** 2
+    if n > 1:
+        if not (math.isfinite(h) and lo - 1e-9 <= h <= hi):
+            return f"h_min {h!r} is outside [-(2 r0)^2, (2 R0)^2] = [{lo:g}, {hi:g}]"
+        if not all(lo - 1e-9 <= x <= hi for x in r["pair_h_min"]):
+            return f"pair_h_min holds a value outside [{lo:g}, {hi:g}]"
+        if abs(min(r["pair_h_min"]) - h) > 1e-6 * (1.0 + abs(h)):
+            return f"h_min {h!r} is not the smallest pair_h_min {min(r['pair_h_min'])!r}"
+        if math.isfinite(hs) and hs < h - 1e-6 * (1.0 + abs(h)):
+            return f"h_min_after_start {hs!r} is below h_min {h!r}"
+    elif h != math.inf:
+        return f"h_min {h!r} of a one-agent trial must be inf"
+    if r["collided"] != (h < 0.0):
+        return f"collided {r['collided']!r} disagrees with h_min {h!r}"
+    if r["n_infeasible_steps"] > steps or any(x > steps for x in r["infeasible_per_agent"]):
+        return "more infeasible samples than steps"
+    if r["infeasible"] != (r["n_infeasible_steps"] > 0):
+        return "infeasible disagrees with n_infeasible_steps"
+    if (r["h_obs_min"] is None) != (b.n_obstacles == 0):
+        return "h_obs_min is null with obstacles, or set without"
+    return None
+
+
 def _valid_result(r: Any) -> bool:
-    if not isinstance(r, dict) or any(f not in r for f in RESULT_FIELDS):
-        return False
-    ct = r["converge_time"]
-    if ct is not None and not (isinstance(ct, (int, float)) and math.isfinite(ct)):
-        return False
-    if not isinstance(r["h_min"], (int, float)) or isinstance(r["h_min"], bool):
-        return False
-    if not isinstance(r["infeasible"], bool) or not isinstance(r["collided"], bool):
-        return False
-    return isinstance(r["steps"], int) and r["steps"] >= 0
+    return check_result(r) is None
 
 
 def policy_dirname(policy: str) -> str:
@@ -234,35 +356,57 @@ class TrialCache:
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
+        #: why the last load of an entry found it corrupt, by path
+        self.reasons: dict[Path, str] = {}
 
     def path(self, table: int, policy: str, trial: int) -> Path:
         return self.root / f"table{table}" / policy_dirname(policy) / f"trial_{trial:05d}.json"
 
-    def load(self, table: int, policy: str, trial: int, key: str) -> tuple[str, dict | None]:
-        """Look an entry up: ``("hit", result)``, ``("missing"|"corrupt"|"stale", None)``."""
+    def load(
+        self, table: int, policy: str, trial: int, key: str, bounds: EntryBounds | None = None
+    ) -> tuple[str, dict | None]:
+        """Look an entry up: ``("hit", result)``, ``("missing"|"corrupt"|"stale", None)``.
+
+        The reason a "corrupt" entry was refused is in :attr:`reasons` (by path) until the
+        next load of that entry; ``bounds``: the ranges of :func:`check_result`.
+        """
         path = self.path(table, policy, trial)
+        self.reasons.pop(path, None)
+
+        def corrupt(why: str) -> tuple[str, None]:
+            self.reasons[path] = why
+            return "corrupt", None
+
         try:
-            text = path.read_text(encoding="utf-8")
+            raw = path.read_bytes()
         except FileNotFoundError:
             return "missing", None
-        except OSError:
-            return "corrupt", None
+        except IsADirectoryError:
+            return corrupt("a directory where the entry file should be")
+        except OSError as exc:
+            return corrupt(f"unreadable ({exc.strerror or type(exc).__name__})")
         try:
-            entry = json.loads(text)
-        except ValueError:
-            return "corrupt", None
+            entry = json.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            return corrupt(f"not UTF-8 (byte {exc.object[exc.start]:#04x} at {exc.start})")
+        except ValueError as exc:
+            return corrupt(f"not JSON ({str(exc).splitlines()[0]})")
         if isinstance(entry, dict) and entry.get("format") != CACHE_FORMAT:
             return "stale", None  # another layout (e.g. written by an older cbf_marl)
-        if not isinstance(entry, dict) or not _valid_result(entry.get("result")):
-            return "corrupt", None
+        if not isinstance(entry, dict):
+            return corrupt("not a JSON object")
         if (
             entry.get("key") != key
-            or entry.get("format") != CACHE_FORMAT
             or entry.get("table") != table
             or entry.get("policy") != policy
             or entry.get("trial") != trial
         ):
-            return "stale", None
+            # another trial's entry (parameters, code...) or a tampered identity: recomputed
+            why = check_result(entry.get("result"))
+            return ("stale", None) if why is None else corrupt(why)
+        why = check_result(entry.get("result"), bounds)
+        if why is not None:
+            return corrupt(why)
         return "hit", entry["result"]
 
     def store(

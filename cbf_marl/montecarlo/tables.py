@@ -44,6 +44,7 @@ from tqdm.auto import tqdm
 
 from cbf_marl.montecarlo import parallel
 from cbf_marl.montecarlo.cache import (
+    EntryBounds,
     TrialCache,
     code_version,
     nominal_fingerprint,
@@ -109,11 +110,18 @@ def summarize(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _warn_bad_entries(table: int, policy: str, st: PolicyStats) -> None:
-    if st.corrupt:
+#: corrupt entries named one line each, per table row; the rest are counted in one line
+MAX_NAMED_BAD_ENTRIES = 10
+
+
+def _warn_bad_entries(table: int, policy: str, st: PolicyStats,
+                      bad: Sequence[tuple[Path, str]] = ()) -> None:
+    for path, why in bad[:MAX_NAMED_BAD_ENTRIES]:
+        warnings.warn(f"bad cache entry {path}: {why}; recomputed", RuntimeWarning, stacklevel=3)
+    if st.corrupt > min(len(bad), MAX_NAMED_BAD_ENTRIES):
         warnings.warn(
-            f"{TABLE_NAMES[table]}, {policy}: {st.corrupt} corrupt cache entries "
-            "(unparseable or incomplete) are recomputed",
+            f"{TABLE_NAMES[table]}, {policy}: {st.corrupt} corrupt cache entries in all "
+            "(unreadable, incomplete or impossible values) are recomputed",
             RuntimeWarning,
             stacklevel=3,
         )
@@ -170,30 +178,47 @@ def _simulate_table(
         params = replace(config.run_params, barrier_margin=float(margins[policy]))
         opts = config.options(policy)
         st = stats[policy]
+        bad: list[tuple[Path, str]] = []
         for k, sc in enumerate(scenarios):
             key = trial_key(policy, opts, params, sc, nominal_fp, config.max_steps, version)
             keys[policy, k] = key
-            status, res = cache.load(table, policy, k, key)
+            bounds = EntryBounds.of(params, sc, config.max_steps)
+            status, res = cache.load(table, policy, k, key, bounds)
             if status == "hit":
                 results[policy][k] = res
                 st.cached += 1
                 continue
             if status == "corrupt":
                 st.corrupt += 1
+                path = cache.path(table, policy, k)
+                bad.append((path, cache.reasons.get(path, "unreadable")))
             elif status == "stale":
                 st.stale += 1
             tasks.append((policy, k))
             specs.append(TrialSpec.make(policy, sc, params, config.nominal, opts, config.max_steps))
             hint = cost_hint[policy][k] if cost_hint else _DEFAULT_TRIAL_STEPS
             costs.append(float(max(hint, 1)))
-        _warn_bad_entries(table, policy, st)
+        _warn_bad_entries(table, policy, st, bad)
 
     bars = _progress_bars(table, config.policies, n, {p: stats[p].cached for p in stats},
                           progress)
+    n_unstored = 0
     try:
         for idx, res, elapsed in iter_trials(specs, n_jobs, costs, version):
             policy, k = tasks[idx]
-            cache.store(table, policy, k, keys[policy, k], res, float(margins[policy]), elapsed)
+            try:
+                cache.store(table, policy, k, keys[policy, k], res, float(margins[policy]),
+                            elapsed)
+            except OSError as exc:  # e.g. a directory in the entry's place: kept in memory
+                n_unstored += 1
+                if n_unstored == 1:
+                    warnings.warn(
+                        f"cannot write cache entry {cache.path(table, policy, k)} "
+                        f"({exc.strerror or type(exc).__name__}); the result is used but not "
+                        "cached (further such entries are counted)",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
             results[policy][k] = res
             st = stats[policy]
             st.computed += 1
@@ -203,6 +228,9 @@ def _simulate_table(
     finally:
         for bar in bars.values():
             bar.close()
+    if n_unstored > 1:
+        warnings.warn(f"{TABLE_NAMES[table]}: {n_unstored} results could not be cached",
+                      RuntimeWarning, stacklevel=2)
     missing = [(p, k) for p in results for k, r in enumerate(results[p]) if r is None]
     if missing:  # pragma: no cover - a backend that dropped work
         raise RuntimeError(f"{len(missing)} trials of {TABLE_NAMES[table]} returned no result")

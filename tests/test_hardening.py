@@ -1,0 +1,140 @@
+"""Issue 20: a hostile but realistic user. Corrupt or impossible cache entries, unwritable
+outputs, signals, wrong cluster addresses and extreme sizes each give one line (exit 2) or are
+survived with nothing lost and nothing wrong in the outputs."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cbf_marl.cli import main
+from cbf_marl.montecarlo.cache import EntryBounds, TrialCache, check_result
+
+ROOT = Path(__file__).resolve().parent.parent
+BASE = ["--trials", "3", "--policies", "centralized,df", "--tables", "1", "--horizon", "14",
+        "--no-progress", "--jobs", "1"]
+
+
+def table(out: Path, *extra: str) -> int:
+    return main(["table", *BASE, "--out", str(out), *extra])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ref")
+    assert table(out) == 0
+    return out
+
+
+@pytest.fixture
+def run(reference, tmp_path) -> Path:
+    import shutil
+
+    dst = tmp_path / "run"
+    shutil.copytree(reference, dst)
+    return dst
+
+
+def _entry(run: Path, policy: str = "df", trial: int = 1) -> tuple[Path, dict]:
+    path = TrialCache(run / "cache").path(1, policy, trial)
+    return path, json.loads(path.read_text())
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+# ----- items 1, 2: cache entries validated on load --------------------------------------------
+def _tamper(entry: dict, field: str, value) -> dict:
+    entry["result"][field] = value
+    return entry
+
+
+BAD_VALUES = [
+    ("converge_time", 1e6, "converge_time"),
+    ("converge_time", 1.0, "converge_time"),  # not steps * dt
+    ("h_min", float("nan"), "h_min"),
+    ("h_min", -999.0, "h_min"),
+    ("h_min", 1e9, "h_min"),
+    ("pair_h_min", [1.0, 2.0], "pair_h_min has 2 entries"),
+    ("steps", 10**9, "steps"),
+    ("infeasible", "no", "infeasible"),
+    ("time_to_goal", [None], "time_to_goal has 1 entries"),
+    ("final_speed", [-1.0] * 5, "final_speed"),
+    ("collided", True, None),  # flipped: disagrees with h_min (whichever it was)
+]
+
+
+@pytest.mark.parametrize("field, value, needle", BAD_VALUES)
+def test_impossible_values_are_named_recomputed_and_never_reach_a_table(
+    reference, run, field, value, needle, recwarn
+):
+    path, entry = _entry(run)
+    if field == "collided":
+        value = not entry["result"]["collided"]
+    path.write_text(json.dumps(_tamper(entry, field, value), allow_nan=True))
+    assert table(run) == 0
+    msgs = [str(w.message) for w in recwarn if issubclass(w.category, RuntimeWarning)]
+    named = [m for m in msgs if str(path) in m]
+    assert len(named) == 1, msgs
+    assert needle is None or needle in named[0]
+    for name in ("table1.csv", "trials.csv"):
+        assert (run / name).read_bytes() == (reference / name).read_bytes()
+    assert json.loads(path.read_text()) == json.loads(
+        (reference / path.relative_to(run)).read_text()
+    ) | {"elapsed": json.loads(path.read_text())["elapsed"]}
+
+
+@pytest.mark.parametrize(
+    "content",
+    [b'{"format": 4, \xe9}', b"\xff\xfe\x00", b"", b"[1, 2]", b'{"format": 4, "key": 1'],
+)
+def test_unreadable_bytes_are_named_and_recomputed(reference, run, content, recwarn):
+    path, _ = _entry(run, "df", 2)
+    path.write_bytes(content)
+    assert table(run) == 0
+    named = [str(w.message) for w in recwarn if str(path) in str(w.message)]
+    assert len(named) == 1
+    assert (run / "table1.csv").read_bytes() == (reference / "table1.csv").read_bytes()
+    json.loads(path.read_text(encoding="utf-8"))  # rewritten
+
+
+def test_directory_in_place_of_an_entry_is_survived(reference, run, recwarn):
+    path, _ = _entry(run, "centralized", 0)
+    path.unlink()
+    path.mkdir()
+    (path / "x").write_text("keep me")
+    assert table(run) == 0
+    msgs = [str(w.message) for w in recwarn]
+    assert any(str(path) in m and "directory" in m for m in msgs), msgs
+    assert (run / "table1.csv").read_bytes() == (reference / "table1.csv").read_bytes()
+    assert (path / "x").read_text() == "keep me"  # never deletes what it did not write
+
+
+def test_check_result_bounds_come_from_the_run():
+    from cbf_marl.params import ArenaParams
+    from cbf_marl.scenarios import sample_trials
+
+    from cbf_marl.montecarlo.runner import TrialSpec, run_spec
+
+    prm = ArenaParams(horizon=5.0)
+    sc = sample_trials(1, 0, prm, 5)[0]
+    r = run_spec(TrialSpec.make("df", sc, prm))
+    b = EntryBounds.of(prm, sc, None)
+    assert check_result(r, b) is None
+    assert check_result(r) is None
+    assert "beyond the horizon" in check_result(dict(r, steps=101), b)
+    assert check_result({**r, "h_min": math.inf}, b) is not None
+    assert "missing fields" in check_result({k: v for k, v in r.items() if k != "h_min"})
