@@ -6,11 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -124,10 +119,9 @@ def test_directory_in_place_of_an_entry_is_survived(reference, run, recwarn):
 
 
 def test_check_result_bounds_come_from_the_run():
+    from cbf_marl.montecarlo.runner import TrialSpec, run_spec
     from cbf_marl.params import ArenaParams
     from cbf_marl.scenarios import sample_trials
-
-    from cbf_marl.montecarlo.runner import TrialSpec, run_spec
 
     prm = ArenaParams(horizon=5.0)
     sc = sample_trials(1, 0, prm, 5)[0]
