@@ -4,7 +4,7 @@ Writes docs/figures/noise_sweep.png, the table between the ``noise`` markers of 
 and a JSON record of every trial::
 
     python scripts/noise_sweep.py                         # 100 trials, seed 0, 6 levels x 3
-    python scripts/noise_sweep.py --trials 20 --doc /tmp/x.md --png /tmp/x.png --json /tmp/x.json
+    python scripts/noise_sweep.py --trials 20 --doc out/x.md --png out/x.png --json out/x.json
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """RL vs LQR nominal, unshielded and under each CBF policy, on the same trials.
 
-Writes docs/rl_vs_lqr.md (the table, the commands, a verdict per policy) and a JSON record::
+Writes docs/results/rl_vs_lqr.md (the table, the commands, a verdict per policy) and a JSON record::
 
     python scripts/rl_vs_lqr.py                      # the shipped model, 100 trials, seed 0
-    python scripts/rl_vs_lqr.py --model runs/x/model.zip --trials 20 --out /tmp/cmp.md
+    python scripts/rl_vs_lqr.py --model runs/x/model.zip --trials 20 --out out/cmp.md
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=2, help="joblib workers (default 2)")
-    ap.add_argument("--out", default="docs/rl_vs_lqr.md")
+    ap.add_argument("--out", default="docs/results/rl_vs_lqr.md")
     args = ap.parse_args(argv)
 
     model = resolve_model_path(args.model)
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
     cmd = "python scripts/rl_vs_lqr.py " + " ".join(
         [f"--model {args.model}", f"--trials {args.trials}", f"--seed {args.seed}"]
-        + ([f"--out {args.out}"] if args.out != "docs/rl_vs_lqr.md" else [])
+        + ([f"--out {args.out}"] if args.out != "docs/results/rl_vs_lqr.md" else [])
     )
     lines = [
         "# RL vs LQR nominal under the CBF policies",

@@ -304,6 +304,13 @@ def make_vec_env(config: TrainConfig, monitor: bool = True) -> VecEnv:
 
 
 # ----- outputs ---------------------------------------------------------------------------------
+def recorded_argv(argv: Sequence[str] | None = None) -> list[str]:
+    """The command line for ``train_config.json``: the program by its name only (``sys.argv[0]``
+    is the interpreter's or the script's absolute path on the machine that trained)."""
+    argv = list(sys.argv if argv is None else argv)
+    return [Path(argv[0]).name, *argv[1:]] if argv else []
+
+
 def versions() -> dict[str, str]:
     """Versions of everything a model depends on."""
     return {
@@ -421,7 +428,7 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
 
     record: dict[str, Any] = {
         "command": config.command(out_dir),
-        "argv": sys.argv,
+        "argv": recorded_argv(),
         **config.to_dict(),
         "hyperparameters": hp,
         "timesteps_unit": "agent-steps (one per agent per arena step)",
