@@ -1,6 +1,6 @@
 """Markdown table of ``benchmarks/step_scale.py``'s JSON (docs/scale.md and the README use it).
 
-Usage: ``python benchmarks/scale_report.py docs/scale_steps.json``
+Usage: ``python benchmarks/scale_report.py docs/results/scale_steps.json``
 """
 
 from __future__ import annotations
@@ -31,5 +31,5 @@ def table(rows: list[dict]) -> str:
 
 
 if __name__ == "__main__":
-    with open(sys.argv[1] if len(sys.argv) > 1 else "docs/scale_steps.json") as fh:
+    with open(sys.argv[1] if len(sys.argv) > 1 else "docs/results/scale_steps.json") as fh:
         print(table(json.load(fh)))

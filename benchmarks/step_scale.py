@@ -7,7 +7,8 @@ sensitive to that than wall time (``cbf-marl bench`` gives wall time).
 
 Usage (from the repository root)::
 
-    python benchmarks/step_scale.py --out docs/scale_steps.json --plot docs/scale_steps.png
+    python benchmarks/step_scale.py --out docs/results/scale_steps.json \
+        --plot docs/figures/scale_steps.png
 
 ``--cases`` picks policy:radius:N,N,... groups (radius ``inf`` = the paper's all pairs);
 ``--steps`` are the timed steps per case at N <= 100, fewer above (see ``steps_for``);

@@ -4,7 +4,7 @@ The paper leaves open: the arena wall's soft-constraint form and weight, the lea
 method, LQR continuous or discrete, the low-pass filter's start, the trial sampler, and whether
 h_min counts the initial instant. For each, this script reruns Table I (100 trials, seed 0,
 same trials for every variant unless the variant is the sampler) with only that choice changed
-and writes ``docs/deviations.md`` plus ``docs/deviations.json``.
+and writes ``docs/results/deviations.md`` plus ``docs/results/deviations.json``.
 
 Usage: ``python scripts/deviations.py [--trials 100] [--seed 0] [--jobs -1] [--out docs]``
 """
@@ -58,7 +58,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jobs", type=int, default=-1)
-    ap.add_argument("--out", default="docs")
+    ap.add_argument("--out", default="docs/results")
     args = ap.parse_args()
 
     base = ArenaParams()

@@ -2,8 +2,8 @@
 
 Runs ``cbf-marl falsify`` for each policy given (results/falsify/<policy>/), then rebuilds the
 table between the ``falsify`` markers of docs/beyond.md from every falsify.json found there,
-copies each policy's worst scenario to docs/falsify/<policy>_worst.json and draws PCCA's worst
-at its worst instant (docs/figures/falsify_pcca.png)::
+copies each policy's worst scenario to docs/results/falsify/<policy>_worst.json and draws
+PCCA's worst at its worst instant (docs/figures/falsify_pcca.png)::
 
     python scripts/falsify_all.py --budget 600 --policies pcca,pcca_lpf   # run some policies
     python scripts/falsify_all.py --policies none                         # table/figure only
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="results/falsify")
     ap.add_argument("--doc", default="docs/beyond.md")
     ap.add_argument("--section", default="falsify", help="marker name in --doc")
-    ap.add_argument("--scenarios", default="docs/falsify", help="'' for no copies")
+    ap.add_argument("--scenarios", default="docs/results/falsify", help="'' for no copies")
     ap.add_argument("--figure", default="docs/figures/falsify_pcca.png", help="'' for none")
     args = ap.parse_args(argv)
     run = {"all": list(POLICIES), "none": []}.get(args.policies, args.policies.split(","))

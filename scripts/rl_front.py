@@ -8,7 +8,8 @@ For every gain lqr_q in 0.2 ... 20 and every filter this is the Table I row of
 (per filter): the model converges in >= 99 % of the trials and its mean convergence time is at
 least 1 s below that of the fastest gain whose h_min is at least as good as the model's (when
 the model is safer than every gain: 1 s below the safest gain, see ``verdict``).
-Writes docs/rl_front.md and docs/rl_front.json (``--out``); caches under ``--cache``/seedS.
+Writes docs/results/rl_front.md and docs/results/rl_front.json (``--out``); caches under
+``--cache``/seedS.
 
 ``--gated-front``: the front is the LQR(q) *with the model's contact gate* instead (the model's
 interface with its residual switched off: ``scripts/rl_respec.py --set accel_scale=1e-9 --set
@@ -97,7 +98,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--cache", default="results/rl_front")
-    ap.add_argument("--out", default="docs")
+    ap.add_argument("--out", default="docs/results")
     ap.add_argument("--gated-front", action="store_true",
                     help="the front is LQR(q) with the model's contact gate (module docstring)")
     args = ap.parse_args()

@@ -8,9 +8,10 @@ budget of timesteps and several seeds.
 
 Trains with ``cbf-marl train`` (one run at a time, one torch thread) into RUNS/METHOD_sSEED,
 evaluates every run on ``sample_trials(TRIALS, EVAL_SEED)`` under the filters listed per method
-(cached next to the run as eval_*.json), and writes docs/safe_rl.md, docs/safe_rl.csv,
-docs/figures/rl_front.png (t_mean against h_min per filter: the LQR gains as a curve, every
-learned method as a point with its spread over seeds) and docs/figures/rl_training_curves.png.
+(cached next to the run as eval_*.json), and writes docs/results/safe_rl.md,
+docs/results/safe_rl.csv (``--out``), docs/figures/rl_front.png (t_mean against h_min per
+filter: the LQR gains as a curve, every learned method as a point with its spread over seeds)
+and docs/figures/rl_training_curves.png (``--figures``).
 """
 
 from __future__ import annotations
@@ -129,7 +130,8 @@ def main() -> int:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--eval-seed", type=int, default=1)
-    ap.add_argument("--out", default="docs")
+    ap.add_argument("--out", default="docs/results")
+    ap.add_argument("--figures", default="docs/figures")
     ap.add_argument("--no-train", action="store_true")
     args = ap.parse_args()
     runs, out = Path(args.runs), Path(args.out)
@@ -192,8 +194,8 @@ def main() -> int:
                 }
             )
     write_table(rows, out, args, seeds)
-    plot_front(rows, out / "figures" / "rl_front.png")
-    plot_curves(curves, out / "figures" / "rl_training_curves.png")
+    plot_front(rows, Path(args.figures) / "rl_front.png")
+    plot_curves(curves, Path(args.figures) / "rl_training_curves.png")
     return 0
 
 
