@@ -54,3 +54,4 @@ nav:
           - Seed 10: results/rl_front_gated_seed10.md
           - Seed 11: results/rl_front_gated_seed11.md
       - Safe-RL comparison: results/safe_rl.md
+      - Scene tables: results/scenes.md

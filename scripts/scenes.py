@@ -1,5 +1,6 @@
-"""The scene tables and pictures of docs/scenes.md: every benchmark scene under every policy,
-without and with deadlock resolution, plus a Fig. 1-style snapshot and a GIF per scene.
+"""The scene tables of docs/results/scenes.md: every benchmark scene under every policy,
+without and with deadlock resolution, plus a Fig. 1-style snapshot and a GIF per scene
+(docs/figures/scenes/, shown in docs/scenes.md).
 
 Each (scene, deadlock resolution off/on) pair is one ``cbf-marl table`` run (cached, resumable)::
 
@@ -8,7 +9,7 @@ Each (scene, deadlock resolution off/on) pair is one ``cbf-marl table`` run (cac
 is the same as, per scene S, ``cbf-marl table --scene S --n-agents 8 --trials 10 --tables 1
 --out results/scenes/S/paper`` and the same with ``--policy-option deadlock_resolution=True
 --out results/scenes/S/dr``; the script then writes the summary table between the ``scenes``
-markers of docs/scenes.md and the pictures into docs/figures/scenes/. ``antipodal`` and
+markers of docs/results/scenes.md and the pictures into docs/figures/scenes/. ``antipodal`` and
 ``swap`` are also run exactly symmetric (``--scene-jitter 0 --trials 1``, rows "(exact)").
 """
 
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--out", default="results/scenes")
-    ap.add_argument("--doc", default="docs/scenes.md")
+    ap.add_argument("--doc", default="docs/results/scenes.md")
     ap.add_argument("--figures", default="docs/figures/scenes")
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)

@@ -153,3 +153,23 @@ def test_train_config_records_the_program_by_name_only():
     argv = ["/op" "t/venv/bin/cbf-marl", "train", "--out", "runs/x"]
     assert training.recorded_argv(argv) == ["cbf-marl", "train", "--out", "runs/x"]
     assert training.recorded_argv([]) == []
+
+
+def nav_pages(mkdocs_yml: str) -> set[str]:
+    """The pages named in the ``nav:`` of mkdocs.yml (``- Title: page.md`` or ``- page.md``)."""
+    nav = mkdocs_yml.split("\nnav:", 1)[1] if "\nnav:" in mkdocs_yml else ""
+    return set(re.findall(r"^\s*-\s+(?:[^\n]*?:\s+)?([\w./-]+\.md)\s*$", nav, flags=re.M))
+
+
+def test_nav_pages_are_parsed():
+    yml = "site_name: x\nnav:\n  - Home: index.md\n  - Guides:\n      - A b: a.md\n      - results/r.md\n"
+    assert nav_pages(yml) == {"index.md", "a.md", "results/r.md"}
+
+
+def test_every_docs_page_is_in_the_site_nav():
+    """A new guide or result page goes into mkdocs.yml's nav (``mkdocs build --strict`` in CI
+    fails on a page left out, and so does this test, which needs no mkdocs)."""
+    nav = nav_pages((ROOT / "mkdocs.yml").read_text(encoding="utf-8"))
+    pages = {p.relative_to(ROOT / "docs").as_posix() for p in (ROOT / "docs").rglob("*.md")}
+    assert pages - nav == set(), "pages missing from mkdocs.yml's nav"
+    assert nav - pages == set(), "mkdocs.yml's nav names pages that do not exist"
