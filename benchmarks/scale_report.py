@@ -1,4 +1,4 @@
-"""Markdown table of ``benchmarks/step_scale.py``'s JSON (docs/scale.md and the README use it).
+"""Markdown table of ``benchmarks/step_scale.py``'s JSON (docs/scale.md uses it).
 
 Usage: ``python benchmarks/scale_report.py docs/results/scale_steps.json``
 """

@@ -10,7 +10,7 @@
 * ``infeasible``: trials with at least one infeasible QP.
 
 :func:`comparison_markdown` renders them as a Markdown table with a plain-language verdict per
-policy. ``scripts/rl_vs_lqr.py`` writes ``docs/rl_vs_lqr.md`` with them.
+policy. ``scripts/rl_vs_lqr.py`` writes ``docs/results/rl_vs_lqr.md`` with them.
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ class ArenaParams:
         wall_weight: rho, the quadratic penalty on the arena-wall slack (our choice, see barriers).
         max_accel: per-component bound on the applied acceleration in the Monte Carlo
             (:func:`cbf_marl.montecarlo.run_trial`). The paper has no limit, so the default 1e6
-            changes none of its rows (a bound of 30 changed DF's Table I h_min; README,
+            changes none of its rows (a bound of 30 changed DF's Table I h_min; docs/deviations.md,
             "Acceleration bound"). The env's action box is its own ``max_accel`` argument
             (default ``cbf_marl.envs.setup.DEFAULT_MAX_ACCEL`` = 10).
         lqr_max_speed: v_max > 0 bounds the LQR nominal's approach speed: its position error

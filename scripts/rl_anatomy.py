@@ -11,8 +11,8 @@ interactions cost. ``--q`` sets ``lqr_q`` for the ``lqr`` nominals.
 ``stall``: replays one trial with ``rl:MODEL`` and, for the agent that arrives last, splits
 its nominal every ``--every`` seconds into the base LQR, the residual and the deployed nominal
 u_0 (after the gates) along the unit normal n towards its nearest neighbour and the tangent t:
-a residual whose tangential part cancels the LQR's holds the pair in contact (docs/rl_front.md,
-"Beating the gated front").
+a residual whose tangential part cancels the LQR's holds the pair in contact
+(docs/results/rl_front.md, "Beating the gated front").
 """
 
 from __future__ import annotations

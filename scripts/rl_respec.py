@@ -5,7 +5,7 @@
 The policy network is untouched; only the interface stored in ``model.zip`` (and in the copied
 ``train_config.json``) changes, so ``nominal="rl:OUT"`` runs the same network with, e.g., the
 contact gate of ``cbf-marl train --residual-contact`` switched on at test time. Used to measure
-a change cheaply before training with it (docs/rl_front.md).
+a change cheaply before training with it (docs/results/rl_front.md).
 """
 
 from __future__ import annotations

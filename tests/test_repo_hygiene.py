@@ -162,7 +162,10 @@ def nav_pages(mkdocs_yml: str) -> set[str]:
 
 
 def test_nav_pages_are_parsed():
-    yml = "site_name: x\nnav:\n  - Home: index.md\n  - Guides:\n      - A b: a.md\n      - results/r.md\n"
+    yml = (
+        "site_name: x\nnav:\n  - Home: index.md\n  - Guides:\n      - A b: a.md\n"
+        "      - results/r.md\n"
+    )
     assert nav_pages(yml) == {"index.md", "a.md", "results/r.md"}
 
 

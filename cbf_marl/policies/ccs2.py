@@ -12,9 +12,9 @@ Wall rows (the paper is silent): the host's own row acts on its applied control
 u_ii + u_0i; by default the copy also carries every other agent's wall row on u_ij
 (``others_wall=True``): the host assumes the others respect the arena too. These copied wall
 rows are this package's choice, beyond eq. rQPccs (which has agent-agent rows only). Measured
-on Table I (100 trials, seed 0; ``python scripts/deviations.py``, docs/deviations.md, variant
-``own_wall_only``): with them CCS2's h_min is -2.384, with the host's own wall row only -3.096
-(t_max 31.85 s vs 32.75 s); ``others_wall=False`` gives the latter. Static obstacle
+on Table I (100 trials, seed 0; ``python scripts/deviations.py``, docs/results/deviations.md,
+variant ``own_wall_only``): with them CCS2's h_min is -2.384, with the host's own wall row
+only -3.096 (t_max 31.85 s vs 32.75 s); ``others_wall=False`` gives the latter. Static obstacle
 rows (hard, always for every agent) take the same offsets: the host's on u_ii + u_0i, the
 copies' on u_ij.
 """

@@ -17,7 +17,7 @@ discusses), still flagged.
 Which least-infeasible point: ``least_infeasible="sum_sq"`` (default) minimises the sum of the
 squared constraint violations, then the cost within them; ``"linf"`` minimises the largest
 violation first, then the cost. The paper does not say which its solver used; the choice moves
-DF's and DR's Table I rows (docs/deviations.md, variant ``least_infeasible_linf``).
+DF's and DR's Table I rows (docs/results/deviations.md, variant ``least_infeasible_linf``).
 """
 
 from __future__ import annotations

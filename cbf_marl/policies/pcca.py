@@ -21,11 +21,12 @@ either
 Filter start (``lowpass_init``): at k = 0 nothing has been measured and w_hat = 0 for both.
 ``"first"`` (default) seeds the filter state with the first measured error, w(1) = e(0), then
 filters; ``"zero"`` starts the filter from w(0) = 0, so it needs ~tau to catch up with the large
-initial mismatch of the first samples (agents accelerate hard at t = 0). The README measures both.
+initial mismatch of the first samples (agents accelerate hard at t = 0). docs/deviations.md
+measures both.
 
 Wall rows: as for CCS2, ``others_wall=True`` (default) keeps the other agents' wall rows in the
 copies, this package's choice beyond eq. rQPp (agent-agent rows only). Measured on Table I
-(100 trials, seed 0; ``python scripts/deviations.py``, docs/deviations.md, variant
+(100 trials, seed 0; ``python scripts/deviations.py``, docs/results/deviations.md, variant
 ``own_wall_only``): h_min -0.066 with them vs -0.287 without for PCCA, -0.164 vs -1.299 for
 PCCA_0.2 (t_max 23.85 s vs 27.25 s for PCCA); ``others_wall=False`` drops them.
 The others' applied accelerations u_j(k-1) come from the public state (``a_prev``): PCCA
