@@ -24,8 +24,7 @@ from dataclasses import replace
 import daqp
 import numpy as np
 
-import cbf_marl.policies.batch as batch_filters
-import cbf_marl.policies.batch_joint as batch_joint
+import cbf_marl.policies.batch_base as batch_base
 from cbf_marl.montecarlo.batch import simulate_batch
 from cbf_marl.params import ArenaParams
 from cbf_marl.qp import solve_stack
@@ -46,10 +45,10 @@ def main() -> None:
     args = ap.parse_args()
     prm = replace(ArenaParams(), barrier_margin=1.0)
     scenarios = sample_trials(args.trials, 0, prm)
-    batch_filters.solve_stack = batch_joint.solve_stack = _capture
+    batch_base.solve_stack = _capture
     for pol in ("df", "dr", "centralized", "ccs2", "pcca"):
         simulate_batch(pol, scenarios, prm, max_steps=args.steps)
-    batch_filters.solve_stack = batch_joint.solve_stack = solve_stack
+    batch_base.solve_stack = solve_stack
     print("| QP shape (rows, vars) | problems | daqp.solve | solve_stack | daqp.Model | "
           "Model answers that differ |")
     print("|---|---|---|---|---|---|")

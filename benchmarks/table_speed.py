@@ -20,8 +20,7 @@ import json
 import time
 from dataclasses import replace
 
-import cbf_marl.policies.batch as batch_filters
-import cbf_marl.policies.batch_joint as batch_joint
+import cbf_marl.policies.batch_base as batch_base
 from cbf_marl.montecarlo.batch import simulate_batch
 from cbf_marl.montecarlo.trial import result_dict, run_trial
 from cbf_marl.params import ArenaParams
@@ -39,7 +38,7 @@ def _timed_solve_stack(H, f, A, lb, solver="daqp"):  # noqa: ANN001, ANN202
     return out
 
 
-_SOLVE_STACK = batch_filters.solve_stack
+_SOLVE_STACK = batch_base.solve_stack
 
 
 def measure(policy: str, trials: int, seed: int, margin: float) -> dict[str, float | int | bool]:
@@ -74,8 +73,8 @@ def main() -> None:
     ap.add_argument("--margins-from", default=None, metavar="TABLES_JSON",
                     help="each policy with its Table II margin from a cbf-marl table tables.json")
     args = ap.parse_args()
-    # the batch's DAQP time (same answers), in both modules that call it
-    batch_filters.solve_stack = batch_joint.solve_stack = _timed_solve_stack
+    # the batch's DAQP time (same answers), in the module that calls it
+    batch_base.solve_stack = _timed_solve_stack
     margins = {}
     if args.margins_from:
         with open(args.margins_from, encoding="utf-8") as fh:

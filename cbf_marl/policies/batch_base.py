@@ -12,7 +12,8 @@ from numpy.typing import NDArray
 
 from cbf_marl.barriers import PairTerms, WallTerms, pair_index
 from cbf_marl.policies.base import SafetyFilter
-from cbf_marl.qp import get_backend
+from cbf_marl.qp import get_backend, solve_stack
+from cbf_marl.qp_batch import check_batch_solver, solve_stack_pdas
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
@@ -68,12 +69,18 @@ class BatchFilter(abc.ABC):
     :func:`pair_differences` of p, v), ``keep(rows)`` when trials finish (memory of the kept
     trials, in that order), ``reset_at(mask)`` when the trials ``mask`` (B,) bool start again
     (their memory as after ``reset``; the vector env's autoreset).
+
+    ``batch_solver`` (:data:`cbf_marl.qp_batch.BATCH_SOLVERS`): ``"loop"`` (default) solves
+    every QP with the filter's own solver, the per-trial floats bit for bit; ``"pdas"`` solves
+    them all at once (:func:`cbf_marl.qp_batch.solve_stack_pdas`): the same optimum to solver
+    tolerance, not the same floats. Infeasible QPs take the filter's fallback either way.
     """
 
-    def __init__(self, filt: SafetyFilter, n_agents: int) -> None:
+    def __init__(self, filt: SafetyFilter, n_agents: int, batch_solver: str = "loop") -> None:
         self.filt = filt
         self.params = filt.params
         self.n = n_agents
+        self.batch_solver = check_batch_solver(batch_solver)
         get_backend(filt.solver)  # fail early on an unknown solver
         filt.reset(n_agents)  # the per-trial objects the exceptional cases are handed to
         self.iu, self.ju = pair_index(n_agents)
@@ -93,6 +100,20 @@ class BatchFilter(abc.ABC):
         self.h, self.a, self.b, self.hw, self.aw, self.bw = batch_terms(
             p, v, X, xx, prm.r_sq, prm.l0, prm.l1, prm.wall_radius
         )
+
+    def solve_qps(
+        self,
+        H: FloatArray,
+        f: FloatArray,
+        A: FloatArray,
+        lb: FloatArray,
+        item: NDArray[np.intp] | None = None,
+    ) -> tuple[NDArray[np.bool_], FloatArray]:
+        """(found, X) of the K QPs min 1/2 z'Hz + f[k]'z s.t. A[item[k]] z >= lb[k] (item None:
+        A[k]) by ``batch_solver``; a QP not found is left to the caller's fallback."""
+        if self.batch_solver == "pdas":
+            return solve_stack_pdas(H, f, A, lb, self.filt.solver, item)
+        return solve_stack(H, f, A if item is None else A[item], lb, self.filt.solver)
 
     def item_terms(self, t: int) -> tuple[PairTerms, WallTerms]:
         """Trial t's PairTerms and WallTerms (contiguous copies, the per-trial floats)."""

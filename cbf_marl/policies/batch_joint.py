@@ -12,7 +12,7 @@ from cbf_marl.policies.ccs2 import CCS2
 from cbf_marl.policies.centralized import Centralized
 from cbf_marl.policies.joint import JointLayout, JointQP
 from cbf_marl.policies.pcca import PCCA, PCCAAgent
-from cbf_marl.qp import solve_stack
+from cbf_marl.qp_batch import ItemGroups
 
 
 class _DenseJoint:
@@ -51,22 +51,27 @@ class _DenseJoint:
         return r0
 
     def solve(
-        self, t: IntArray, zr: FloatArray, r0: FloatArray, solver: str
+        self, bf: BatchFilter, t: IntArray, zr: FloatArray, r0: FloatArray
     ) -> tuple[NDArray[np.bool_], FloatArray]:
         """QPs of items (trial t[k], centre zr[k] (2n,), row values r0[k]): (found (K,), the
-        solutions z (K, nz) where found; the other items go to the per-trial code)."""
-        A = self.A[t]
-        lb = np.matmul(A[:, :, : self.n2], zr[..., None])[..., 0] - r0
+        solutions z (K, nz) where found; the other items go to the per-trial code), by
+        ``bf.solve_qps``."""
         f = np.zeros((t.size, self.L.nz))
         f[:, : self.n2] = -zr
-        return solve_stack(self.L.H, f, A, lb, solver)
+        if bf.batch_solver == "loop":  # the per-trial arrays (JointQP.solve), bit for bit
+            A = self.A[t]
+            lb = np.matmul(A[:, :, : self.n2], zr[..., None])[..., 0] - r0
+            return bf.solve_qps(self.L.H, f, A, lb)
+        # lb = Au zr - r0 with the trials' matrices shared by their items (no copy per item)
+        lb = ItemGroups(t, self.A.shape[0]).matvec(self.Au, zr) - r0
+        return bf.solve_qps(self.L.H, f, self.A, lb, t)
 
 
 class BatchCentralized(BatchFilter):
     """Centralized (eq. rQPc): one dense joint QP per trial."""
 
-    def __init__(self, filt: Centralized, n_agents: int) -> None:
-        super().__init__(filt, n_agents)
+    def __init__(self, filt: Centralized, n_agents: int, batch_solver: str = "loop") -> None:
+        super().__init__(filt, n_agents, batch_solver)
         self.J = _DenseJoint(filt.qp.L)
         self.zero = np.zeros(2 * n_agents)
 
@@ -83,7 +88,7 @@ class BatchCentralized(BatchFilter):
         viol = np.zeros((B, n))
         t = np.flatnonzero(~(r0.min(axis=1) >= 0.0))
         if t.size:
-            found, Z = self.J.solve(t, zr[t, 0], r0[t], self.filt.solver)
+            found, Z = self.J.solve(self, t, zr[t, 0], r0[t])
             tf = t[found]
             u[tf] = Z[found, : 2 * n].reshape(-1, n, 2)
             slack[tf[:, None], self.J.L.wall_agents] = np.maximum(Z[found, 2 * n :], 0.0)
@@ -101,8 +106,8 @@ class BatchCentralized(BatchFilter):
 class _BatchJointHosts(BatchFilter):
     """CCS2 and PCCA: every host i solves a dense joint QP over a copy of everyone's control."""
 
-    def __init__(self, filt: CCS2 | PCCA, n_agents: int) -> None:
-        super().__init__(filt, n_agents)
+    def __init__(self, filt: CCS2 | PCCA, n_agents: int, batch_solver: str = "loop") -> None:
+        super().__init__(filt, n_agents, batch_solver)
         layout = filt._shared_layout
         assert layout is not None
         self.J = _DenseJoint(layout)
@@ -119,7 +124,7 @@ class _BatchJointHosts(BatchFilter):
         c2 = c.reshape(B, n, 2 * n)
         r0 = self.J.screen(zr2, c2, None if cw is None else cw.reshape(B, n, 2 * n))
         t, i = np.nonzero(~(r0.min(axis=2) >= 0.0))
-        found, Z = self.J.solve(t, zr2[t, i], r0[t, i], self.filt.solver)
+        found, Z = self.J.solve(self, t, zr2[t, i], r0[t, i])
         return t, i, found, Z
 
 
@@ -162,8 +167,8 @@ class BatchCCS2(_BatchJointHosts):
 class BatchPCCA(_BatchJointHosts):
     """PCCA (eq. rQPp, hatwj): per host the correction w_hat and the last answer u*_ij."""
 
-    def __init__(self, filt: PCCA, n_agents: int) -> None:
-        super().__init__(filt, n_agents)
+    def __init__(self, filt: PCCA, n_agents: int, batch_solver: str = "loop") -> None:
+        super().__init__(filt, n_agents, batch_solver)
         agent = filt.agents[0]
         assert isinstance(agent, PCCAAgent)
         self.alpha, self.first = agent.alpha, agent.lowpass_init == "first"
