@@ -133,10 +133,15 @@ class _Batch:
 
     def __init__(self, hd: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray,
                  item: NDArray[np.intp]) -> None:
-        self.A, self.item, self.lb = A, item, lb
+        T, m, nz = A.shape
+        self.A, self.item, self.lb, self.m = A, item, lb, m
         self.K = f.shape[0]
-        self.grp = ItemGroups(item, A.shape[0])
+        self.grp = ItemGroups(item, T)
         self.hinv = 1.0 / hd
+        self.sqrt_hinv = np.sqrt(self.hinv)
+        # the rows scaled by H^-1/2, flat, and a zero row (index T m) for padded slots
+        self.rows = np.zeros((T * m + 1, nz))
+        self.rows[:-1] = (A * self.sqrt_hinv).reshape(T * m, nz)
         self.zs = -f * self.hinv
         self.r0 = self.grp.matvec(A, self.zs) - lb  # row values at z*
         self.rtol = KKT_TOL * (1.0 + np.abs(lb))
@@ -145,22 +150,36 @@ class _Batch:
         self, w: NDArray[np.intp], S: NDArray[np.bool_]
     ) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
         """For items w with active sets S (Kw, m): lam with G_SS lam_S = -r0_S (0 off S),
-        z = z* + H^-1 A_S' lam_S, r = A z - lb, ok (False: G_SS singular)."""
-        m = S.shape[1]
-        q = int(np.count_nonzero(S, axis=1).max(initial=0))
-        lam = np.zeros((w.size, m))
-        if q == 0:
-            return lam, self.zs[w], self.r0[w], np.ones(w.size, dtype=bool)
-        idx, valid, (kk, ii, slot) = _slots(S, q)
-        As = self.A[self.item[w][:, None], idx] * valid[..., None]  # (Kw, q, nz) active rows
-        Ash = As * self.hinv
-        Gs = np.matmul(Ash, As.transpose(0, 2, 1))  # G_SS = A_S H^-1 A_S'
-        Gs[:, np.arange(q), np.arange(q)] += ~valid  # identity on the padding
-        rhs = np.where(valid, -np.take_along_axis(self.r0[w], idx, axis=1), 0.0)
-        lq, ok = _cholesky_solve(np.ascontiguousarray(Gs.transpose(1, 2, 0)), rhs.T)
-        lq = np.where(valid, lq.T, 0.0)
-        lam[kk, ii] = lq[kk, slot]
-        z = self.zs[w] + np.matmul(lq[:, None, :], Ash)[:, 0]  # z* + H^-1 A_S' lam_S
+        z = z* + H^-1 A_S' lam_S, r = A z - lb, ok (False: G_SS singular). Items are solved
+        in groups of equal |S| (no padding work)."""
+        cnt = np.count_nonzero(S, axis=1)
+        lam = np.zeros((w.size, self.m))
+        ok = np.ones(w.size, dtype=bool)
+        dz = np.zeros((w.size, self.zs.shape[1]))  # H^-1/2 A_S' lam_S
+        r0w = self.r0[w]
+        k, i = np.nonzero(S)  # item-major, rows ascending
+        base = (self.item[w] * self.m)[k] + i  # flat row index
+        offs = np.cumsum(cnt) - cnt  # item j's nonzeros: offs[j], ..., offs[j] + cnt[j] - 1
+        for q in np.unique(cnt):
+            if q == 0:
+                continue
+            sel = np.flatnonzero(cnt == q)  # items with q active rows, in order
+            nq = sel.size
+            take = (offs[sel][:, None] + np.arange(q)).ravel()
+            As = np.take(self.rows, base[take], axis=0).reshape(nq, q, -1)
+            Gs = np.matmul(As, As.transpose(0, 2, 1))  # G_SS = A_S H^-1 A_S'
+            rhs = -r0w[k[take], i[take]].reshape(nq, q)
+            if q == 1:
+                g = Gs[:, 0, 0]
+                good = g > _PIVOT_TOL
+                lq = (rhs[:, 0] / np.where(good, g, 1.0))[:, None]
+            else:
+                x, good = _cholesky_solve(np.ascontiguousarray(Gs.transpose(1, 2, 0)), rhs.T)
+                lq = x.T
+            ok[sel] = good
+            lam[k[take], i[take]] = lq.ravel()
+            dz[sel] = np.matmul(lq[:, None, :], As)[:, 0]
+        z = self.zs[w] + self.sqrt_hinv * dz
         if w.size == self.K:
             r = self.grp.matvec(self.A, z) - self.lb
         else:
