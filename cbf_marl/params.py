@@ -11,6 +11,8 @@ from dataclasses import dataclass, fields, replace
 
 #: fields that may be +inf (meaning "no bound")
 _MAY_BE_INF = ("lqr_max_speed",)
+#: fields that may be None (meaning "the same as another field", see the docstring)
+_MAY_BE_NONE = ("lqr_qv",)
 
 
 @dataclass(frozen=True)
@@ -25,7 +27,12 @@ class ArenaParams:
         horizon: simulated time per trial in seconds (paper: 100).
         l0, l1: coefficients of the second-order barrier dynamics
             ``h'' + l1 h' + l0 h >= 0`` (eq. r2_barrier); need ``l1**2 >= 4 l0`` (paper: 6, 5).
-        lqr_q: LQR state weight q, Q = q I4 (paper: 0.2).
+        lqr_q: LQR state weight q, Q = q I4 (paper: 0.2); with ``lqr_qv`` set, the position
+            weight q_p of Q = diag(q_p, q_p, q_v, q_v).
+        lqr_qv: the LQR's velocity weight q_v (the *two-weight* LQR, not the paper's). None
+            (default): q_v = ``lqr_q``, i.e. Q = q I4, the paper's LQR bit for bit. Per axis
+            k_p = sqrt(q_p / r), k_v = sqrt(q_v / r + 2 sqrt(q_p / r))
+            (:func:`cbf_marl.policies.nominal.lqr_gain`).
         lqr_r: LQR input weight, R = r I2 (paper: 1).
         goal_pos_tol: converged when within this distance of the goal (paper: 0.1).
         goal_vel_tol: ... and slower than this speed (paper: 0.1).
@@ -58,10 +65,13 @@ class ArenaParams:
     wall_weight: float = 1000.0
     max_accel: float = 1e6
     lqr_max_speed: float = math.inf
+    lqr_qv: float | None = None
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if v is None and f.name in _MAY_BE_NONE:
+                continue
             if f.type in ("int",):
                 if isinstance(v, bool) or not isinstance(v, int):
                     raise ValueError(f"{f.name} must be an integer, got {v!r}")
@@ -88,6 +98,8 @@ class ArenaParams:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.lqr_qv is not None and self.lqr_qv <= 0:
+            raise ValueError(f"lqr_qv must be > 0 (or None: lqr_q), got {self.lqr_qv!r}")
         if self.n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {self.n_agents!r}")
         if self.barrier_margin < 0:
@@ -106,6 +118,11 @@ class ArenaParams:
             raise ValueError(f"dt must be <= horizon ({self.horizon}), got {self.dt!r}")
 
     # ----- derived values -------------------------------------------------------------------
+    @property
+    def lqr_q_velocity(self) -> float:
+        """q_v, the LQR's velocity weight in effect: ``lqr_qv``, or ``lqr_q`` when it is None."""
+        return self.lqr_q if self.lqr_qv is None else self.lqr_qv
+
     @property
     def r_sq(self) -> float:
         """r^2 = (2 r0)^2 + m, the squared safe distance used in the barrier h_ij (eq. h_ij)."""

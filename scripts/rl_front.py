@@ -15,6 +15,17 @@ Writes docs/results/rl_front.md and docs/results/rl_front.json (``--out``); cach
 interface with its residual switched off: ``scripts/rl_respec.py --set accel_scale=1e-9 --set
 residual_q=Q``, so u_0 = u_LQR(q) + 1e-9 pi(o), then gated), the stronger baseline for a model
 that carries a gate; writes rl_front_gated_seedS.md/.json and leaves rl_front.md alone.
+
+``--two-weight``: the front of the *two-weight* LQR instead, Q = diag(qp, qp, qv, qv)
+(``--param lqr_q=QP --param lqr_qv=QV``; gains k_p = sqrt(qp), k_v = sqrt(qv + 2 sqrt(qp))),
+over the grid ``--qp`` x ``--qv`` (default qp in 0.2, 2, 5, 20, 50, 100 and qv in 0.2, 1, 5,
+qp; ``qp`` in ``--qv`` means qv = qp, the Q = q I4 point). With ``--gated-front`` each point is
+the model's interface with residual_q = qp, residual_qv = qv and the residual off (the gated
+two-weight LQR). Writes rl_front_2w[_gated]_seedS.md/.json and, with ``--plot``, a t_mean
+against h_min figure of the grid (the Q = q I4 points joined as a curve) with the model's point.
+
+    python scripts/rl_front.py --model shipped --trials 100 --seed 12 --two-weight \
+        [--gated-front] --out docs/results --plot docs/results/figures/rl_front_2w_seed12.png
 """
 
 from __future__ import annotations
@@ -29,16 +40,25 @@ from rl_respec import respec
 
 from cbf_marl.montecarlo import TableConfig, run_tables
 from cbf_marl.params import scaled_params
+from cbf_marl.policies.rl import read_spec, resolve_model_path
 
 #: the page's hand-written notes start here; regenerating the page keeps them
 KEEP_MARKER = "<!-- hand-written below: kept when scripts/rl_front.py regenerates this page -->"
 GAINS = (0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0)
+#: the two-weight grid (``--two-weight``); ``"qp"`` in QV_GRID is qv = qp (Q = q I4)
+QP_GRID = (0.2, 2.0, 5.0, 20.0, 50.0, 100.0)
+QV_GRID: tuple[float | str, ...] = (0.2, 1.0, 5.0, "qp")
 FILTERS = ("pcca", "centralized")
 LABEL = {"pcca": "PCCA", "centralized": "Centralized"}
 
 
-def table_row(trials: int, seed: int, nominal: str, q: float, cache: Path, jobs: int) -> dict:
-    params = replace(scaled_params(5), lqr_q=q)
+def table_row(
+    trials: int, seed: int, nominal: str, q: float, cache: Path, jobs: int,
+    qv: float | None = None,
+) -> dict:
+    """The PCCA and Centralized Table I rows of ``nominal`` with ``lqr_q = q`` (and
+    ``lqr_qv = qv``: None is qv = q, the paper's Q = q I4)."""
+    params = replace(scaled_params(5), lqr_q=q, lqr_qv=qv)
     cfg = TableConfig(
         trials=trials, seed=seed, policies=FILTERS, nominal=nominal, tables=(1,), params=params
     )
@@ -68,13 +88,97 @@ def gated_front_nominals(model: str, cache: Path) -> dict[float, tuple[str, Path
     return out
 
 
-def verdict(model: dict, front: dict[float, dict], trials: int) -> dict:
+def two_weight_points(qps: tuple[float, ...], qvs: tuple[float | str, ...]) -> dict[str, tuple[
+    float, float | None
+]]:
+    """The grid's points by label ``"qp/qv"``: (qp, qv), qv None where it equals qp (Q = q I4,
+    the one-weight front's point and its cache), each point once."""
+    out: dict[str, tuple[float, float | None]] = {}
+    for qp in qps:
+        for qv in qvs:
+            v = qp if qv == "qp" else float(qv)
+            out.setdefault(f"{qp:g}/{v:g}", (qp, None if v == qp else v))
+    return out
+
+
+def gated_lqr_nominal(model: str) -> str:
+    """The gated two-weight front's nominal: ``lqr:contact_gate=EPS,k_neighbors=K`` with the
+    model's gate (:class:`cbf_marl.policies.nominal.GatedLQR`: the model's interface with the
+    residual off, i.e. what :func:`gated_front_nominals` runs, without the policy's forward
+    pass; tests/test_two_weight_lqr.py checks the two agree). The model must gate its whole
+    nominal (``residual_contact_lqr``)."""
+    spec = read_spec(resolve_model_path(model))
+    if spec.residual_contact is None or not spec.residual_contact_lqr:
+        raise SystemExit(f"--gated-front --two-weight: model {model!r} has no whole-nominal "
+                         "contact gate (residual_contact with residual_contact_lqr)")
+    return f"lqr:contact_gate={spec.residual_contact:g},k_neighbors={spec.k_neighbors}"
+
+
+def parse_grid(text: str, allow_qp: bool = False) -> tuple:
+    """A comma list of positive numbers (and ``qp`` when ``allow_qp``)."""
+    out: list[float | str] = []
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        if allow_qp and item == "qp":
+            out.append("qp")
+            continue
+        try:
+            x = float(item)
+        except ValueError:
+            raise SystemExit(f"grid value {item!r}: a positive number"
+                             + (" or qp" if allow_qp else "") + " expected") from None
+        if not x > 0:
+            raise SystemExit(f"grid value {item!r} must be > 0")
+        out.append(x)
+    if not out:
+        raise SystemExit("a grid needs at least one value")
+    return tuple(out)
+
+
+def plot_two_weight(record: dict, path: Path) -> None:
+    """t_mean against h_min per filter: every grid point (the Q = q I4 points joined), the
+    gated points if present, and the model."""
+    import matplotlib  # optional dependency (plots only)
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # after choosing the backend
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    for ax, f in zip(axes, FILTERS, strict=True):
+        front = record["front"]
+        diag = sorted((k for k in front if k.split("/")[0] == k.split("/")[1]),
+                      key=lambda k: float(k.split("/")[0]))
+        ax.plot([front[k][f]["h_min"] for k in diag], [front[k][f]["t_mean"] for k in diag],
+                "k-o", ms=4, label="Q = q I4 (one weight)")
+        others = [k for k in front if k not in diag and front[k][f]["t_mean"] is not None]
+        ax.scatter([front[k][f]["h_min"] for k in others],
+                   [front[k][f]["t_mean"] for k in others], s=18, color="C0",
+                   label="two-weight qp/qv" + (" (gated)" if record.get("gated") else ""))
+        for k in others + diag:
+            if front[k][f]["t_mean"] is not None:
+                ax.annotate(k, (front[k][f]["h_min"], front[k][f]["t_mean"]), fontsize=6,
+                            xytext=(2, 2), textcoords="offset points")
+        m = record.get("model")
+        if m is not None and m[f]["t_mean"] is not None:
+            ax.plot(m[f]["h_min"], m[f]["t_mean"], "r*", ms=12, label=f"rl:{m['spec']}")
+        ax.set_title(f"behind {LABEL[f]}, seed {record['seed']}")
+        ax.set_xlabel("h_min (worst overlap over the trials; right is safer)")
+        ax.set_ylabel("mean convergence time (s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def verdict(model: dict, front: dict, trials: int) -> dict:
     """The bar against the front: the reference is the fastest gain whose h_min is at least as
     good as the model's; when the model is safer than every gain (``safer_than_front``), the
     safest gain, which the model must then beat by 1 s as well (a strict Pareto improvement on
     the front's safe end; before this the case counted as not met, with no reference)."""
-    ok_h = [q for q in GAINS if front[q]["h_min"] >= model["h_min"]]
-    pool = ok_h or [max(GAINS, key=lambda q: front[q]["h_min"])]
+    keys = [q for q in front if front[q]["t_mean"] is not None]  # a gain or a "qp/qv" label
+    ok_h = [q for q in keys if front[q]["h_min"] >= model["h_min"]]
+    pool = ok_h or [max(keys, key=lambda q: front[q]["h_min"])]
     best = min(pool, key=lambda q: front[q]["t_mean"])
     t_best = front[best]["t_mean"]
     t = model["t_mean"]  # None: no trial converged
@@ -101,9 +205,22 @@ def main() -> int:
     ap.add_argument("--out", default="docs/results")
     ap.add_argument("--gated-front", action="store_true",
                     help="the front is LQR(q) with the model's contact gate (module docstring)")
+    ap.add_argument("--two-weight", action="store_true",
+                    help="the two-weight LQR's front over --qp x --qv (module docstring)")
+    ap.add_argument("--qp", default=",".join(f"{q:g}" for q in QP_GRID),
+                    help="--two-weight: the position weights (default %(default)s)")
+    ap.add_argument("--qv", default=",".join(f"{q:g}" if q != "qp" else q for q in QV_GRID),
+                    help="--two-weight: the velocity weights, 'qp' = qv equal to qp "
+                    "(default %(default)s)")
+    ap.add_argument("--plot", default=None, metavar="PNG",
+                    help="--two-weight: write the t_mean against h_min figure here")
     args = ap.parse_args()
     if args.gated_front and not args.model:
         raise SystemExit("--gated-front needs --model (the gate and interface come from it)")
+    if args.plot and not args.two_weight:
+        raise SystemExit("--plot needs --two-weight")
+    if args.two_weight:
+        return two_weight_main(args)
     # one cache directory per (seed, row): a table cache holds one entry per (policy, trial)
     cache = Path(args.cache) / f"seed{args.seed}"
     if args.gated_front:
@@ -179,6 +296,84 @@ def main() -> int:
         text += "\n" + old[old.index(KEEP_MARKER) :]
     page.write_text(text)
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1) + "\n")
+    print(text)
+    return 0
+
+
+def two_weight_main(args: argparse.Namespace) -> int:
+    """``--two-weight``: the (qp, qv) grid, plain or gated, and the model against it."""
+    points = two_weight_points(parse_grid(args.qp), parse_grid(args.qv, allow_qp=True))
+    cache = Path(args.cache) / f"seed{args.seed}"
+    nominal = gated_lqr_nominal(args.model) if args.gated_front else "lqr"
+    front = {}
+    for k, (qp, qv) in points.items():
+        tag = f"lqr_q{qp:g}" if qv is None else f"lqr_q{qp:g}_qv{qv:g}"
+        if args.gated_front:
+            tag = "gated_" + tag
+        front[k] = table_row(args.trials, args.seed, nominal, qp, cache / tag, args.jobs, qv)
+    record: dict = {"trials": args.trials, "seed": args.seed, "gated": bool(args.gated_front),
+                    "front": front}
+    flags = (f"--trials {args.trials} --seed {args.seed} --two-weight --qp {args.qp} "
+             f"--qv {args.qv}{' --gated-front' * args.gated_front}")
+    lines = [
+        f"<!-- generated by: python scripts/rl_front.py --model {args.model or repr('')} "
+        f"{flags} -->",
+        f"{args.trials} trials, `--seed {args.seed}`, 5 agents, 100 s. The two-weight LQR, "
+        "Q = diag(qp, qp, qv, qv), R = I (k_p = sqrt(qp), k_v = sqrt(qv + 2 sqrt(qp)))"
+        + (", **with the model's contact gate** (`--gated-front`)" if args.gated_front else "")
+        + ". Each cell t_mean (s) / h_min, and the trials converged when not all.",
+    ]
+    qvs = sorted({k.split("/")[1] for k in front}, key=float)
+    qps = sorted({k.split("/")[0] for k in front}, key=float)
+    for f in FILTERS:
+        lines += ["", f"{LABEL[f]}:", "", "| qp \\ qv | " + " | ".join(qvs) + " |",
+                  "|---|" + "---|" * len(qvs)]
+        for qp in qps:
+            cells = []
+            for qv in qvs:
+                r = front.get(f"{qp}/{qv}", {}).get(f)
+                if r is None:
+                    cells.append("")
+                    continue
+                extra = "" if r["success"] == args.trials else f" ({r['success']}/{args.trials})"
+                t = "–" if r["t_mean"] is None else f"{r['t_mean']:.2f}"
+                cells.append(f"{t} / {r['h_min']:.3f}{extra}")
+            lines.append(f"| {qp} | " + " | ".join(cells) + " |")
+    if args.model:
+        name = args.model.strip("/").replace("/", "_")
+        model = table_row(
+            args.trials, args.seed, f"rl:{args.model}", 0.2, cache / f"model_{name}", args.jobs
+        )
+        record["model"] = {"spec": args.model, **model}
+        record["verdict"] = {}
+        lines += [
+            "",
+            f"Model `rl:{args.model}` against this front:",
+            "",
+            "| filter | converged | t_mean (s) | h_min | fastest qp/qv with h_min at least as good "
+            "(else the safest) | its t_mean | margin (s) | bar met |",
+            "|---|---:|---:|---:|---:|---:|---:|---|",
+        ]
+        for f in FILTERS:
+            v = verdict(model[f], {k: front[k][f] for k in front}, args.trials)
+            record["verdict"][f] = v
+            m = model[f]
+            ref = str(v["reference_gain"]) + " (safer than every point)" * v["safer_than_front"]
+            margin = "–" if v["margin_s"] is None else f"{v['margin_s']:.2f}"
+            lines.append(
+                f"| {LABEL[f]} | {m['success']}/{args.trials} | "
+                f"{'–' if m['t_mean'] is None else format(m['t_mean'], '.2f')} | "
+                f"{m['h_min']:.3f} | {ref} | {v['reference_t_mean']:.2f} | {margin} | "
+                f"{'yes' if v['meets_bar'] else 'no'} |"
+            )
+    text = "\n".join(lines) + "\n"
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"rl_front_2w{'_gated' * args.gated_front}_seed{args.seed}"
+    (out / f"{stem}.md").write_text(text)
+    (out / f"{stem}.json").write_text(json.dumps(record, indent=1) + "\n")
+    if args.plot:
+        plot_two_weight(record, Path(args.plot))
     print(text)
     return 0
 

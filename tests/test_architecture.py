@@ -23,6 +23,7 @@ ROOT = Path(cbf_marl.__file__).resolve().parent
 HEAVY = (
     "torch", "stable_baselines3", "supersuit", "matplotlib", "ray", "dask", "rich", "tqdm.rich",
     "scipy.spatial",  # 0.3 s to import; only a finite sensing radius needs it (neighbors.py)
+    "rvo2",  # the optional orca extra: imported where ORCA runs (policies/orca.py)
 )
 
 #: (importer prefix, forbidden target prefixes)

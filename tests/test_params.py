@@ -24,9 +24,12 @@ POSITIVE = [
     "wall_weight",
     "max_accel",
     "lqr_max_speed",
+    "lqr_qv",
 ]
 #: fields whose default is inf ("no bound"): +inf is valid there
 MAY_BE_INF = ["lqr_max_speed"]
+#: fields whose default is None ("the same as another field"): None is valid there
+MAY_BE_NONE = ["lqr_qv"]
 
 
 @pytest.mark.parametrize("name", FIELDS)
@@ -35,6 +38,9 @@ def test_non_numbers_raise_naming_the_field(name, bad):
     if name in MAY_BE_INF and bad == float("inf"):
         assert getattr(ArenaParams(**{name: bad}), name) == math.inf
         bad = -math.inf
+    if name in MAY_BE_NONE and bad is None:
+        assert getattr(ArenaParams(**{name: bad}), name) is None
+        return
     with pytest.raises(ValueError, match=name):
         ArenaParams(**{name: bad})
 

@@ -47,7 +47,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--from", dest="from_dir", default="results",
                    help="table run holding the Table II margins (default results)")
     p.add_argument("--nominal", default="lqr",
-                   help="nominal controller: lqr, path (around the obstacles) or rl:PATH")
+                   help="nominal controller: lqr, path (around the obstacles), lqr:discrete, "
+                   "lqr:contact_gate=EPS, orca (the orca extra), orca:KEY=VALUE,... or rl:PATH "
+                   "(policies.nominal.make_nominal)")
     p.add_argument("--vs", default=None, metavar="NOMINAL",
                    help="a second nominal (lqr or rl:PATH) on the same trial under the same "
                    "policy, drawn in a panel to the right (e.g. --nominal rl:shipped --vs lqr)")

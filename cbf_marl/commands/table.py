@@ -56,7 +56,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "vel_noise=0.01, lowpass_tau=0.1 (VALUE: a Python literal, else a string; repeatable)",
     )
     p.add_argument("--nominal", default="lqr",
-                   help="nominal controller: lqr, path (around the obstacles) or rl:PATH")
+                   help="nominal controller: lqr, path (around the obstacles), lqr:discrete, "
+                   "lqr:contact_gate=EPS, orca (the orca extra), orca:KEY=VALUE,... or rl:PATH "
+                   "(policies.nominal.make_nominal)")
     p.add_argument(
         "--scene",
         default=None,

@@ -190,7 +190,8 @@ def run_trial(
         scenario: starts and goals; the number of agents comes from it.
         params: arena/controller parameters (default: the paper's with the scenario's arena,
             :meth:`Scenario.default_params`); ``n_agents`` is overridden by the scenario's.
-        nominal: ``"lqr"``, ``"rl:PATH"`` (a trained SB3 model) or a NominalController.
+        nominal: ``"lqr"``, ``"path"``, ``"orca"``, ``"rl:PATH"`` (a trained SB3 model) or a
+            NominalController (:func:`cbf_marl.policies.nominal.make_nominal`).
         record: keep the trajectory (p, v, u).
         max_steps: stop after this many samples (default: the horizon, ``params.max_cycles``).
         on_step: called with a :class:`StepInfo` after every filter call (diagnostics,

@@ -16,7 +16,9 @@ from numpy.typing import NDArray
 
 from cbf_marl.dynamics import continuous_matrices, discrete_matrices
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.orca import ORCAConfig, ORCANominal
 from cbf_marl.policies.rl import RLNominal
+from cbf_marl.rl.features import RLSpec, contact_gate
 
 FloatArray = NDArray[np.float64]
 
@@ -44,41 +46,51 @@ def reset_nominal(nominal: NominalController, goals: FloatArray, obstacles: Floa
     nominal.reset(goals)
 
 
-def lqr_gain(q: float = 0.2, r: float = 1.0) -> FloatArray:
-    """Continuous-time LQR gain K (shape (2, 4)) of one double-integrator agent, Q = q I4, R = r I2.
+def lqr_gain(q: float = 0.2, r: float = 1.0, qv: float | None = None) -> FloatArray:
+    """Continuous-time LQR gain K (shape (2, 4)) of one double-integrator agent, R = r I2 and
+    Q = q I4 (the paper's), or with ``qv`` the two-weight Q = diag(q, q, qv, qv).
 
-    Solved from the continuous algebraic Riccati equation. Closed form per axis:
-    K = [sqrt(q/r), sqrt(q/r + 2 sqrt(q/r))]. Cached per (q, r): the solve cost ~5-25 ms, once
-    per trial before (measured with ``cbf-marl table``: a fifth of its CPU time); a copy is
-    returned so the cache cannot be modified.
+    Solved from the continuous algebraic Riccati equation. Closed form per axis (x = (e, v),
+    A = [[0, 1], [0, 0]], B = [0, 1]^T, P = [[p1, p2], [p2, p3]]): the CARE's entries are
+    q - p2^2 / r = 0, p1 - p2 p3 / r = 0 and qv + 2 p2 - p3^2 / r = 0, so
+    K = [p2, p3] / r = [sqrt(q/r), sqrt(qv/r + 2 sqrt(q/r))] (qv = q: the paper's
+    [sqrt(q/r), sqrt(q/r + 2 sqrt(q/r))]; tests/test_two_weight_lqr.py checks both forms).
+    Cached per (q, r, qv): the solve cost ~5-25 ms, once per trial before (measured with
+    ``cbf-marl table``: a fifth of its CPU time); a copy is returned so the cache cannot be
+    modified.
     """
-    return _lqr_gain(float(q), float(r)).copy()
+    return _lqr_gain(float(q), float(r), None if qv is None else float(qv)).copy()
 
 
 @lru_cache(maxsize=32)
-def _lqr_gain(q: float, r: float) -> FloatArray:
+def _lqr_gain(q: float, r: float, qv: float | None) -> FloatArray:
     A, B = continuous_matrices()
-    Q = q * np.eye(4)
+    Q = q * np.eye(4) if qv is None else np.diag([q, q, qv, qv])
     R = r * np.eye(2)
     P = scipy.linalg.solve_continuous_are(A, B, Q, R)
     return np.linalg.solve(R, B.T @ P)
 
 
-def dlqr_gain(q: float, r: float, dt: float) -> FloatArray:
-    """Discrete-time LQR gain (shape (2, 4)) for the exact ZOH model at sample time dt (cached)."""
-    return _dlqr_gain(float(q), float(r), float(dt)).copy()
+def dlqr_gain(q: float, r: float, dt: float, qv: float | None = None) -> FloatArray:
+    """Discrete-time LQR gain (shape (2, 4)) for the exact ZOH model at sample time dt (cached);
+    ``qv`` as in :func:`lqr_gain`."""
+    return _dlqr_gain(float(q), float(r), float(dt), None if qv is None else float(qv)).copy()
 
 
 @lru_cache(maxsize=32)
-def _dlqr_gain(q: float, r: float, dt: float) -> FloatArray:
+def _dlqr_gain(q: float, r: float, dt: float, qv: float | None) -> FloatArray:
     Ad, Bd = discrete_matrices(dt)
-    Q, R = q * np.eye(4), r * np.eye(2)
+    Q = q * np.eye(4) if qv is None else np.diag([q, q, qv, qv])
+    R = r * np.eye(2)
     P = scipy.linalg.solve_discrete_are(Ad, Bd, Q, R)
     return np.linalg.solve(R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
 
 
 class LQR:
     """The paper's nominal controller: u_0i = -K (x_i - x_goal_i), K from the CARE (Sec. V).
+
+    Q = q I4 (``params.lqr_q``), or the two-weight Q = diag(q_p, q_p, q_v, q_v) when
+    ``params.lqr_qv`` = q_v is set (not the paper's; :func:`lqr_gain`).
 
     The goal state is (goal position, zero velocity). By default the continuous-time gain is
     applied at the sample rate (the paper gives Q and R, not a discrete design);
@@ -96,9 +108,11 @@ class LQR:
         self.params = params or ArenaParams()
         self.discrete = bool(discrete)
         if self.discrete:
-            self.K = dlqr_gain(self.params.lqr_q, self.params.lqr_r, self.params.dt)
+            self.K = dlqr_gain(
+                self.params.lqr_q, self.params.lqr_r, self.params.dt, self.params.lqr_qv
+            )
         else:
-            self.K = lqr_gain(self.params.lqr_q, self.params.lqr_r)
+            self.K = lqr_gain(self.params.lqr_q, self.params.lqr_r, self.params.lqr_qv)
         self._kp = self.K[:, :2]
         self._kv = self.K[:, 2:]
         # Q = q I, R = r I give K = [k_p I, k_v I]: scalar gains avoid BLAS on tiny arrays
@@ -131,20 +145,76 @@ class LQR:
         return -err @ self._kp.T - v @ self._kv.T
 
 
+class GatedLQR(LQR):
+    """The LQR through a contact gate (``nominal="lqr:contact_gate=EPS[,k_neighbors=K]"``): for
+    every agent i and each of its K nearest others j with h_ij = |p_j - p_i|^2 - (2 r0)^2 < EPS,
+    u_0i loses its component into j (:func:`cbf_marl.rl.features.contact_gate`, the whole
+    nominal projected onto {u : (p_j - p_i) . u <= 0}). It is the gated front's baseline of
+    ``scripts/rl_front.py``: a residual model's interface with its residual off
+    (``residual_contact_lqr``), without the policy's forward pass. Uses only agent i's
+    observation (the positions of its K nearest), so it is legal behind every filter.
+    """
+
+    def __init__(self, params: ArenaParams | None = None, eps: float = 0.3,
+                 k_neighbors: int = 4) -> None:
+        super().__init__(params)
+        # residual_q only marks the spec as a residual one (RLSpec needs it for the gate)
+        self.gate_spec = RLSpec(k_neighbors=k_neighbors, residual_q=1.0, residual_contact=eps,
+                                residual_contact_lqr=True)
+
+    @classmethod
+    def from_spec(cls, text: str, params: ArenaParams) -> GatedLQR:
+        """``"contact_gate=EPS[,k_neighbors=K]"`` (after ``lqr:``) -> a GatedLQR."""
+        opts: dict[str, float] = {}
+        for item in filter(None, (t.strip() for t in text.split(","))):
+            key, eq, val = item.partition("=")
+            try:
+                if not eq or key not in ("contact_gate", "k_neighbors"):
+                    raise ValueError
+                opts[key] = float(val)
+            except ValueError:
+                raise ValueError(
+                    f"nominal 'lqr:{text}': {item!r} must be contact_gate=EPS (a number >= 0) "
+                    "or k_neighbors=K (an integer >= 1)"
+                ) from None
+        if "contact_gate" not in opts:
+            raise ValueError(f"nominal 'lqr:{text}' needs contact_gate=EPS")
+        k = opts.get("k_neighbors", 4.0)
+        if k != int(k) or k < 1:
+            raise ValueError(f"nominal 'lqr:{text}': k_neighbors must be an integer >= 1")
+        return cls(params, opts["contact_gate"], int(k))
+
+    def __call__(
+        self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None
+    ) -> FloatArray:
+        return contact_gate(super().__call__(p, v, a_prev), p, self.gate_spec, self.params)
+
+
+#: the nominal spec strings :func:`make_nominal` takes (the CLI's ``--nominal`` help lists them)
+NOMINAL_SPECS = (
+    "lqr", "lqr:discrete", "lqr:contact_gate=EPS", "path", "orca", "orca:KEY=VALUE,...",
+    "rl:PATH",
+)
+
+
 def make_nominal(
     spec: str | NominalController, params: ArenaParams | None = None
 ) -> NominalController:
     """A nominal controller from a spec: ``"lqr"``, ``"lqr:discrete"``, ``"path"`` (the LQR
     along each agent's shortest path around the obstacles, :mod:`cbf_marl.policies.path`),
-    ``"rl:PATH"`` (an SB3 model zip), or an object.
+    ``"lqr:contact_gate=EPS"`` (the LQR through a contact gate, :class:`GatedLQR`), ``"orca"``
+    (RVO2's ORCA velocity tracked as an acceleration, :mod:`cbf_marl.policies.orca`; the
+    ``orca`` extra), ``"orca:max_speed=2,time_horizon=3"`` (ORCA with settings of
+    :class:`~cbf_marl.policies.orca.ORCAConfig`), ``"rl:PATH"`` (an SB3 model zip), or an object.
 
     An object is returned as is (it must have ``reset(goals)`` and ``__call__(p, v, a_prev)``).
     """
     params = params or ArenaParams()
+    known = ", ".join(repr(k) for k in NOMINAL_SPECS)
     if not isinstance(spec, str):
         if not (callable(spec) and hasattr(spec, "reset")):
             raise ValueError(
-                "nominal must be 'lqr', 'rl:PATH' or an object with reset(goals) and "
+                f"nominal must be one of {known} or an object with reset(goals) and "
                 f"__call__(p, v, a_prev); got {spec!r}"
             )
         return spec
@@ -156,12 +226,14 @@ def make_nominal(
         from cbf_marl.policies.path import PathNominal  # it subclasses LQR
 
         return PathNominal(params)
+    if spec.startswith("lqr:contact_gate="):
+        return GatedLQR.from_spec(spec[4:], params)
+    if spec == "orca" or spec.startswith("orca:"):
+        return ORCANominal(params, ORCAConfig.from_spec(spec[5:]))
     if spec.startswith("rl:"):
         path = spec[3:]
         if not path:
             raise ValueError("nominal 'rl:PATH' needs a model path after 'rl:'")
 
         return RLNominal(path, params)
-    raise ValueError(
-        f"nominal must be 'lqr', 'lqr:discrete', 'path' or 'rl:PATH', got {spec!r}"
-    )
+    raise ValueError(f"nominal must be one of {known}; got {spec!r}")

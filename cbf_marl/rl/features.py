@@ -63,6 +63,9 @@ class RLSpec:
         residual_q: None for a plain policy; else the policy is a *residual* on the LQR with
             Q = residual_q I4, R = I2: u_0i = u_LQR,i + gate_i accel_scale a_i
             (:func:`nominal_accel`).
+        residual_qv: None: Q = residual_q I4; else the two-weight base LQR
+            Q = diag(residual_q, residual_q, residual_qv, residual_qv) (the gains of
+            :func:`lqr_axis_gains`; ``ArenaParams.lqr_qv``'s LQR). Needs ``residual_q``.
         residual_gate: the residual is scaled by gate_i = min(1, |e_i|^2 / residual_gate^2),
             so it vanishes near the goal, where the parking is the LQR's (m).
         residual_contact: None (off), or the contact gate's threshold eps (m^2, in units of
@@ -93,6 +96,7 @@ class RLSpec:
     accel_scale: float = 5.0
     clip: float = 10.0
     residual_q: float | None = None
+    residual_qv: float | None = None
     residual_gate: float = 0.3
     residual_contact: float | None = None
     residual_contact_lqr: bool = False
@@ -119,11 +123,14 @@ class RLSpec:
                 raise ValueError(f"{flag} needs residual_contact (the gate's threshold)")
         if self.residual_park is not None and self.residual_q is None:
             raise ValueError("residual_park needs a residual policy (residual_q)")
+        if self.residual_qv is not None and self.residual_q is None:
+            raise ValueError("residual_qv needs a residual policy (residual_q)")
         for f in dataclasses.fields(self):
             if f.name in (
                 "k_neighbors", "residual_contact", "residual_contact_lqr", "residual_contact_off"
             ) or (
-                f.name in ("residual_q", "residual_park") and getattr(self, f.name) is None
+                f.name in ("residual_q", "residual_qv", "residual_park")
+                and getattr(self, f.name) is None
             ):
                 continue
             x = getattr(self, f.name)
@@ -241,12 +248,13 @@ def actions_to_accel(actions: NDArray[Any], spec: RLSpec) -> FloatArray:
     return spec.accel_scale * np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
 
 
-def lqr_axis_gains(q: float) -> tuple[float, float]:
-    """(k_p, k_v) of the LQR with Q = q I4, R = I2 on the double integrator, per axis: the
-    closed form of :func:`cbf_marl.policies.nominal.lqr_gain`, k_p = sqrt(q),
-    k_v = sqrt(q + 2 sqrt(q)) (imported there would be a cycle through policies.rl)."""
+def lqr_axis_gains(q: float, qv: float | None = None) -> tuple[float, float]:
+    """(k_p, k_v) of the LQR with Q = q I4 (or, with ``qv``, Q = diag(q, q, qv, qv)), R = I2 on
+    the double integrator, per axis: the closed form of
+    :func:`cbf_marl.policies.nominal.lqr_gain`, k_p = sqrt(q), k_v = sqrt(qv + 2 sqrt(q))
+    (imported there would be a cycle through policies.rl)."""
     kp = math.sqrt(q)
-    return kp, math.sqrt(q + 2.0 * kp)
+    return kp, math.sqrt((q if qv is None else qv) + 2.0 * kp)
 
 
 def nearest_others(p: FloatArray, k: int) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
@@ -354,7 +362,7 @@ def nominal_accel(
     u = actions_to_accel(actions, spec)
     if spec.residual_q is None:
         return u
-    kp, kv = lqr_axis_gains(spec.residual_q)
+    kp, kv = lqr_axis_gains(spec.residual_q, spec.residual_qv)
     e = np.asarray(goals, dtype=np.float64) - np.asarray(p, dtype=np.float64)
     gate = np.minimum(np.einsum("ij,ij->i", e, e) / spec.residual_gate**2, 1.0)[:, None]
     u_lqr = kp * e - kv * np.asarray(v, dtype=np.float64)
