@@ -3,7 +3,9 @@
 ``parallel_env(shield="pcca", **kw)`` is a :class:`~cbf_marl.rl.env.SharedPolicyEnv`
 (every agent: ``Box(-1, 1, (2,))`` actions scaled by ``accel_scale``, observations of the
 K nearest others whose size does not grow with N, the same flat infos and cost as ``arena_v0``);
-``shield="none"`` (the default) runs it unfiltered. ``env(**kw)`` is the AEC version.
+``shield="none"`` (the default) runs it unfiltered. ``env(**kw)`` is the AEC version;
+``vector_env(num_envs=B, **kw)`` holds B of them as arrays
+(:class:`cbf_marl.rl.vector.RLVectorEnv`).
 """
 
 from typing import Any
@@ -12,8 +14,9 @@ from pettingzoo import AECEnv
 from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
 from cbf_marl.rl.env import SharedPolicyEnv
+from cbf_marl.rl.vector import vector_env
 
-__all__ = ["env", "parallel_env", "raw_env"]
+__all__ = ["env", "parallel_env", "raw_env", "vector_env"]
 
 
 def parallel_env(shield: str = "none", **kwargs: Any) -> SharedPolicyEnv:

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
-from cbf_marl import arena_v0
+from cbf_marl import arena_rl_v0, arena_v0
 from cbf_marl.envs.infos import ARENA_INFO_KEYS, SHIELD_INFO_KEYS
 from cbf_marl.policies import POLICIES
+from cbf_marl.rl import features
+from cbf_marl.rl.features import RLSpec
 from cbf_marl.scenes import named_scenario
 from cbf_marl.shield import shielded_env
 
@@ -185,3 +189,95 @@ def test_same_seed_same_numbers_other_seed_other_numbers():
     a, b = run(3), run(3)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, run(4))
+
+
+# ----- arena_rl_v0.vector_env -------------------------------------------------------------------
+#: the shipped model's training interface, with a contact gate that fires often (h < 50 m^2)
+RL_SPEC = RLSpec(
+    residual_q=2.0,
+    residual_gate=0.1,
+    residual_contact=50.0,
+    residual_contact_lqr=True,
+    residual_park=1.0,
+)
+RL_REWARDS = {
+    "reward_collision": -2.0,
+    "reward_success": 10.0,
+    "reward_intervention": -0.1,
+    "reward_proximity": -0.1,
+    "reward_overlap": -20.0,
+    "reward_time": -0.05,
+}
+
+
+@pytest.mark.parametrize(
+    "shield, kw",
+    [
+        ("none", {}),
+        ("pcca", {"spec": RL_SPEC, "max_accel": 1e6, **RL_REWARDS}),
+        ("centralized", {"spec": dataclasses.replace(RL_SPEC, residual_contact_off=True)}),
+    ],
+)
+def test_rl_sub_env_b_is_arena_rl_parallel_env_bit_for_bit(shield, kw, monkeypatch):
+    calls = []
+    monkeypatch.setattr(features, "project_cone", lambda r, n: calls.append(1) or r * 0.5)
+    ve = arena_rl_v0.vector_env(B, shield=shield, max_cycles=30, **kw)
+    singles = [arena_rl_v0.parallel_env(shield=shield, max_cycles=30, **kw) for _ in range(B)]
+    assert ve.single_observation_space == singles[0].observation_space("agent_0")
+    assert ve.action_space.shape == (B, 5, 2) and ve.action_space.high.max() == 1.0
+    obs, infos = ve.reset(seed=11)
+    for b, s in enumerate(singles):
+        o, _ = s.reset(seed=11 + b)
+        assert np.array_equal(np.stack([o[a] for a in s.possible_agents]), obs[b])
+    rng = np.random.default_rng(3)
+    for _ in range(25):
+        act = rng.uniform(-1.1, 1.1, (B, 5, 2)).astype(np.float32)
+        out = ve.step(act)
+        for b, s in enumerate(singles):
+            res = s.step({a: act[b, j] for j, a in enumerate(s.possible_agents)})
+            _same_as_single(ve, s, b, *out, res)
+    assert (not kw) or calls  # the contact gate's projection ran (in both envs)
+
+
+def test_rl_vector_env_autoresets_and_rejects_bad_input():
+    ve = arena_rl_v0.vector_env(2, shield="pcca", max_cycles=3)
+    obs, _ = ve.reset(seed=0)
+    assert obs.dtype == np.float32 and obs.shape == (2, 5, ve.spec.dim)
+    for _ in range(3):
+        obs, rew, term, trunc, infos = ve.step(np.zeros((2, 5, 2)))
+    assert trunc.all() and infos["_final_obs"].all() and ve.num_steps.tolist() == [0, 0]
+    assert infos["final_obs"].shape == obs.shape and not np.array_equal(infos["final_obs"], obs)
+    with pytest.raises(ValueError, match="actions"):
+        ve.step(np.full((2, 5, 2), np.nan))
+    with pytest.raises(ValueError, match="comma list"):
+        arena_rl_v0.vector_env(2, shield="pcca,centralized")
+
+
+# ----- the SB3 face -----------------------------------------------------------------------------
+def test_sb3_vec_env_slots_final_infos_and_a_tiny_ppo_learn():
+    sb3 = pytest.importorskip("stable_baselines3")
+    from cbf_marl.rl.vec_env import ArenaVecEnv
+
+    venv = ArenaVecEnv(arena_rl_v0.vector_env(2, shield="pcca", max_cycles=4))
+    assert venv.num_envs == 10 and venv.observation_space.shape == (37,)
+    venv.seed(5)
+    obs = venv.reset()
+    single = arena_rl_v0.parallel_env(shield="pcca", max_cycles=4)
+    o, _ = single.reset(seed=6)  # arena 1 <- seed 5 + 1: slots 5..9
+    assert np.array_equal(obs[5:], np.stack([o[a] for a in single.possible_agents]))
+    for _ in range(4):
+        obs, rew, dones, infos = venv.step(np.zeros((10, 2), np.float32))
+        o, r, _, _, inf = single.step({a: np.zeros(2) for a in single.possible_agents})
+        assert rew.dtype == np.float32 and dones.shape == (10,)
+        assert np.allclose(rew[5:], [r[a] for a in single.possible_agents], rtol=1e-6)
+    assert dones.all()
+    # the final step's infos and observation survive (not the next episode's reset)
+    assert infos[7]["episode_cost"] == inf["agent_2"]["episode_cost"]
+    assert infos[7]["h_min"] == inf["agent_2"]["h_min"] and infos[7]["TimeLimit.truncated"]
+    assert np.array_equal(infos[7]["terminal_observation"], o["agent_2"])
+    assert not np.array_equal(obs[7], o["agent_2"])
+    venv.set_attr("reward_cost", -0.5)
+    assert venv.get_attr("reward_cost") == [-0.5] * 10
+    model = sb3.PPO("MlpPolicy", venv, n_steps=8, batch_size=40, n_epochs=1, seed=0, device="cpu")
+    model.learn(80)
+    assert model.num_timesteps == 80

@@ -169,6 +169,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="also save the model every N timesteps as DIR/checkpoints/model_T_steps.zip "
         "(default 0: never)",
     )
+    p.add_argument(
+        "--vec-env", choices=("auto", "arena", "supersuit"), default="auto",
+        help="arena: the array vector env (arena_rl_v0.vector_env, the same episodes, faster); "
+        "supersuit: PettingZoo envs through SuperSuit; auto (default): arena unless --shield "
+        "is a comma list",
+    )
     p.set_defaults(func=run)
 
 
@@ -250,6 +256,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every,
         contact_gate_in_training=not args.residual_contact_test_only,
         deploy=parse_spec_fields(args.deploy_spec, "--deploy-spec"),
+        vec_env=args.vec_env,
     )
     out = args.out or f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
     res = train(config, out, progress=not args.no_progress)

@@ -340,8 +340,12 @@ class ArenaVectorEnv:
         """Step every sub-env (class docstring); finished sub-envs autoreset (SAME_STEP)."""
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        B, n = self.num_envs, self.n
-        u = check_actions(actions, (B, n, 2))
+        u = check_actions(actions, (self.num_envs, self.n, 2))
+        return self._finish(*self._advance(u))
+
+    def _advance(self, u: FloatArray) -> tuple[FloatArray, BoolArray, BoolArray]:
+        """Filter (with a shield), clip and apply the validated accelerations u (B, N, 2);
+        returns (rewards, terminated (B,), truncated (B,)), before any autoreset."""
         if self.shield is not None:
             res = self.shield(self.p, self.v, self.a_prev, self.num_steps, u, self.obstacles)
             self.filter_result, self.u_nominal = res, u
@@ -352,7 +356,13 @@ class ArenaVectorEnv:
         if over.any():
             self.accel_clipped = self.accel_clipped + np.count_nonzero(over, axis=-1)
             u = np.clip(u, -m, m)  # the identity on the components inside the box
-        rewards, terminated, truncated = self._apply(u)
+        return self._apply(u)
+
+    def _finish(
+        self, rewards: FloatArray, terminated: BoolArray, truncated: BoolArray
+    ) -> tuple[NDArray[np.float32], FloatArray, BoolArray, BoolArray, dict[str, Any]]:
+        """Observations and infos, then the autoreset of the finished sub-envs (SAME_STEP)."""
+        n = self.n
         obs = self._observations()
         infos = self._infos()
         done = terminated | truncated

@@ -78,6 +78,42 @@ DEFAULT_MAX_CYCLES = 400
 INTERVENTION_SCALE = 5.0
 
 
+#: the shared-policy task's reward weights (module docstring), attributes of SharedPolicyEnv
+TASK_REWARDS = (
+    "reward_success",
+    "reward_intervention",
+    "reward_proximity",
+    "reward_overlap",
+    "reward_cost",
+    "reward_time",
+)
+
+
+def task_rewards(
+    w: Any,
+    a_prev: NDArray[np.float64],
+    u_nom: NDArray[np.float64],
+    h_agents: NDArray[np.float64],
+    min_distance: NDArray[np.float64],
+    cost: NDArray[np.float64],
+    terminated: NDArray[np.bool_],
+) -> NDArray[np.float64] | None:
+    """The shared-policy task's terms added to the arena's rewards (module docstring), or None
+    when every weight is 0: arrays (..., N) (or (..., N, 2)) after the step, ``terminated``
+    (...,) the team's end; ``w`` has the weights (a SharedPolicyEnv, or the vector env). One
+    function for the single env and the vector env (leading batch axes, the same floats)."""
+    if not any(getattr(w, name) for name in TASK_REWARDS):
+        return None
+    du = (a_prev - u_nom) / INTERVENTION_SCALE  # a_prev: what was applied
+    extra = w.reward_intervention * np.einsum("...j,...j->...", du, du)
+    extra = extra + w.reward_overlap * np.maximum(-h_agents, 0.0)
+    extra = extra + w.reward_cost * cost + w.reward_time
+    if w.reward_proximity and a_prev.shape[-2] > 1:
+        gap = min_distance - 2.0 * w.params.agent_radius
+        extra = extra + w.reward_proximity * np.clip(1.0 - gap / w.proximity_margin, 0.0, 1.0)
+    return np.where(terminated[..., None], extra + w.reward_success, extra)
+
+
 class SharedPolicyEnv(ParallelEnv):
     """The shielded arena with the shared policy's observations and actions (module docstring).
 
@@ -228,25 +264,10 @@ class SharedPolicyEnv(ParallelEnv):
         _, rew, term, trunc, infos = self.shield.step(dict(zip(names, u_nom, strict=True)))
         self.agents = list(a.agents)
         cost = np.array([infos[name]["cost"] for name in names], dtype=np.float64)
-        if (
-            self.reward_success
-            or self.reward_intervention
-            or self.reward_proximity
-            or self.reward_overlap
-            or self.reward_cost
-            or self.reward_time
-        ):
-            du = (a.a_prev - u_nom) / INTERVENTION_SCALE  # a_prev: what was applied
-            extra = self.reward_intervention * np.einsum("ij,ij->i", du, du)
-            extra = extra + self.reward_overlap * np.maximum(-a.h_agents, 0.0)
-            extra = extra + self.reward_cost * cost + self.reward_time
-            if self.reward_proximity and a.n > 1:
-                gap = a.min_distance - 2.0 * a.params.agent_radius
-                extra = extra + self.reward_proximity * np.clip(
-                    1.0 - gap / self.proximity_margin, 0.0, 1.0
-                )
-            if term[names[0]]:
-                extra = extra + self.reward_success
+        extra = task_rewards(
+            self, a.a_prev, u_nom, a.h_agents, a.min_distance, cost, np.asarray(term[names[0]])
+        )
+        if extra is not None:
             rew = {name: rew[name] + float(extra[i]) for i, name in enumerate(names)}
         return self._obs_dict(), rew, term, trunc, infos
 

@@ -191,7 +191,8 @@ def rl_features(
     params: ArenaParams,
     spec: RLSpec | None = None,
 ) -> NDArray[np.float32]:
-    """Every agent's observation for the shared policy (module docstring), shape (N, spec.dim).
+    """Every agent's observation for the shared policy (module docstring), shape (N, spec.dim)
+    (leading batch axes broadcast: (B, N, 2) arrays give (B, N, spec.dim), the same floats).
 
     Args:
         p, v: positions and velocities, shape (N, 2).
@@ -203,13 +204,13 @@ def rl_features(
     spec = spec or RLSpec()
     p = np.asarray(p, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
-    n = p.shape[0]
+    lead, n = p.shape[:-2], p.shape[-2]
     K = spec.k_neighbors
     ips, ivs = 1.0 / spec.pos_scale, 1.0 / spec.vel_scale
     e = np.asarray(goals, dtype=np.float64) - p
-    e_norm = np.sqrt(np.einsum("ij,ij->i", e, e))[:, None]
-    v_norm = np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
-    p_norm = np.sqrt(np.einsum("ij,ij->i", p, p))[:, None]
+    e_norm = np.sqrt(np.einsum("...j,...j->...", e, e))[..., None]
+    v_norm = np.sqrt(np.einsum("...j,...j->...", v, v))[..., None]
+    p_norm = np.sqrt(np.einsum("...j,...j->...", p, p))[..., None]
     parts = [
         e * ips,
         e / (spec.fine_pos + e_norm),
@@ -224,21 +225,22 @@ def rl_features(
     if m > 0:
         order, off, dist = nearest_others(p, K)  # nearest first
         # per pair (present, p_j - p_i, v_j - v_i, gap), gathered in distance order
+        v_order = np.take_along_axis(v[..., None, :, :], order[..., None], axis=-2)
         pair = np.concatenate(
             [
-                np.ones((n, m, 1)),
+                np.ones((*lead, n, m, 1)),
                 off * ips,
-                (v[order] - v[:, None, :]) * ivs,
-                ((dist - contact) * ips)[:, :, None],
+                (v_order - v[..., :, None, :]) * ivs,
+                ((dist - contact) * ips)[..., None],
             ],
-            axis=2,
+            axis=-1,
         )
-        parts.append(pair.reshape(n, m * NEIGHBOR_DIM))
+        parts.append(pair.reshape(*lead, n, m * NEIGHBOR_DIM))
     if K > m:  # padding: an absent agent, as far as two agents can be inside the arena
         pad = np.zeros((K - m, NEIGHBOR_DIM))
         pad[:, 5] = (2.0 * params.arena_radius - contact) * ips
-        parts.append(np.broadcast_to(pad.reshape(1, -1), (n, (K - m) * NEIGHBOR_DIM)))
-    out = np.concatenate(parts, axis=1)
+        parts.append(np.broadcast_to(pad.reshape(-1), (*lead, n, (K - m) * NEIGHBOR_DIM)))
+    out = np.concatenate(parts, axis=-1)
     np.clip(out, -spec.clip, spec.clip, out=out)
     return out.astype(np.float32)
 
@@ -259,15 +261,16 @@ def lqr_axis_gains(q: float, qv: float | None = None) -> tuple[float, float]:
 
 def nearest_others(p: FloatArray, k: int) -> tuple[NDArray[np.intp], FloatArray, FloatArray]:
     """The ``m = min(k, N - 1)`` nearest others of every agent, nearest first (the order of
-    :func:`rl_features`): indices (N, m), offsets p_j - p_i (N, m, 2), distances (N, m)."""
-    n = p.shape[0]
+    :func:`rl_features`): indices (N, m), offsets p_j - p_i (N, m, 2), distances (N, m)
+    (leading batch axes broadcast)."""
+    n = p.shape[-2]
     m = min(k, n - 1)
-    D = p[None, :, :] - p[:, None, :]  # D[i, j] = p_j - p_i
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", D, D))
+    D = p[..., None, :, :] - p[..., :, None, :]  # D[i, j] = p_j - p_i
+    dist = np.sqrt(np.einsum("...ijk,...ijk->...ij", D, D))
     ranked = dist + np.diag(np.full(n, np.inf))  # never oneself
-    order = np.argsort(ranked, axis=1, kind="stable")[:, :m]
-    rows = np.arange(n)[:, None]
-    return order, D[rows, order], dist[rows, order]
+    order = np.argsort(ranked, axis=-1, kind="stable")[..., :m]
+    off = np.take_along_axis(D, order[..., None], axis=-2)
+    return order, off, np.take_along_axis(dist, order, axis=-1)
 
 
 def project_cone(r: FloatArray, normals: FloatArray) -> FloatArray:
@@ -311,11 +314,12 @@ def contact_gate(
     ``r - max(0, n . r) n`` with n the unit vector from i to j. ``touching``: this step's
     ``_touching(p, spec, params)`` when the caller has it already."""
     out = np.array(residual, dtype=np.float64)
-    if spec.residual_contact is None or p.shape[0] < 2:
+    if spec.residual_contact is None or p.shape[-2] < 2:
         return out
     off, dist, contact = touching or _touching(p, spec, params)
-    for i in np.flatnonzero(contact.any(axis=1)):
-        normals = off[i, contact[i]] / dist[i, contact[i]][:, None]
+    for idx in np.argwhere(contact.any(axis=-1)):  # agent (..., i) of a leading batch axis
+        i = tuple(idx)
+        normals = off[i][contact[i]] / dist[i][contact[i]][:, None]
         out[i] = project_cone(out[i], normals)
     return out
 
@@ -326,12 +330,12 @@ def park_gate(residual: FloatArray, e: FloatArray, v: FloatArray, spec: RLSpec) 
     min(0, residual_i . e_i / |e_i|), is scaled by w_i = min(1, |v_i| / residual_park_speed),
     i.e. removed in the fraction 1 - w_i; braking at speed stays possible, holding off the goal
     at rest does not. Returns a new array, or ``residual`` itself when no agent is near."""
-    dist = np.sqrt(np.einsum("ij,ij->i", e, e))
+    dist = np.sqrt(np.einsum("...j,...j->...", e, e))
     near = (dist > 0.0) & (dist < spec.residual_park)
     if not near.any():
         return residual
     out = residual.copy()
-    ehat = e[near] / dist[near, None]
+    ehat = e[near] / dist[near][:, None]
     away = np.minimum(np.einsum("ij,ij->i", out[near], ehat), 0.0)
     speed = np.sqrt(np.einsum("ij,ij->i", v[near], v[near]))
     cut = 1.0 - np.minimum(speed / spec.residual_park_speed, 1.0)
@@ -348,7 +352,8 @@ def nominal_accel(
     params: ArenaParams | None = None,
 ) -> FloatArray:
     """The nominal accelerations u_0 (N, 2) of normalized actions (N, 2): the one place that
-    turns the policy's output into u_0, for the training env and :class:`RLNominal` alike.
+    turns the policy's output into u_0, for the training env, the vector env (arrays
+    (B, N, 2), the same floats) and :class:`RLNominal` alike.
 
     Plain: ``accel_scale * clip(a_i, -1, 1)``. Residual (``spec.residual_q``): the LQR's
     ``k_p e_i - k_v v_i`` (e_i = g_i - p_i) plus ``gate_i * accel_scale * clip(a_i, -1, 1)``
@@ -364,7 +369,7 @@ def nominal_accel(
         return u
     kp, kv = lqr_axis_gains(spec.residual_q, spec.residual_qv)
     e = np.asarray(goals, dtype=np.float64) - np.asarray(p, dtype=np.float64)
-    gate = np.minimum(np.einsum("ij,ij->i", e, e) / spec.residual_gate**2, 1.0)[:, None]
+    gate = np.minimum(np.einsum("...j,...j->...", e, e) / spec.residual_gate**2, 1.0)[..., None]
     u_lqr = kp * e - kv * np.asarray(v, dtype=np.float64)
     residual = gate * u
     if spec.residual_park is not None:
@@ -373,9 +378,9 @@ def nominal_accel(
         return u_lqr + residual
     p = np.asarray(p, dtype=np.float64)
     params = params or ArenaParams()
-    near = _touching(p, spec, params) if p.shape[0] > 1 else None  # once per call
+    near = _touching(p, spec, params) if p.shape[-2] > 1 else None  # once per call
     if spec.residual_contact_off and near is not None:  # in contact: the LQR's nominal alone
-        residual = np.where(np.any(near[2], axis=1)[:, None], 0.0, residual)
+        residual = np.where(np.any(near[2], axis=-1)[..., None], 0.0, residual)
     if spec.residual_contact_lqr:  # the whole nominal may not push into a contact
         return contact_gate(u_lqr + residual, p, spec, params, near)
     return u_lqr + contact_gate(residual, p, spec, params, near)

@@ -2,12 +2,15 @@
 
 One policy drives every agent (parameter sharing). The pipeline::
 
-    SharedPolicyEnv (features, normalized actions, SafetyShield -> ArenaEnv)
-      -> supersuit.pettingzoo_env_to_vec_env_v1   (one vector slot per agent)
-      -> supersuit.concat_vec_envs_v1(n_envs)     (n_envs arenas side by side)
-      -> SuperSuitVecEnv                          (SB3 VecEnv; seeds, TimeLimit.truncated)
+    arena_rl_v0.vector_env(n_envs)                (n_envs arenas as arrays, the shield batched)
+      -> ArenaVecEnv                              (SB3 VecEnv, one slot per agent; seeds,
+                                                   final infos, TimeLimit.truncated)
       -> VecMonitor                               (episode returns)
       -> PPO("MlpPolicy")
+
+(``--vec-env supersuit``, and a comma list of shields: SharedPolicyEnv ->
+``supersuit.pettingzoo_env_to_vec_env_v1`` -> ``concat_vec_envs_v1(n_envs)`` ->
+:class:`SuperSuitVecEnv` instead of the first two lines; the same episodes.)
 
 Timesteps are SB3's: one per agent per arena step (``--timesteps 1e6`` with 5 agents is 2e5
 arena steps). Episodes are ``max_cycles`` = 400 steps (20 s) long unless every agent converges
@@ -61,9 +64,13 @@ from cbf_marl.rl.env import DEFAULT_MAX_CYCLES, SharedPolicyEnv
 from cbf_marl.rl.evaluation import evaluate
 from cbf_marl.rl.features import RLSpec
 from cbf_marl.rl.safe import LagrangeMultiplier
-from cbf_marl.rl.vec_env import SuperSuitVecEnv
+from cbf_marl.rl.vec_env import ArenaVecEnv, SuperSuitVecEnv
+from cbf_marl.rl.vector import vector_env as rl_vector_env
 
 logger = logging.getLogger(__name__)
+
+#: how the arenas of a training run are simulated (TrainConfig.vec_env)
+VEC_ENVS = ("auto", "arena", "supersuit")
 
 #: the shields one can train under: no filter, or any policy of the registry
 SHIELDS: tuple[str, ...] = (*EXTRA_FILTERS, *POLICIES)
@@ -123,6 +130,12 @@ class TrainConfig:
             network is trained with ``spec`` and deployed (model.zip, its checkpoints and the
             final evaluation) with :attr:`deployed_spec`, e.g. a stiffer base LQR at test time.
             ``k_neighbors`` (the network's input size) cannot change.
+        vec_env: how the ``n_envs`` arenas are simulated (``--vec-env``): ``"arena"``, the
+            array vector env (:class:`~cbf_marl.rl.vec_env.ArenaVecEnv` over
+            ``arena_rl_v0.vector_env``; the same episodes as SuperSuit's, faster);
+            ``"supersuit"``, PettingZoo envs through SuperSuit
+            (:class:`~cbf_marl.rl.vec_env.SuperSuitVecEnv`); ``"auto"``: arena, unless the
+            shield is a comma list (cycled over episodes, which only SuperSuit's path does).
     """
 
     algo: str = "ppo"
@@ -146,6 +159,7 @@ class TrainConfig:
     checkpoint_every: int = 0
     contact_gate_in_training: bool = True
     deploy: dict[str, Any] = field(default_factory=dict)
+    vec_env: str = "auto"
 
     @property
     def deployed_spec(self) -> RLSpec:
@@ -170,6 +184,10 @@ class TrainConfig:
             raise ValueError("deploy cannot change k_neighbors (the network's input size)")
         if (self.spec.residual_q is None) != (self.deployed_spec.residual_q is None):
             raise ValueError("deploy cannot turn a plain policy into a residual one or back")
+        if self.vec_env not in VEC_ENVS:
+            raise ValueError(f"vec_env must be one of {', '.join(VEC_ENVS)}, got {self.vec_env!r}")
+        if self.vec_env == "arena" and "," in self.shield:
+            raise ValueError("vec_env 'arena' takes one shield; a comma list needs 'supersuit'")
         ce = self.checkpoint_every
         if isinstance(ce, bool) or not isinstance(ce, int) or ce < 0:
             raise ValueError(f"checkpoint_every must be an integer >= 0, got {ce!r}")
@@ -194,6 +212,13 @@ class TrainConfig:
             LagrangeMultiplier(self.cost_limit, self.lagrange_lr)  # checks both
         elif self.cost_limit is not None:
             raise ValueError("cost_limit is only used with lagrangian")
+
+    @property
+    def vec_env_used(self) -> str:
+        """``vec_env`` with ``"auto"`` resolved (``"arena"`` or ``"supersuit"``)."""
+        if self.vec_env != "auto":
+            return self.vec_env
+        return "supersuit" if "," in self.shield else "arena"
 
     @property
     def algo_hyperparameters(self) -> dict[str, Any]:
@@ -230,6 +255,8 @@ class TrainConfig:
             parts.append(f"--eval-shield {','.join(self.eval_shields)}")
         if self.checkpoint_every:
             parts.append(f"--checkpoint-every {self.checkpoint_every}")
+        if self.vec_env != default.vec_env:
+            parts.append(f"--vec-env {self.vec_env}")
         sp = self.spec
         if sp.residual_q is not None:
             parts.append(f"--residual --residual-q {sp.residual_q:g}")
@@ -276,30 +303,43 @@ class TrainConfig:
 
 def make_env(config: TrainConfig, params: ArenaParams | None = None) -> SharedPolicyEnv:
     """One training arena of ``config`` (PettingZoo ParallelEnv)."""
+    return SharedPolicyEnv(
+        **env_kwargs(config, params),
+        reset_infos=False,  # SuperSuit merges reset infos into the final step's (see env)
+    )
+
+
+def env_kwargs(config: TrainConfig, params: ArenaParams | None = None) -> dict[str, Any]:
+    """The keyword arguments of a training arena of ``config`` (SharedPolicyEnv's; the vector
+    env's too)."""
     weights: dict[str, Any] = config.reward_weights
     spec = config.spec
     if not config.contact_gate_in_training:  # the gate is the deployed model's only
         spec = dataclasses.replace(
             spec, residual_contact=None, residual_contact_lqr=False, residual_contact_off=False
         )
-    return SharedPolicyEnv(
-        shield=config.shield,
-        spec=spec,
-        params=params,
-        n_agents=config.n_agents,
-        max_cycles=config.max_cycles,
-        reward_cost=-config.cost_penalty,
-        max_accel=config.max_accel,
-        reset_infos=False,  # SuperSuit merges reset infos into the final step's (see env)
+    return {
+        "shield": config.shield,
+        "spec": spec,
+        "params": params,
+        "n_agents": config.n_agents,
+        "max_cycles": config.max_cycles,
+        "reward_cost": -config.cost_penalty,
+        "max_accel": config.max_accel,
         **weights,
-    )
+    }
 
 
 def make_vec_env(config: TrainConfig, monitor: bool = True) -> VecEnv:
-    """``config.n_envs`` arenas as one SB3 VecEnv with ``n_envs * n_agents`` slots."""
-    vec = supersuit.pettingzoo_env_to_vec_env_v1(make_env(config))
-    vec = supersuit.concat_vec_envs_v1(vec, config.n_envs, num_cpus=0, base_class="gymnasium")
-    venv: VecEnv = SuperSuitVecEnv(vec, config.n_agents)
+    """``config.n_envs`` arenas as one SB3 VecEnv with ``n_envs * n_agents`` slots
+    (``config.vec_env_used``: the array vector env or SuperSuit's)."""
+    venv: VecEnv
+    if config.vec_env_used == "arena":
+        venv = ArenaVecEnv(rl_vector_env(config.n_envs, **env_kwargs(config)))
+    else:
+        vec = supersuit.pettingzoo_env_to_vec_env_v1(make_env(config))
+        vec = supersuit.concat_vec_envs_v1(vec, config.n_envs, num_cpus=0, base_class="gymnasium")
+        venv = SuperSuitVecEnv(vec, config.n_agents)
     return VecMonitor(venv) if monitor else venv
 
 

@@ -1,0 +1,234 @@
+"""Agent-steps per second of the vectorised arena, side by side with VMAS and MPE2, in one run.
+
+Usage (from the repository root)::
+
+    python benchmarks/vector_env.py                 # B = 1024 arenas of N = 5, one process
+    python benchmarks/vector_env.py --workers 2     # also two processes at once, the ratio
+
+Every row steps random actions drawn uniformly in the action box (drawn before the clock
+starts) for ``--steps`` vector steps after ``--warmup`` untimed ones, one process, one thread
+(``OMP_NUM_THREADS=1``, threadpoolctl's BLAS limit, ``torch.set_num_threads(1)``), and prints
+agent-steps/s (``steps * B * N / seconds``; autoresets included where an episode ends):
+
+* ``arena_v0.vector_env(B)``: plain, and behind the PCCA, Centralized and DF shields;
+* ``arena_rl_v0.vector_env(B, shield="pcca")``: the RL face (features, normalised actions);
+* VMAS ``navigation`` (CPU, ``num_envs = B``, ``n_agents = N``, continuous actions), if
+  ``vmas`` is installed (``pip install -e ".[bench]"``), else the row says "not installed";
+* MPE2 ``simple_spread_v3`` (one PettingZoo ParallelEnv, N agents), if ``mpe2`` is installed.
+
+``--workers 2`` runs the arena rows again in two processes at once (each its own B arenas,
+started together at a barrier) and reports their summed agent-steps/s and the ratio to one
+process of the same run. The measured table is in docs/env.md ("Vectorised env").
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # before numpy / torch load their thread pools
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import multiprocessing as mp  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from threadpoolctl import threadpool_limits  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from cbf_marl import arena_rl_v0, arena_v0  # noqa: E402
+
+#: the arena rows: label -> (factory of the vector env, action bound)
+ARENA_ROWS: dict[str, tuple[str, str | None]] = {
+    "arena_v0 plain": ("arena", None),
+    "arena_v0 + PCCA shield": ("arena", "pcca"),
+    "arena_v0 + Centralized shield": ("arena", "centralized"),
+    "arena_v0 + DF shield": ("arena", "df"),
+    "arena_rl_v0 + PCCA shield": ("rl", "pcca"),
+}
+
+
+def _arena_runner(kind: str, shield: str | None, B: int, n: int, steps: int, seed: int):  # noqa: ANN202
+    if kind == "arena":
+        ve = arena_v0.vector_env(B, shield=shield, n_agents=n)
+    else:
+        ve = arena_rl_v0.vector_env(B, shield=shield or "none", n_agents=n)
+    ve.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    lo, hi = ve.single_action_space.low, ve.single_action_space.high
+    acts = rng.uniform(lo, hi, (steps, B, n, 2)).astype(np.float32)
+
+    def run(k: int) -> None:
+        ve.step(acts[k])
+
+    return run
+
+
+def _vmas_runner(B: int, n: int, steps: int, seed: int) -> Callable[[int], None] | str:
+    try:
+        import torch
+        import vmas
+    except ImportError:
+        return "not installed"
+    torch.set_num_threads(1)
+    env = vmas.make_env(
+        "navigation", num_envs=B, device="cpu", continuous_actions=True, n_agents=n, seed=seed
+    )
+    env.reset()
+    g = torch.Generator().manual_seed(seed)
+    u = [float(a.u_range) for a in env.agents]
+    acts = [
+        [(torch.rand(B, 2, generator=g) * 2.0 - 1.0) * u[i] for i in range(n)] for _ in range(steps)
+    ]
+
+    def run(k: int) -> None:
+        _, _, dones, _ = env.step(acts[k])
+        if dones.any():  # reset the finished sub-envs, as the arena's autoreset does
+            for i in torch.nonzero(dones).flatten().tolist():
+                env.reset_at(i)
+
+    return run
+
+
+def _mpe2_runner(n: int, steps: int, seed: int) -> Callable[[int], None] | str:
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError:
+        return "not installed"
+    env = simple_spread_v3.parallel_env(N=n, continuous_actions=True, max_cycles=10**9)
+    env.reset(seed=seed)
+    space = env.action_space(env.possible_agents[0])
+    rng = np.random.default_rng(seed)
+    acts = rng.uniform(space.low, space.high, (steps, n, space.shape[0])).astype(np.float32)
+    names = list(env.possible_agents)
+
+    def run(k: int) -> None:
+        env.step(dict(zip(names, acts[k], strict=True)))
+
+    return run
+
+
+def _time(run: Callable[[int], None], warmup: int, steps: int) -> float:
+    for k in range(warmup):
+        run(k)
+    t0 = time.perf_counter()
+    for k in range(warmup, warmup + steps):
+        run(k)
+    return time.perf_counter() - t0
+
+
+def _worker(args: tuple) -> float:  # noqa: ANN001
+    kind, shield, B, n, warmup, steps, seed, barrier = args
+    with threadpool_limits(1):
+        run = _arena_runner(kind, shield, B, n, warmup + steps, seed)
+        for k in range(warmup):
+            run(k)
+        barrier.wait()
+        t0 = time.perf_counter()
+        for k in range(warmup, warmup + steps):
+            run(k)
+        return time.perf_counter() - t0
+
+
+def _parallel(kind: str, shield: str | None, a: argparse.Namespace) -> float:
+    """Summed agent-steps/s of ``a.workers`` processes stepping their own B arenas at once."""
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as mgr:
+        barrier = mgr.Barrier(a.workers)
+        jobs = [
+            (kind, shield, a.num_envs, a.n_agents, a.warmup, a.steps, a.seed + w, barrier)
+            for w in range(a.workers)
+        ]
+        with ctx.Pool(a.workers) as pool:
+            secs = pool.map(_worker, jobs)
+    return sum(a.steps * a.num_envs * a.n_agents / s for s in secs)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--num-envs", type=int, default=1024, help="B, arenas per vector env")
+    p.add_argument("--n-agents", type=int, default=5, help="N, agents per arena")
+    p.add_argument("--steps", type=int, default=50, help="timed vector steps per row")
+    p.add_argument("--warmup", type=int, default=5, help="untimed vector steps first")
+    p.add_argument("--mpe2-steps", type=int, default=2000, help="timed steps of MPE2's one env")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="also run the arena rows in this many processes at once (default 1: no)",
+    )
+    p.add_argument(
+        "--rows",
+        default="all",
+        help="comma list of arena row labels' shields (plain,pcca,centralized,df,rl) or all",
+    )
+    a = p.parse_args(argv)
+    B, n, T, W = a.num_envs, a.n_agents, a.steps, a.warmup
+    want = None if a.rows == "all" else {s.strip() for s in a.rows.split(",")}
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is in the rl extra
+        pass
+    results: list[tuple[str, str, float | None, str]] = []
+    with threadpool_limits(1):
+        for label, (kind, shield) in ARENA_ROWS.items():
+            key = "rl" if kind == "rl" else (shield or "plain")
+            if want is not None and key not in want:
+                continue
+            run = _arena_runner(kind, shield, B, n, W + T, a.seed)
+            rate = T * B * n / _time(run, W, T)
+            results.append((label, f"B = {B}", rate, ""))
+            print(f"{label}: {rate:,.0f} agent-steps/s", file=sys.stderr)
+        vm = _vmas_runner(B, n, W + T, a.seed)
+        if isinstance(vm, str):
+            results.append(("VMAS navigation (CPU)", f"num_envs = {B}", None, vm))
+        else:
+            results.append(
+                ("VMAS navigation (CPU)", f"num_envs = {B}", T * B * n / _time(vm, W, T), "")
+            )
+        mp2 = _mpe2_runner(n, W + a.mpe2_steps, a.seed)
+        if isinstance(mp2, str):
+            results.append(("MPE2 simple_spread_v3", "1 env", None, mp2))
+        else:
+            results.append(
+                (
+                    "MPE2 simple_spread_v3",
+                    "1 env",
+                    a.mpe2_steps * n / _time(mp2, W, a.mpe2_steps),
+                    "",
+                )
+            )
+    vmas_rate = next((r for lbl, _, r, _ in results if lbl.startswith("VMAS")), None)
+    load = os.getloadavg()
+    print(
+        f"N = {n} agents, random actions in the box, one process, one thread; "
+        f"{T} timed steps after {W}; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}\n"
+    )
+    print("| env | batch | agent-steps/s | / VMAS |")
+    print("|---|---|---|---|")
+    for label, batch, rate, note in results:
+        cell = note if rate is None else f"{rate:,.0f}"
+        ratio = "" if rate is None or not vmas_rate else f"{rate / vmas_rate:.2f}x"
+        print(f"| {label} | {batch} | {cell} | {ratio} |")
+    if a.workers > 1:
+        print(f"\n{a.workers} processes at once, each B = {B} (summed agent-steps/s):\n")
+        print(f"| env | 1 process | {a.workers} processes | ratio |")
+        print("|---|---|---|---|")
+        for label, (kind, shield) in ARENA_ROWS.items():
+            one = next((r for lbl, _, r, _ in results if lbl == label), None)
+            if one is None:
+                continue
+            many = _parallel(kind, shield, a)
+            print(f"| {label} | {one:,.0f} | {many:,.0f} | {many / one:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,95 @@
+"""The RL-ready arena vectorised: ``cbf_marl.arena_rl_v0.vector_env(num_envs=B, ...)``.
+
+:class:`RLVectorEnv` is :class:`cbf_marl.envs.vector.ArenaVectorEnv` with the shared policy's
+interface of :class:`cbf_marl.rl.env.SharedPolicyEnv`: observations
+:func:`~cbf_marl.rl.features.rl_features` (B, N, 13 + 6 K), normalised actions in [-1, 1]
+turned into nominal accelerations by :func:`~cbf_marl.rl.features.nominal_accel`, the shield
+(always one, ``"none"`` a passthrough, as in SharedPolicyEnv) and the task's reward terms
+(:func:`~cbf_marl.rl.env.task_rewards`). Every one of these is the single env's own array
+function, broadcast over the batch axis, so sub-env b after ``reset(seed=s)`` equals
+``arena_rl_v0.parallel_env(**kwargs)`` reset with ``s + b`` bit for bit until its first
+autoreset (``tests/test_vector_env.py``). Autoreset, infos and errors: ArenaVectorEnv's
+(``AutoresetMode.SAME_STEP``, ``final_obs`` / ``final_info``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from cbf_marl.envs.vector import ArenaVectorEnv, BoolArray, FloatArray, check_actions
+from cbf_marl.rl.env import TASK_REWARDS, SharedPolicyEnv, task_rewards
+from cbf_marl.rl.features import nominal_accel, rl_features
+
+__all__ = ["RLVectorEnv", "vector_env"]
+
+
+class RLVectorEnv(ArenaVectorEnv):
+    """B shared-policy arenas (module docstring); arguments of :class:`SharedPolicyEnv`.
+
+    ``single_observation_space`` is ``Box(-clip, clip, (13 + 6 K,))``, ``single_action_space``
+    ``Box(-1, 1, (2,))`` (float32); ``observation_space`` / ``action_space`` add (B, N) in front.
+    One shield key per vector env (no comma list of shields cycling over episodes).
+    """
+
+    metadata = {**ArenaVectorEnv.metadata, "name": "arena_rl_v0"}
+
+    def __init__(self, num_envs: int = 1, shield: str = "none", **kwargs: Any) -> None:
+        if not isinstance(shield, str) or "," in shield:
+            raise ValueError(
+                f"shield must be one policy key for the vector env (no comma list), got {shield!r}"
+            )
+        if kwargs.get("render_mode") is not None:
+            raise ValueError("render_mode is not supported by the vector env (use parallel_env)")
+        template = SharedPolicyEnv(shield=shield, **kwargs)  # validates; the task's weights
+        a = template.arena
+        self.spec = template.spec
+        for name in (*TASK_REWARDS, "proximity_margin"):
+            setattr(self, name, getattr(template, name))
+        super().__init__(
+            num_envs,
+            shield,
+            kwargs.get("policy_options"),
+            params=a.params,
+            max_cycles=a.max_cycles,
+            scenario=a.fixed_scenario,
+            max_accel=a.max_accel,
+            **dataclasses.asdict(a.reward_weights),
+        )
+        B, n = self.num_envs, self.n
+        self.single_observation_space = template.observation_space(template.possible_agents[0])
+        self.single_action_space = template.action_space(template.possible_agents[0])
+        c = np.float32(self.spec.clip)
+        self.obs_dim = self.spec.dim
+        self.observation_space = spaces.Box(-c, c, (B, n, self.obs_dim), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (B, n, 2), np.float32)
+
+    def _observations(self) -> NDArray[np.float32]:
+        return rl_features(self.p, self.v, self.goals, self.a_prev, self.params, self.spec)
+
+    def step(
+        self, actions: Any
+    ) -> tuple[NDArray[np.float32], FloatArray, BoolArray, BoolArray, dict[str, Any]]:
+        """Step every sub-env with normalised actions (B, N, 2) (clipped to [-1, 1] by
+        :func:`nominal_accel`); finished sub-envs autoreset (SAME_STEP)."""
+        if not self._started:
+            raise RuntimeError("call reset() before step()")
+        act = check_actions(actions, (self.num_envs, self.n, 2))
+        u_nom = nominal_accel(act, self.p, self.v, self.goals, self.spec, self.params)
+        rewards, terminated, truncated = self._advance(u_nom)
+        extra = task_rewards(
+            self, self.a_prev, u_nom, self.h_agents, self.min_distance, self.violations.cost,
+            terminated,
+        )
+        if extra is not None:
+            rewards = rewards + extra
+        return self._finish(rewards, terminated, truncated)
+
+
+def vector_env(num_envs: int = 1, shield: str = "none", **kwargs: Any) -> RLVectorEnv:
+    """B RL-ready arenas as one :class:`RLVectorEnv` (keyword arguments of ``parallel_env``)."""
+    return RLVectorEnv(num_envs, shield, **kwargs)
