@@ -85,8 +85,9 @@ def safety_violations(
     contact = d2 < params.true_r_sq  # h_ij < 0 against the true size 2 r0
     diag = np.arange(p.shape[-2])
     contact[..., diag, diag] = False
-    n_contacts = contact.sum(axis=-1)
-    gap = np.where(contact, 2.0 * params.agent_radius - np.sqrt(np.where(contact, d2, 0.0)), 0.0)
+    n_contacts = np.count_nonzero(contact, axis=-1)
+    gap = np.zeros(d2.shape)  # the overlap 2 r0 - |xi_ij| of the pairs in contact
+    gap[contact] = 2.0 * params.agent_radius - np.sqrt(d2[contact])
     # arena wall: |p_i| <= R0 - r0 (the soft barrier h_w,i >= 0 of cbf_marl.barriers)
     excess = np.sqrt(np.einsum("...j,...j->...", p, p)) - params.wall_radius
     outside = excess > 0.0

@@ -211,7 +211,7 @@ class ArenaEnv(RenderMixin, ParallelEnv):
     def _observations_array(self) -> NDArray[np.float32]:
         """Every agent's observation, shape (N, 6 + 6 (N - 1)), float32 (class docstring)."""
         return observations(
-            self.p, self.v, self.goals, self.a_prev, self._D, self._others, self.obs_dim,
+            self.p, self.v, self.goals, self.a_prev, self._others, self.obs_dim,
             self.observed_obstacles, self.scenario.obstacles,
         )
 
@@ -412,31 +412,27 @@ def observations(
     v: FloatArray,
     goals: FloatArray,
     a_prev: FloatArray,
-    D: FloatArray,
     others: NDArray[np.intp],
     obs_dim: int,
     observed_obstacles: int,
     obstacles: FloatArray,
 ) -> NDArray[np.float32]:
     """Every agent's observation (ArenaEnv's docstring), float32 (..., N, obs_dim), from the
-    state arrays (..., N, 2), D of :func:`measure` and ``others`` of :func:`others_index`."""
+    state arrays (..., N, 2) and ``others`` of :func:`others_index`."""
     n = p.shape[-2]
     m = n - 1
-    obs = np.empty((*p.shape[:-1], obs_dim), dtype=np.float32)
-    obs[..., 0:2] = p
-    obs[..., 2:4] = v
-    obs[..., 4:6] = goals
-    if n > 1:
-        lead = p.shape[:-2]
-        rows = np.arange(n)[:, None]
-        obs[..., 6 : 6 + 2 * m] = D[..., rows, others, :].reshape(*lead, n, 2 * m)
-        V = v[..., None, :, :] - v[..., :, None, :]
-        obs[..., 6 + 2 * m : 6 + 4 * m] = V[..., rows, others, :].reshape(*lead, n, 2 * m)
-        obs[..., 6 + 4 * m : 6 + 6 * m] = a_prev[..., others, :].reshape(*lead, n, 2 * m)
+    lead = p.shape[:-2]
+    parts = [p, v, goals]
+    if n > 1:  # p_j - p_i, v_j - v_i (the floats of D of measure), a_j, over others[i]
+        rel_p = np.take(p, others, axis=-2) - p[..., :, None, :]
+        rel_v = np.take(v, others, axis=-2) - v[..., :, None, :]
+        a_j = np.take(a_prev, others, axis=-2)
+        parts += [x.reshape(*lead, n, 2 * m) for x in (rel_p, rel_v, a_j)]
     if observed_obstacles:
-        flat = p.reshape(-1, 2)
-        near = nearest_obstacles(flat, obstacles, observed_obstacles)
-        obs[..., 6 + 6 * m :] = near.reshape(*p.shape[:-1], 3 * observed_obstacles)
+        near = nearest_obstacles(p.reshape(-1, 2), obstacles, observed_obstacles)
+        parts.append(near.reshape(*lead, n, 3 * observed_obstacles))
+    obs = np.concatenate(parts, axis=-1, dtype=np.float32)
+    assert obs.shape[-1] == obs_dim
     return obs
 
 

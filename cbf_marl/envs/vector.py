@@ -404,7 +404,6 @@ class ArenaVectorEnv:
             self.v,
             self.goals,
             self.a_prev,
-            self._D,
             self._others,
             self.obs_dim,
             self.observed_obstacles,
