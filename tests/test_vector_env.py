@@ -281,3 +281,22 @@ def test_sb3_vec_env_slots_final_infos_and_a_tiny_ppo_learn():
     model = sb3.PPO("MlpPolicy", venv, n_steps=8, batch_size=40, n_epochs=1, seed=0, device="cpu")
     model.learn(80)
     assert model.num_timesteps == 80
+
+
+def test_train_config_vec_env_choice():
+    pytest.importorskip("stable_baselines3")
+    from cbf_marl.rl.training import TrainConfig, make_vec_env
+    from cbf_marl.rl.vec_env import ArenaVecEnv, SuperSuitVecEnv
+
+    assert TrainConfig(shield="pcca").vec_env_used == "arena"
+    assert TrainConfig(shield="pcca,centralized").vec_env_used == "supersuit"
+    with pytest.raises(ValueError, match="comma list"):
+        TrainConfig(shield="pcca,centralized", vec_env="arena")
+    with pytest.raises(ValueError, match="vec_env must be"):
+        TrainConfig(vec_env="gym")
+    cfg = TrainConfig(shield="pcca", n_envs=2, vec_env="supersuit")
+    assert "--vec-env supersuit" in cfg.command("out")
+    assert "--vec-env" not in TrainConfig(shield="pcca").command("out")
+    assert isinstance(make_vec_env(cfg, monitor=False), SuperSuitVecEnv)
+    arena = make_vec_env(TrainConfig(shield="pcca", n_envs=2), monitor=False)
+    assert isinstance(arena, ArenaVecEnv) and arena.num_envs == 10
