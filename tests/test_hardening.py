@@ -132,3 +132,42 @@ def test_check_result_bounds_come_from_the_run():
     assert "beyond the horizon" in check_result(dict(r, steps=101), b)
     assert check_result({**r, "h_min": math.inf}, b) is not None
     assert "missing fields" in check_result({k: v for k, v in r.items() if k != "h_min"})
+
+
+# ----- item 3 (and 10: --out ""): every output path checked before any work ---------------------
+def _cases(tmp: Path):
+    f = tmp / "afile"
+    f.write_text("x")
+    return [
+        (["table", "--out", str(f)], "--out", "not a directory"),
+        (["table", "--out", str(f / "x")], "--out", "lies under"),
+        (["table", "--out", ""], "--out", "empty"),
+        (["table", "--out", "/proc/cbf_marl_x"], "--out", "cannot write"),
+        (["bench", "--json", str(f / "x.json")], "--json", "lies under"),
+        (["bench", "--json", str(tmp)], "--json", "is a directory"),
+        (["animate", "--out", str(f / "x.gif")], "--out", "lies under"),
+        (["animate", "--out", ""], "--out", "empty"),
+        (["demo", "--out", str(f / "x.gif")], "--out", "lies under"),
+        (["train", "--out", str(f)], "--out", "not a directory"),
+        (["figures", "--out", str(f)], "--out", "not a directory"),
+        (["figures", "--from", str(f)], "--out (default FROM/figures)", "lies under"),
+        (["falsify", "--out", str(f)], "--out", "not a directory"),
+    ]
+
+
+@pytest.mark.parametrize("k", range(13))
+def test_bad_output_paths_fail_before_any_work(k, tmp_path, capsys, monkeypatch):
+    """One line naming the flag, exit 2, and no simulation (run_trial is never reached)."""
+    import cbf_marl.montecarlo.runner as runner
+    import cbf_marl.montecarlo.trial as trial
+
+    def boom(*a, **k):  # pragma: no cover - reaching it is the failure
+        raise AssertionError("simulated before checking the output path")
+
+    monkeypatch.setattr(runner, "run_trial", boom)
+    monkeypatch.setattr(trial, "_simulate", boom)
+    argv, flag, needle = _cases(tmp_path)[k]
+    assert main(argv) == 2
+    line = _one_line(capsys)
+    assert f"error: {flag}" in line and needle in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing created

@@ -6,6 +6,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
+from cbf_marl.commands.paths import check_output_file
 from cbf_marl.commands.table import parse_option_value
 from cbf_marl.montecarlo.report import load_scenario, load_tables_json
 from cbf_marl.montecarlo.trial import run_trial
@@ -135,9 +136,11 @@ def run(args: argparse.Namespace) -> int:
         what = f"scenario {args.scenario} (table {args.table}, margin {margin:.4g})"
         default_out = f"{args.policy}_{Path(args.scenario).stem}.gif"
     nominals = [args.nominal] + ([args.vs] if args.vs is not None else [])
+    if args.out is None:
+        args.out = default_out.replace(":", "-").replace(",", "+")
+    out = check_output_file(args.out, "--out")
     runs = [run_trial(args.policy, sc, replace(params, barrier_margin=margin), nominal=nom,
                       record=True, **options) for nom in nominals]
-    out = args.out or default_out.replace(":", "-").replace(",", "+")
     label = row_label(args.policy)
     if args.vs is None:
         panels = [(label, runs[0].trajectory()[0])]

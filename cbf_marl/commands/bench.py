@@ -7,6 +7,7 @@ import json
 import math
 
 from cbf_marl.bench import bench_step
+from cbf_marl.commands.paths import check_output_file
 from cbf_marl.montecarlo.report import atomic_write_text
 from cbf_marl.params import parse_param_overrides
 from cbf_marl.policies import POLICIES, get_policy_class
@@ -61,6 +62,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.json is not None:
+        check_output_file(args.json, "--json")  # before any timing
     policies = list(POLICIES) if args.policies == ["all"] else args.policies
     for name in policies:
         get_policy_class(name)  # unknown names: ValueError listing the known ones

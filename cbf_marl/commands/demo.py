@@ -6,6 +6,7 @@ import argparse
 
 import numpy as np
 
+from cbf_marl.commands.paths import check_output_file
 from cbf_marl.envs.arena import ArenaEnv
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.nominal import LQR
@@ -29,6 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from cbf_marl.envs.rendering import save_animation  # matplotlib, only for drawing
 
+    check_output_file(args.out, "--out")
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
     if args.stride < 1:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cbf_marl.commands.paths import check_output_dir
 from cbf_marl.falsify import DEFAULT_HORIZON, falsify, write_result
 
 
@@ -50,6 +51,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    out = args.out
+    if out is None:
+        out = f"falsify/{args.policy.replace(':', '-').replace(',', '+')}"
+    check_output_dir(out, "--out")  # before the search
     if args.budget < 1:
         raise ValueError(f"--budget must be >= 1, got {args.budget}")
     if args.seed < 0:
@@ -88,7 +93,6 @@ def run(args: argparse.Namespace) -> int:
     )
     if not args.no_progress:
         sys.stderr.write("\n")
-    out = args.out or f"falsify/{args.policy.replace(':', '-').replace(',', '+')}"
     files = write_result(res, out)
     print(
         f"{args.policy}, N = {args.n_agents}: {res.evaluations} evaluations in "

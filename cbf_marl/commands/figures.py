@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from cbf_marl.commands.paths import check_output_dir
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +32,10 @@ def run(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     from cbf_marl.plotting import make_figures  # matplotlib, after choosing Agg
 
+    if args.out is not None:
+        check_output_dir(args.out, "--out")
+    else:
+        check_output_dir(Path(args.from_dir) / "figures", "--out (default FROM/figures)")
     formats = [f.strip() for f in args.formats.split(",") if f.strip()]
     if not formats:
         raise ValueError("--formats needs at least one of png, pdf, svg")

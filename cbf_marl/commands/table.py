@@ -10,6 +10,7 @@ import warnings
 from dataclasses import replace
 
 from cbf_marl.commands import CLIError
+from cbf_marl.commands.paths import check_output_dir
 from cbf_marl.montecarlo.config import TableConfig
 from cbf_marl.montecarlo.parallel import BACKENDS, BackendUnavailableError
 from cbf_marl.montecarlo.report import tables_markdown
@@ -185,6 +186,7 @@ def sensing_option(radius: float | None) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_dir(args.out, "--out")  # before any simulation
     if args.trials < 1:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
     if args.seed < 0:

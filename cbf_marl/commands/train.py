@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from cbf_marl.commands.paths import check_output_dir
 from cbf_marl.policies import EXTRA_FILTERS, POLICIES
 from cbf_marl.rl.algos import ALGOS
 from cbf_marl.rl.features import RLSpec, parse_spec_fields
@@ -207,6 +208,10 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise ValueError(f"training needs the rl extra: pip install -e '.[rl]' ({exc})") from None
 
+    out = args.out
+    if out is None:
+        out = f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
+    check_output_dir(out, "--out")  # before the model is built
     if args.residual_contact is not None and not args.residual:
         raise ValueError("--residual-contact needs --residual (it gates the residual)")
     if (args.residual_contact_lqr or args.residual_contact_test_only) and (
@@ -258,7 +263,6 @@ def run(args: argparse.Namespace) -> int:
         deploy=parse_spec_fields(args.deploy_spec, "--deploy-spec"),
         vec_env=args.vec_env,
     )
-    out = args.out or f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
     res = train(config, out, progress=not args.no_progress)
     rec = res.record
     print(f"wrote {res.model_path} ({rec['timesteps_done']} timesteps, {rec['wall_seconds']} s)")
