@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-from cbf_marl.commands import CLIError
+from cbf_marl.commands import CLIError, Terminated, terminate_as_interrupt
 
 #: sub-command modules, in the order ``--help`` lists them
 COMMANDS = [
@@ -50,10 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser(argv[0] if argv and argv[0] in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
-        rc = args.func(args)
+        with terminate_as_interrupt():  # SIGTERM / SIGHUP: as Ctrl-C, workers ended
+            rc = args.func(args)
     except (CLIError, ValueError, FileNotFoundError) as exc:
         print(f"cbf-marl {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except Terminated as exc:
+        print(f"cbf-marl {args.command}: {exc}; finished work is kept", file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print(f"cbf-marl {args.command}: interrupted", file=sys.stderr)
         return 130

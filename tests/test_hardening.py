@@ -6,6 +6,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -171,3 +176,80 @@ def test_bad_output_paths_fail_before_any_work(k, tmp_path, capsys, monkeypatch)
     line = _one_line(capsys)
     assert f"error: {flag}" in line and needle in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing created
+
+
+# ----- item 4: SIGTERM / SIGHUP / SIGKILL of a running table ------------------------------------
+def _descendants(pid: int) -> set[int]:
+    out: set[int] = set()
+    frontier = {pid}
+    while frontier:
+        nxt = set()
+        for st in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                ppid = int(st.read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid in frontier:
+                nxt.add(int(st.parent.name))
+        out |= nxt
+        frontier = nxt
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+@pytest.mark.parametrize(
+    "signame", ["SIGTERM", pytest.param("SIGHUP", marks=pytest.mark.slow), "SIGKILL"]
+)
+def test_signalled_table_leaves_no_process_and_keeps_finished_trials(signame, tmp_path):
+    """A real ``cbf-marl table --jobs 2`` signalled mid-run: every worker and resource tracker
+    is gone within 10 s (SIGKILL: the workers' parent watchdog), the finished trials stay in
+    the cache, and SIGTERM/SIGHUP exit with 128 + signum and one line."""
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    err = (tmp_path / "stderr").open("w")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cbf_marl.cli", "table", "--trials", "300", "--tables", "1",
+         "--policies", "df,dr", "--jobs", "2", "--no-progress", "--out", str(out)],
+        env=env, stdout=subprocess.DEVNULL, stderr=err, cwd=tmp_path,
+    )
+    try:
+        t0 = time.monotonic()
+        kids: set[int] = set()
+        while time.monotonic() - t0 < 120:
+            kids = _descendants(proc.pid)
+            if len(list(out.glob("cache/*/*/*.json"))) >= 5 and len(kids) >= 2:
+                break
+            assert proc.poll() is None, (tmp_path / "stderr").read_text()
+            time.sleep(0.2)
+        assert len(kids) >= 2, "no workers started"
+        assert proc.poll() is None, "the run ended before the signal"
+        proc.send_signal(getattr(signal, signame))
+        rc = proc.wait(30)
+        deadline = time.monotonic() + 10
+        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = [k for k in kids if _alive(k)]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        err.close()
+    for k in left:  # do not leave them behind for the next test either
+        os.kill(k, signal.SIGKILL)
+    assert not left, f"{len(left)} of {len(kids)} child processes outlived the parent"
+    entries = list(out.glob("cache/*/*/*.json"))
+    assert len(entries) >= 5
+    for f in entries:  # what was kept is complete
+        assert check_result(json.loads(f.read_text())["result"]) is None
+    if signame != "SIGKILL":
+        signum = getattr(signal, signame)
+        assert rc == 128 + signum
+        last = (tmp_path / "stderr").read_text().strip().splitlines()[-1]
+        assert f"terminated by {signame}" in last

@@ -8,8 +8,12 @@ comparison, the scripts) goes through :func:`backend_context` and :func:`paralle
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
+import os
 import socket
+import threading
+import time
 from collections.abc import Callable, Hashable, Iterable, Iterator, Sequence
 from typing import Any
 
@@ -197,8 +201,49 @@ def backend_context(backend: str, n_jobs: int, address: str | None = None) -> It
         yield
 
 
+# ----- worker lifetime: die with the parent, end with a signal ------------------------------------
+#: seconds between two checks of a local worker's parent
+WATCHDOG_PERIOD = 0.5
+_WATCHED: list[int] = []  # the parent pid this worker process watches (at most one)
+
+
+def _parent_watchdog(parent: int) -> None:
+    """Exit this worker process as soon as ``parent`` is no longer its parent (it died: SIGKILL
+    cannot be trapped, so the parent cannot end its workers itself)."""
+    while True:
+        time.sleep(WATCHDOG_PERIOD)
+        if os.getppid() != parent:
+            os._exit(70)
+
+
+def watch_parent(parent: int) -> bool:
+    """In a local worker (a direct child of ``parent``, the process that fans the work out):
+    start, once per process, a daemon thread that ends the worker when the parent dies.
+    Returns whether this process watches ``parent``. Workers of a Ray or Dask cluster are no
+    children of the caller and are left alone (their cluster owns them)."""
+    if _WATCHED:
+        return _WATCHED[0] == parent
+    if os.getpid() == parent or os.getppid() != parent:
+        return False
+    _WATCHED.append(parent)
+    threading.Thread(target=_parent_watchdog, args=(parent,), name="cbf-marl-parent-watchdog",
+                     daemon=True).start()
+    return True
+
+
+def _guarded(fn: Callable[..., Any], parent: int, *args: Any) -> Any:
+    watch_parent(parent)
+    return fn(*args)
+
+
+def _in_worker(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn`` as a task that first makes its worker die with this process (:func:`watch_parent`)."""
+    return functools.partial(_guarded, fn, os.getpid())
+
+
 def parallel_map(fn: Callable[[Any], Any], items: Sequence[Any], n_jobs: int) -> Iterator[Any]:
     """Results of ``fn`` over ``items`` as they complete (any order), on the current backend."""
+    fn = _in_worker(fn)
     try:
         par = Parallel(n_jobs=n_jobs, return_as="generator_unordered")
     except ValueError:  # a backend without result generators (e.g. Ray): rounds of batches
@@ -216,6 +261,7 @@ def parallel_ordered(
     fn: Callable[..., Any], args: Iterable[tuple[Any, ...]], n_jobs: int, batch_size: Any = "auto"
 ) -> list[Any]:
     """``[fn(*a) for a in args]``, computed by ``n_jobs`` joblib workers, in order."""
+    fn = _in_worker(fn)
     return list(Parallel(n_jobs=n_jobs, batch_size=batch_size)(delayed(fn)(*a) for a in args))
 
 
