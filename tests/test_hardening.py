@@ -253,3 +253,54 @@ def test_signalled_table_leaves_no_process_and_keeps_finished_trials(signame, tm
         assert rc == 128 + signum
         last = (tmp_path / "stderr").read_text().strip().splitlines()[-1]
         assert f"terminated by {signame}" in last
+
+
+# ----- item 4: cbf-marl train resumes from its last checkpoint after a kill ----------------------
+TRAIN = ["train", "--timesteps", "3840", "--n-envs", "2", "--max-cycles", "40", "--no-progress",
+         "--eval-trials", "0", "--checkpoint-every", "1280"]
+
+
+def test_killed_training_resumes_from_its_last_checkpoint(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "cbf_marl.cli", *TRAIN, "--out", str(out)],
+                            env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while not list(out.glob("checkpoints/*.zip")) and time.monotonic() - t0 < 300:
+            assert proc.poll() is None
+            time.sleep(0.1)
+        proc.kill()  # SIGKILL: nothing can be saved on the way out
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (out / "model.zip").exists()
+    first = sorted(c.name for c in out.glob("checkpoints/*.zip"))
+    assert first and "model_3840_steps.zip" not in first
+    # another configuration is refused, in one line
+    assert main([*TRAIN, "--seed", "7", "--out", str(out), "--resume"]) == 2
+    assert "seed differ" in _one_line(capsys)
+    assert main([*TRAIN, "--out", str(out), "--resume"]) == 0
+    said = capsys.readouterr().out
+    assert f"resumed from {first[-1]}" in said
+    cfg = json.loads((out / "train_config.json").read_text())
+    assert cfg["timesteps_done"] >= 3840 and cfg["resumed_from"]["checkpoint"] == first[-1]
+    lines = (out / "training_curve.csv").read_text().splitlines()
+    steps = [int(ln.split(",")[0]) for ln in lines[1:]]
+    assert steps == sorted(steps) and steps[-1] >= 3840 and len(steps) == len(set(steps))
+    episodes = [int(ln.split(",")[1]) for ln in lines[1:]]
+    assert episodes == sorted(episodes)
+    assert (out / "checkpoints" / "model_3840_steps.zip").exists()
+
+
+def test_resume_needs_checkpoints_and_no_lagrangian(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    base = [a for a in TRAIN if a not in ("--checkpoint-every", "1280")]
+    assert main([*base, "--out", str(tmp_path / "a"), "--resume"]) == 2
+    assert "--resume needs --checkpoint-every" in _one_line(capsys)
+    assert main([*TRAIN, "--shield", "none", "--lagrangian", "--cost-limit", "1",
+                 "--out", str(tmp_path / "b"), "--resume"]) == 2
+    assert "cannot be resumed" in _one_line(capsys)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -176,6 +176,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "supersuit: PettingZoo envs through SuperSuit; auto (default): arena unless --shield "
         "is a comma list",
     )
+    p.add_argument(
+        "--resume", action="store_true",
+        help="continue a killed run from its latest checkpoint in --out (needs the same flags, "
+        "--checkpoint-every included; trains the rest of --timesteps; none yet: from scratch)",
+    )
     p.set_defaults(func=run)
 
 
@@ -263,7 +268,10 @@ def run(args: argparse.Namespace) -> int:
         deploy=parse_spec_fields(args.deploy_spec, "--deploy-spec"),
         vec_env=args.vec_env,
     )
-    res = train(config, out, progress=not args.no_progress)
+    res = train(config, out, progress=not args.no_progress, resume=args.resume)
+    if res.record.get("resumed_from"):
+        r = res.record["resumed_from"]
+        print(f"resumed from {r['checkpoint']} ({r['timesteps']} timesteps done before)")
     rec = res.record
     print(f"wrote {res.model_path} ({rec['timesteps_done']} timesteps, {rec['wall_seconds']} s)")
     print(f"wrote {res.curve_csv}, {res.curve_png}, {res.config_path}")

@@ -60,8 +60,30 @@ class CurveCallback(BaseCallback):
         self.training_cost = 0.0
         self.cost_weight = 0.0  # set by the trainer / LagrangianCallback
         self._episode_cost: np.ndarray | None = None
+        self._episode_offset = 0  # episodes of the rows kept by resume_from
+        self._resumed = False
+
+    def resume_from(self, timesteps: int) -> None:
+        """Keep the rows of ``csv_path`` up to ``timesteps`` (a resumed run): they stay in the
+        file and in :attr:`rows`, and training appends after them."""
+        self._resumed = True
+        if self.csv_path is None or not self.csv_path.is_file():
+            return
+        lines = self.csv_path.read_text().splitlines()
+        kept = [ln for ln in lines[1:] if ln and float(ln.split(",", 1)[0]) <= timesteps]
+        for row in csv.DictReader([lines[0], *kept]):
+            r: dict[str, float] = {}
+            for k in CURVE_COLUMNS:
+                r[k] = int(row[k]) if k in ("timesteps", "episodes") else float(row[k])
+            self.rows.append(r)
+        if self.rows:
+            self.training_cost = self.rows[-1]["training_cost"]
+            self._episode_offset = int(self.rows[-1]["episodes"])
+        self.csv_path.write_text("\n".join([lines[0], *kept]) + "\n")  # as they were written
 
     def _on_training_start(self) -> None:
+        if self._resumed:
+            return
         if self.csv_path is not None:
             with self.csv_path.open("w", newline="") as fh:
                 csv.writer(fh).writerow(CURVE_COLUMNS)
@@ -103,7 +125,7 @@ class CurveCallback(BaseCallback):
         self.rows.append(
             {
                 "timesteps": self.num_timesteps,
-                "episodes": len(self.episodes),
+                "episodes": len(self.episodes) + self._episode_offset,
                 "return_mean": float(ret.mean()),
                 "return_std": float(ret.std()),
                 "length_mean": float(np.mean([e["length"] for e in w])),

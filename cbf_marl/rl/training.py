@@ -423,24 +423,87 @@ class TrainResult:
     record: dict[str, Any]
 
 
-def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> TrainResult:
-    """Train a shared policy per ``config``; write the outputs (module docstring) to ``out_dir``."""
+#: the configuration of a run that writes checkpoints, saved at its start (``--resume``)
+RESUME_FILE = "resume_config.json"
+
+
+def latest_checkpoint(out_dir: str | Path) -> Path | None:
+    """The checkpoint of ``out_dir`` with the most timesteps (``checkpoints/model_T_steps.zip``),
+    or None."""
+    best: tuple[int, Path] | None = None
+    for f in (Path(out_dir) / "checkpoints").glob("model_*_steps.zip"):
+        try:
+            t = int(f.name[len("model_") : -len("_steps.zip")])
+        except ValueError:
+            continue
+        if best is None or t > best[0]:
+            best = (t, f)
+    return None if best is None else best[1]
+
+
+def _check_resumable(config: TrainConfig, out_dir: Path) -> Path | None:
+    """The checkpoint to resume from (None: none yet, train from scratch); ValueError when the
+    run in ``out_dir`` had another configuration or cannot be resumed."""
+    if config.lagrangian:
+        raise ValueError("--resume: a PPO-Lagrangian run cannot be resumed (the multiplier is "
+                         "not checkpointed); rerun it from scratch")
+    if not config.checkpoint_every:
+        raise ValueError("--resume needs --checkpoint-every N (the checkpoints it resumes from)")
+    ckpt = latest_checkpoint(out_dir)
+    if ckpt is None:
+        return None
+    saved = out_dir / RESUME_FILE
+    try:
+        before = json.loads(saved.read_text())
+    except (OSError, ValueError):
+        raise ValueError(f"--resume: {saved} is missing or unreadable, so {ckpt} cannot be "
+                         "matched to this configuration") from None
+    now = json.loads(json.dumps(config.to_dict()))
+    diff = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+    if diff:
+        raise ValueError(f"--resume: {out_dir} was trained with other settings "
+                         f"({', '.join(diff)} differ)")
+    return ckpt
+
+
+def train(
+    config: TrainConfig, out_dir: str | Path, progress: bool = True, resume: bool = False
+) -> TrainResult:
+    """Train a shared policy per ``config``; write the outputs (module docstring) to ``out_dir``.
+
+    ``resume``: continue from the latest checkpoint in ``out_dir`` (``--resume``; needs
+    ``checkpoint_every`` and the same configuration, checked against ``resume_config.json``):
+    the model (weights, optimizer state, timesteps done) is loaded and trained for the rest of
+    ``timesteps``; the curve keeps its rows up to the checkpoint. The arenas and the rollout
+    buffer start afresh, so the result is a valid model of the same budget, not the floats of
+    an uninterrupted run. Without a checkpoint yet, training starts from scratch.
+    """
     out_dir = Path(out_dir)
+    ckpt = _check_resumable(config, out_dir) if resume else None
     out_dir.mkdir(parents=True, exist_ok=True)
+    if config.checkpoint_every and ckpt is None:
+        (out_dir / RESUME_FILE).write_text(json.dumps(config.to_dict(), indent=2) + "\n")
     torch.set_num_threads(config.torch_threads)
     venv = make_vec_env(config)
     hp = fit_batch_size(config.algo_hyperparameters, venv.num_envs)
-    model = ALGOS[config.algo].load_class()(
-        "MlpPolicy",
-        venv,
-        seed=config.seed,  # seeds torch/numpy, the action space and (at reset) the arenas
-        device="cpu",
-        verbose=0,
-        **hp,
-    )
+    cls = ALGOS[config.algo].load_class()
+    if ckpt is not None:
+        model = cls.load(ckpt, env=venv, device="cpu")
+    else:
+        model = cls(
+            "MlpPolicy",
+            venv,
+            seed=config.seed,  # seeds torch/numpy, the action space and (at reset) the arenas
+            device="cpu",
+            verbose=0,
+            **hp,
+        )
+    done_before = int(model.num_timesteps)
     # saved in model.zip's data (and the checkpoints'): the interface it is deployed with
     setattr(model, SPEC_ATTR, config.deployed_spec.to_dict())
     curve = CurveCallback(config.n_agents, out_dir / CURVE_FILE)
+    if ckpt is not None:  # the rows written before the checkpoint
+        curve.resume_from(done_before)
     curve.cost_weight = -config.cost_penalty
     callbacks: list[BaseCallback] = [curve]
     multiplier = None
@@ -459,7 +522,8 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
     if progress and not rich:
         callbacks.append(TqdmCallback())
     t0 = time.perf_counter()
-    model.learn(config.timesteps, callback=CallbackList(callbacks), progress_bar=rich)
+    model.learn(max(config.timesteps - done_before, 0), callback=CallbackList(callbacks),
+                progress_bar=rich, reset_num_timesteps=ckpt is None)
     wall = time.perf_counter() - t0
     model_path = out_dir / MODEL_FILE
     model.save(model_path)
@@ -481,6 +545,8 @@ def train(config: TrainConfig, out_dir: str | Path, progress: bool = True) -> Tr
         "training_cost": curve.training_cost,
         "lagrange_multiplier": None if multiplier is None else multiplier.value,
         "final_rollout": curve.rows[-1] if curve.rows else None,
+        "resumed_from": None if ckpt is None else {"checkpoint": ckpt.name,
+                                                   "timesteps": done_before},
     }
     config_path = out_dir / CONFIG_FILE
     config_path.write_text(json.dumps(record, indent=2) + "\n")
