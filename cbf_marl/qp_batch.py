@@ -47,6 +47,14 @@ KKT_TOL = 1e-9
 _PIVOT_TOL = 1e-12
 
 
+def _zeros(shape: tuple[int, ...]) -> FloatArray:
+    """np.zeros by malloc and a fill: fresh zero pages (calloc) fault on first write, which
+    measured 1.5 ms against 0.26 ms for a (15361, 15) buffer here, step after step."""
+    a = np.empty(shape)
+    a.fill(0.0)
+    return a
+
+
 class BatchSolution(NamedTuple):
     """found (K,) bool; X (K, nz) the optima where found (zeros elsewhere); lam (K, m) the rows'
     multipliers where found; iterations (K,) rounds used (0: not found)."""
@@ -64,7 +72,7 @@ def _cholesky_solve(
     (q, K)) by a vectorised Cholesky. Returns (x (q, K), ok (K,)): ok False where a pivot is
     below ``_PIVOT_TOL`` times its diagonal (not positive definite: x is meaningless there)."""
     q, K = rhs.shape
-    L = np.zeros((q, q, K))
+    L = _zeros((q, q, K))
     ok = np.ones(K, dtype=bool)
     for j in range(q):
         Lj = L[j, :j]
@@ -113,17 +121,20 @@ class ItemGroups:
         if self.identity:
             self.slot, self.c = np.zeros(K, dtype=np.intp), 1
             return
-        order = np.argsort(item, kind="stable")
-        first = np.searchsorted(item[order], np.arange(T))
-        self.slot = np.empty(K, dtype=np.intp)
-        self.slot[order] = np.arange(K) - first[item[order]]
-        self.c = int(self.slot.max()) + 1
+        if K > 1 and bool(np.all(item[1:] >= item[:-1])):  # sorted (the filters' np.nonzero)
+            self.slot = np.arange(K) - np.searchsorted(item, item)
+        else:
+            order = np.argsort(item, kind="stable")
+            first = np.searchsorted(item[order], np.arange(T))
+            self.slot = np.empty(K, dtype=np.intp)
+            self.slot[order] = np.arange(K) - first[item[order]]
+        self.c = int(self.slot.max(initial=0)) + 1
 
     def matvec(self, A: FloatArray, V: FloatArray) -> FloatArray:
         """(K, rows) = A[item[k]] @ V[k] for A (T, rows, cols), V (K, cols)."""
         if self.identity:
             return np.matmul(A, V[..., None])[..., 0]
-        Vg = np.zeros((self.T, V.shape[1], self.c))
+        Vg = _zeros((self.T, V.shape[1], self.c))
         Vg[self.item, :, self.slot] = V
         return np.matmul(A, Vg)[self.item, :, self.slot]
 
@@ -140,8 +151,9 @@ class _Batch:
         self.hinv = 1.0 / hd
         self.sqrt_hinv = np.sqrt(self.hinv)
         # the rows scaled by H^-1/2, flat, and a zero row (index T m) for padded slots
-        self.rows = np.zeros((T * m + 1, nz))
-        self.rows[:-1] = (A * self.sqrt_hinv).reshape(T * m, nz)
+        self.rows = np.empty((T * m + 1, nz))
+        self.rows[-1] = 0.0
+        np.multiply(A.reshape(T * m, nz), self.sqrt_hinv, out=self.rows[:-1])
         self.zs = -f * self.hinv
         self.r0 = self.grp.matvec(A, self.zs) - lb  # row values at z*
         self.rtol = KKT_TOL * (1.0 + np.abs(lb))
@@ -153,9 +165,9 @@ class _Batch:
         z = z* + H^-1 A_S' lam_S, r = A z - lb, ok (False: G_SS singular). Items are solved
         in groups of equal |S| (no padding work)."""
         cnt = np.count_nonzero(S, axis=1)
-        lam = np.zeros((w.size, self.m))
+        lam = _zeros((w.size, self.m))
         ok = np.ones(w.size, dtype=bool)
-        dz = np.zeros((w.size, self.zs.shape[1]))  # H^-1/2 A_S' lam_S
+        dz = _zeros((w.size, self.zs.shape[1]))  # H^-1/2 A_S' lam_S
         r0w = self.r0[w]
         k, i = np.nonzero(S)  # item-major, rows ascending
         base = (self.item[w] * self.m)[k] + i  # flat row index
@@ -193,12 +205,9 @@ class _Batch:
         """The KKT conditions on each item's own rows with its explicit z (module docstring)."""
         rt = self.rtol[w]
         ltol = KKT_TOL * (1.0 + lam.max(axis=1, initial=0.0))
-        return (
-            np.all(r >= -rt, axis=1)
-            & np.all(~S | (np.abs(r) <= rt), axis=1)
-            & np.all(lam >= -ltol[:, None], axis=1)
-            & np.all(np.isfinite(z), axis=1)
-        )
+        # off S: r >= -tol; on S: |r| <= tol (NaN fails both)
+        rows_ok = np.all((r >= -rt) & ((r <= rt) | ~S), axis=1)
+        return rows_ok & (lam.min(axis=1, initial=0.0) >= -ltol) & np.isfinite(z).all(axis=1)
 
 
 def solve_batch(
@@ -210,6 +219,7 @@ def solve_batch(
     max_iter: int = 20,
     max_active: int = 8,
     pdas_rounds: int = 4,
+    min_batch: int = 64,
 ) -> BatchSolution:
     """K QPs min 1/2 z' diag(hd) z + f[k]'z s.t. A[item[k]] z >= lb[k] (module docstring).
 
@@ -224,19 +234,22 @@ def solve_batch(
         pdas_rounds: rounds of the primal-dual active set; the items it leaves (it may cycle)
             start again from lam = 0 with Lawson & Hanson's one-row-at-a-time rule on the
             dual (finite on a positive definite G), vectorised the same way.
+        min_batch: once fewer items than this are left, they are left (``found`` False): a
+            round of numpy calls costs more than DAQP on a handful of QPs.
     """
     K, nz = f.shape
     m = lb.shape[1]
-    X = np.zeros((K, nz))
-    lam_out = np.zeros((K, m))
+    X = _zeros((K, nz))
+    lam_out = _zeros((K, m))
     iters = np.zeros(K, dtype=np.int64)
     found = np.zeros(K, dtype=bool)
     if K == 0:
         return BatchSolution(found, X, lam_out, iters)
-    if item is not None:  # only the matrices some item uses
-        used, item = np.unique(np.asarray(item, dtype=np.intp), return_inverse=True)
-        if used.size < A.shape[0]:
-            A = A[used]
+    if item is not None:
+        item = np.asarray(item, dtype=np.intp)
+        used, inv = np.unique(item, return_inverse=True)
+        if used.size < A.shape[0] // 2:  # only the matrices some item uses
+            A, item = A[used], inv
     else:
         item = np.arange(K)
     bt = _Batch(hd, f, A, lb, item)
@@ -258,14 +271,14 @@ def solve_batch(
         done(w[conv], lam[conv], z[conv], it)
         S = (S & (lam > 0.0)) | (~S & (r < -bt.rtol[w]))
         w, S = w[~conv], S[~conv]
-        if w.size == 0:
+        if w.size < max(min_batch, 1):
             return BatchSolution(found, X, lam_out, iters)
     # Lawson-Hanson on the dual for the rest, from lam = 0
-    w = np.setdiff1d(np.arange(K), np.flatnonzero(found))
+    w = np.flatnonzero(~found)
     S = np.zeros((w.size, m), dtype=bool)
-    lam = np.zeros((w.size, m))
+    lam = _zeros((w.size, m))
     for it2 in range(1, max_iter + 1):
-        if w.size == 0:
+        if w.size < max(min_batch, 1):
             break
         s, z, r, ok = bt.on_set(w, S)
         rows = np.arange(w.size)

@@ -72,7 +72,7 @@ def test_solve_batch_meets_kkt_and_daqp_optimum(seed, m, nz, K, shared):
 def test_solve_batch_answers_most_small_qps_itself_and_agrees_with_clarabel():
     rng = np.random.default_rng(3)
     hd, f, A, lb, item, Ak = random_qps(rng, 200, 6, 4)
-    sol = solve_batch(hd, f, A, lb, item, max_active=6, max_iter=20)
+    sol = solve_batch(hd, f, A, lb, item, max_active=6, max_iter=20, min_batch=0)
     assert sol.found.mean() > 0.9  # not a DAQP wrapper in disguise
     assert sol.iterations[sol.found].min() >= 1
     H = np.diag(hd)
@@ -85,7 +85,7 @@ def test_solve_batch_gives_up_on_infeasible_items_and_solves_duplicate_rows():
     A = np.array([[[1.0, 0.0], [-1.0, 0.0]], [[1.0, 0.0], [1.0, 0.0]]])  # 2nd: duplicate rows
     lb = np.array([[1.0, 1.0], [1.0, 1.0]])  # x >= 1 and -x >= 1: infeasible
     f = np.zeros((2, 2))
-    sol = solve_batch(np.ones(2), f, A, lb)
+    sol = solve_batch(np.ones(2), f, A, lb, min_batch=0)
     assert not sol.found[0] and not sol.X[0].any()  # infeasible: left to DAQP and the fallback
     # both duplicates violated at z*: G_SS singular for the primal-dual guess; Lawson-Hanson
     # takes one row at a time and stops with one multiplier, the other row tight
