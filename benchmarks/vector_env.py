@@ -16,9 +16,12 @@ agent-steps/s (``steps * B * N / seconds``; autoresets included where an episode
   ``vmas`` is installed (``pip install -e ".[bench]"``), else the row says "not installed";
 * MPE2 ``simple_spread_v3`` (one PettingZoo ParallelEnv, N agents), if ``mpe2`` is installed.
 
-``--workers 2`` runs the arena rows again in two processes at once (each its own B arenas,
-started together at a barrier) and reports their summed agent-steps/s and the ratio to one
-process of the same run. The measured table is in docs/env.md ("Vectorised env").
+``--batch-solver loop,pdas`` runs every shielded row once per QP path of the batched shield
+(``vector_env(..., batch_solver=...)``: ``loop`` the single env's floats, ``pdas`` all QPs of a
+step at once, :mod:`cbf_marl.qp_batch`). ``--workers 2`` runs the arena rows again in two
+processes at once (each its own B arenas, started together at a barrier) and reports their
+summed agent-steps/s and the ratio to one process of the same run. The measured table is in
+docs/env.md ("Vectorised env").
 """
 
 from __future__ import annotations
@@ -53,11 +56,13 @@ ARENA_ROWS: dict[str, tuple[str, str | None]] = {
 }
 
 
-def _arena_runner(kind: str, shield: str | None, B: int, n: int, steps: int, seed: int):  # noqa: ANN202
+def _arena_runner(  # noqa: ANN202
+    kind: str, shield: str | None, B: int, n: int, steps: int, seed: int, bs: str = "loop"
+):
     if kind == "arena":
-        ve = arena_v0.vector_env(B, shield=shield, n_agents=n)
+        ve = arena_v0.vector_env(B, shield=shield, n_agents=n, batch_solver=bs)
     else:
-        ve = arena_rl_v0.vector_env(B, shield=shield or "none", n_agents=n)
+        ve = arena_rl_v0.vector_env(B, shield=shield or "none", n_agents=n, batch_solver=bs)
     ve.reset(seed=seed)
     rng = np.random.default_rng(seed)
     lo, hi = ve.single_action_space.low, ve.single_action_space.high
@@ -123,9 +128,9 @@ def _time(run: Callable[[int], None], warmup: int, steps: int) -> float:
 
 
 def _worker(args: tuple) -> float:  # noqa: ANN001
-    kind, shield, B, n, warmup, steps, seed, barrier = args
+    kind, shield, B, n, warmup, steps, seed, barrier, bs = args
     with threadpool_limits(1):
-        run = _arena_runner(kind, shield, B, n, warmup + steps, seed)
+        run = _arena_runner(kind, shield, B, n, warmup + steps, seed, bs)
         for k in range(warmup):
             run(k)
         barrier.wait()
@@ -135,13 +140,13 @@ def _worker(args: tuple) -> float:  # noqa: ANN001
         return time.perf_counter() - t0
 
 
-def _parallel(kind: str, shield: str | None, a: argparse.Namespace) -> float:
+def _parallel(kind: str, shield: str | None, a: argparse.Namespace, bs: str = "loop") -> float:
     """Summed agent-steps/s of ``a.workers`` processes stepping their own B arenas at once."""
     ctx = mp.get_context("spawn")
     with ctx.Manager() as mgr:
         barrier = mgr.Barrier(a.workers)
         jobs = [
-            (kind, shield, a.num_envs, a.n_agents, a.warmup, a.steps, a.seed + w, barrier)
+            (kind, shield, a.num_envs, a.n_agents, a.warmup, a.steps, a.seed + w, barrier, bs)
             for w in range(a.workers)
         ]
         with ctx.Pool(a.workers) as pool:
@@ -168,7 +173,14 @@ def main(argv: list[str] | None = None) -> None:
         default="all",
         help="comma list of arena row labels' shields (plain,pcca,centralized,df,rl) or all",
     )
+    p.add_argument(
+        "--batch-solver",
+        default="loop",
+        help="comma list of the shields' QP paths (loop: per QP, the single env's floats; "
+        "pdas: all QPs at once, cbf_marl.qp_batch); each shielded row once per path",
+    )
     a = p.parse_args(argv)
+    solvers = a.batch_solver.split(",")
     B, n, T, W = a.num_envs, a.n_agents, a.steps, a.warmup
     want = None if a.rows == "all" else {s.strip() for s in a.rows.split(",")}
     try:
@@ -179,14 +191,16 @@ def main(argv: list[str] | None = None) -> None:
         pass
     results: list[tuple[str, str, float | None, str]] = []
     with threadpool_limits(1):
-        for label, (kind, shield) in ARENA_ROWS.items():
+        for label0, (kind, shield) in ARENA_ROWS.items():
             key = "rl" if kind == "rl" else (shield or "plain")
             if want is not None and key not in want:
                 continue
-            run = _arena_runner(kind, shield, B, n, W + T, a.seed)
-            rate = T * B * n / _time(run, W, T)
-            results.append((label, f"B = {B}", rate, ""))
-            print(f"{label}: {rate:,.0f} agent-steps/s", file=sys.stderr)
+            for bs in solvers if shield else solvers[:1]:
+                label = label0 if not shield or len(solvers) == 1 else f"{label0} ({bs})"
+                run = _arena_runner(kind, shield, B, n, W + T, a.seed, bs)
+                rate = T * B * n / _time(run, W, T)
+                results.append((label, f"B = {B}", rate, ""))
+                print(f"{label}: {rate:,.0f} agent-steps/s", file=sys.stderr)
         vm = _vmas_runner(B, n, W + T, a.seed)
         if isinstance(vm, str):
             results.append(("VMAS navigation (CPU)", f"num_envs = {B}", None, vm))
@@ -222,12 +236,14 @@ def main(argv: list[str] | None = None) -> None:
         print(f"\n{a.workers} processes at once, each B = {B} (summed agent-steps/s):\n")
         print(f"| env | 1 process | {a.workers} processes | ratio |")
         print("|---|---|---|---|")
-        for label, (kind, shield) in ARENA_ROWS.items():
-            one = next((r for lbl, _, r, _ in results if lbl == label), None)
-            if one is None:
-                continue
-            many = _parallel(kind, shield, a)
-            print(f"| {label} | {one:,.0f} | {many:,.0f} | {many / one:.2f}x |")
+        for label0, (kind, shield) in ARENA_ROWS.items():
+            for bs in solvers if shield else solvers[:1]:
+                label = label0 if not shield or len(solvers) == 1 else f"{label0} ({bs})"
+                one = next((r for lbl, _, r, _ in results if lbl == label), None)
+                if one is None:
+                    continue
+                many = _parallel(kind, shield, a, bs)
+                print(f"| {label} | {one:,.0f} | {many:,.0f} | {many / one:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -162,3 +162,27 @@ def test_pdas_path_keeps_the_infeasible_fallback():
 def test_unknown_batch_solver_names_the_parameter():
     with pytest.raises(ValueError, match="batch_solver must be one of loop, pdas"):
         batch_filter(make_policy("pcca", PRM), 5, batch_solver="fast")
+
+
+@pytest.mark.parametrize("shield", ["pcca", "centralized", "df"])
+def test_vector_env_pdas_shield_tracks_the_exact_one(shield):
+    from cbf_marl import arena_rl_v0, arena_v0
+
+    envs = {bs: arena_v0.vector_env(16, shield=shield, batch_solver=bs) for bs in ("loop", "pdas")}
+    assert envs["pdas"].shield.bf.batch_solver == "pdas"
+    out = {bs: [e.reset(seed=3)[0]] for bs, e in envs.items()}
+    rng = np.random.default_rng(0)
+    statuses = []
+    for _ in range(25):
+        act = rng.uniform(-10.0, 10.0, (16, 5, 2))
+        for bs, e in envs.items():
+            obs, rew, term, trunc, info = e.step(act)
+            out[bs].append(obs)
+            statuses.append(info["filter_status"])
+        assert np.array_equal(statuses[-1], statuses[-2])
+        assert np.allclose(out["pdas"][-1], out["loop"][-1], atol=1e-5)
+    assert any((s == QP).any() for s in statuses)
+    with pytest.raises(ValueError, match="batch_solver must be one of"):
+        arena_v0.vector_env(2, shield=shield, batch_solver="daqp")
+    rl = arena_rl_v0.vector_env(2, shield=shield, batch_solver="pdas")
+    assert rl.shield.bf.batch_solver == "pdas"

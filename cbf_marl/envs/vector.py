@@ -43,6 +43,7 @@ from cbf_marl.policies.base import NOMINAL
 from cbf_marl.policies.batch import BatchFilter, BatchStep, batch_filter
 from cbf_marl.policies.batch_base import pair_differences
 from cbf_marl.policies.passthrough import Passthrough
+from cbf_marl.qp_batch import check_batch_solver
 from cbf_marl.scenarios import Scenario, sample_scenario
 
 FloatArray = NDArray[np.float64]
@@ -87,6 +88,7 @@ class VectorShield:
         arena: ArenaEnv,
         num_envs: int,
         policy_options: dict[str, Any] | None = None,
+        batch_solver: str = "loop",
     ) -> None:
         opts = dict(policy_options or {})
         if math.isfinite(arena.sensing_radius):  # as SafetyShield: the env's radius, unless given
@@ -99,7 +101,7 @@ class VectorShield:
         self.bf: BatchFilter | None = None
         self.filters: list[SafetyFilter] = []
         if not self.passthrough:
-            self.bf = None if obstacles else batch_filter(filt, arena.n)
+            self.bf = None if obstacles else batch_filter(filt, arena.n, batch_solver)
             if self.bf is not None:
                 self.bf.reset(num_envs)
             else:
@@ -193,9 +195,11 @@ class ArenaVectorEnv:
         num_envs: int = 1,
         shield: str | None = None,
         policy_options: dict[str, Any] | None = None,
+        batch_solver: str = "loop",
         **env_kwargs: Any,
     ) -> None:
         self.num_envs = check_num_envs(num_envs)
+        check_batch_solver(batch_solver)
         if env_kwargs.get("render_mode") is not None:
             raise ValueError("render_mode is not supported by the vector env (use parallel_env)")
         if shield is not None and not isinstance(shield, str):
@@ -224,7 +228,9 @@ class ArenaVectorEnv:
             np.broadcast_to(sa.high, (B, n, 2)),
             dtype=np.float32,
         )
-        self.shield = None if shield is None else VectorShield(shield, a, B, policy_options)
+        self.shield = (
+            None if shield is None else VectorShield(shield, a, B, policy_options, batch_solver)
+        )
         self.info_keys = ARENA_INFO_KEYS + (() if self.shield is None else SHIELD_INFO_KEYS)
         self._others = a._others
         self._gens: list[np.random.Generator] | None = None
@@ -449,7 +455,14 @@ def vector_env(
     shield: str | None = None,
     *,
     policy_options: dict[str, Any] | None = None,
+    batch_solver: str = "loop",
     **env_kwargs: Any,
 ) -> ArenaVectorEnv:
-    """B arenas as one :class:`ArenaVectorEnv` (keyword arguments of ``parallel_env``)."""
-    return ArenaVectorEnv(num_envs, shield, policy_options, **env_kwargs)
+    """B arenas as one :class:`ArenaVectorEnv` (keyword arguments of ``parallel_env``).
+
+    ``batch_solver`` (:data:`cbf_marl.qp_batch.BATCH_SOLVERS`): how the batched shield solves
+    its QPs: ``"loop"`` (default) the filter's own solver per QP, the single-env shield's
+    floats bit for bit; ``"pdas"`` all QPs of a step at once (:mod:`cbf_marl.qp_batch`), the
+    same optimum to solver tolerance (not the same floats), 2-3x faster (docs/scale.md,
+    "Batched shield"). Infeasible QPs take the shield's fallback either way."""
+    return ArenaVectorEnv(num_envs, shield, policy_options, batch_solver, **env_kwargs)

@@ -38,7 +38,9 @@ class RLVectorEnv(ArenaVectorEnv):
 
     metadata = {**ArenaVectorEnv.metadata, "name": "arena_rl_v0"}
 
-    def __init__(self, num_envs: int = 1, shield: str = "none", **kwargs: Any) -> None:
+    def __init__(
+        self, num_envs: int = 1, shield: str = "none", batch_solver: str = "loop", **kwargs: Any
+    ) -> None:
         if not isinstance(shield, str) or "," in shield:
             raise ValueError(
                 f"shield must be one policy key for the vector env (no comma list), got {shield!r}"
@@ -54,6 +56,7 @@ class RLVectorEnv(ArenaVectorEnv):
             num_envs,
             shield,
             kwargs.get("policy_options"),
+            batch_solver,
             params=a.params,
             max_cycles=a.max_cycles,
             scenario=a.fixed_scenario,
@@ -90,6 +93,9 @@ class RLVectorEnv(ArenaVectorEnv):
         return self._finish(rewards, terminated, truncated)
 
 
-def vector_env(num_envs: int = 1, shield: str = "none", **kwargs: Any) -> RLVectorEnv:
-    """B RL-ready arenas as one :class:`RLVectorEnv` (keyword arguments of ``parallel_env``)."""
-    return RLVectorEnv(num_envs, shield, **kwargs)
+def vector_env(
+    num_envs: int = 1, shield: str = "none", batch_solver: str = "loop", **kwargs: Any
+) -> RLVectorEnv:
+    """B RL-ready arenas as one :class:`RLVectorEnv` (keyword arguments of ``parallel_env``;
+    ``batch_solver`` as in :func:`cbf_marl.envs.vector.vector_env`)."""
+    return RLVectorEnv(num_envs, shield, batch_solver, **kwargs)
