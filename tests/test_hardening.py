@@ -304,3 +304,103 @@ def test_resume_needs_checkpoints_and_no_lagrangian(tmp_path, capsys):
                  "--out", str(tmp_path / "b"), "--resume"]) == 2
     assert "cannot be resumed" in _one_line(capsys)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+# ----- items 5, 6: a protocol-level check of every cluster address (flags and environment) -----
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        return sk.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def http_port():
+    """A local ``python -m http.server`` on 127.0.0.1: it accepts TCP, it is no cluster."""
+    import socket
+
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "http.server", str(port), "--bind",
+                             "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 30:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        yield port
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+@pytest.mark.parametrize("backend, scheme", [("dask", "tcp://"), ("ray", ""), ("ray", "ray://")])
+@pytest.mark.parametrize("via", ["flag", "env"])
+@pytest.mark.parametrize("target", ["http", "closed"])
+def test_every_cluster_address_is_checked_within_15_s(backend, scheme, via, target, http_port,
+                                                      tmp_path, capsys, monkeypatch):
+    from cbf_marl.montecarlo.parallel import ADDRESS_ENV
+
+    port = http_port if target == "http" else _free_port()
+    address = f"{scheme}127.0.0.1:{port}"
+    for env in ADDRESS_ENV.values():
+        monkeypatch.delenv(env, raising=False)
+    extra = ["--backend", backend]
+    if via == "flag":
+        extra += ["--address", address]
+    else:
+        monkeypatch.setenv(ADDRESS_ENV[backend], address)
+    t0 = time.monotonic()
+    assert table(tmp_path / "x", *extra) == 2
+    elapsed = time.monotonic() - t0
+    line = _one_line(capsys)
+    assert address in line and elapsed < 15.0
+    if via == "env":
+        assert ADDRESS_ENV[backend] in line
+    assert ("is not a" in line) if target == "http" else ("cannot connect" in line)
+    assert not list(tmp_path.rglob("*.json"))
+
+
+def _serve_once(payload: bytes):
+    """A loopback listener that sends ``payload`` to its first client (a fake endpoint)."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+
+    def run():
+        conn, _ = srv.accept()
+        with conn:
+            conn.sendall(payload)
+            conn.settimeout(2)
+            try:
+                conn.recv(1024)
+            except OSError:
+                pass
+        srv.close()
+
+    threading.Thread(target=run, daemon=True).start()
+    return srv.getsockname()[1]
+
+
+def test_protocol_check_accepts_dask_and_grpc_answers():
+    """The check itself without ray/dask: a Dask-style handshake prelude and an HTTP/2
+    SETTINGS frame pass; the same bytes for the other backend do not."""
+    import struct
+
+    from cbf_marl.montecarlo.parallel import BackendUnavailableError, check_reachable
+
+    dask_hello = struct.pack("<QQQ", 8 * 2 + 40, 1, 40) + b"\x80" * 40
+    h2_settings = b"\x00\x00\x06\x04\x00\x00\x00\x00\x00" + b"\x00\x03\x00\x00\x00\x64"
+    check_reachable("dask", f"tcp://127.0.0.1:{_serve_once(dask_hello)}", timeout=2)
+    check_reachable("ray", f"127.0.0.1:{_serve_once(h2_settings)}", timeout=2)
+    check_reachable("ray", f"ray://127.0.0.1:{_serve_once(h2_settings)}", timeout=2)
+    with pytest.raises(BackendUnavailableError, match="not a Dask scheduler"):
+        check_reachable("dask", f"127.0.0.1:{_serve_once(h2_settings)}", timeout=2)
+    with pytest.raises(BackendUnavailableError, match="not a Ray cluster"):
+        check_reachable("ray", f"127.0.0.1:{_serve_once(dask_hello)}", timeout=2)

@@ -12,6 +12,7 @@ import functools
 import math
 import os
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable, Hashable, Iterable, Iterator, Sequence
@@ -130,23 +131,100 @@ def _host_port(backend: str, address: str) -> tuple[str, int] | None:
     return host.strip("[]") or "127.0.0.1", port_no
 
 
-def check_reachable(backend: str, address: str, timeout: float = CONNECT_TIMEOUT) -> None:
-    """Fail fast, with one line naming the address, when nothing listens there.
+#: environment variables the clients read when no address is given
+ADDRESS_ENV = {"ray": "RAY_ADDRESS", "dask": "DASK_SCHEDULER_ADDRESS"}
 
-    Ray's and Dask's clients otherwise retry for 30 s or more and end in a traceback.
+#: HTTP/2 client connection preface and an empty SETTINGS frame (RFC 9113, Sec. 3.4): Ray's
+#: GCS and client server speak gRPC, i.e. HTTP/2, and answer with a SETTINGS frame
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
+def _recv_exactly(sock: socket.socket, n: int) -> bytes:
+    out = b""
+    while len(out) < n:
+        chunk = sock.recv(n - len(out))
+        if not chunk:
+            break
+        out += chunk
+    return out
+
+
+def _speaks_dask(sock: socket.socket) -> str | None:
+    """None when the peer opens with a Dask comm handshake (a scheduler writes its handshake
+    first: 8-byte message length, 8-byte frame count, the frame lengths), else why not."""
+    head = _recv_exactly(sock, 16)
+    if len(head) < 16:
+        return "it closed the connection without a Dask handshake"
+    total, n_frames = struct.unpack("<QQ", head)
+    if not (1 <= n_frames <= 64 and 8 * (n_frames + 1) <= total <= 1 << 24):
+        return f"its first bytes {head[:8]!r} are no Dask handshake"
+    return None
+
+
+def _speaks_grpc(sock: socket.socket) -> str | None:
+    """None when the peer answers the HTTP/2 preface with a SETTINGS frame (gRPC), else why."""
+    sock.sendall(_H2_PREFACE)
+    head = _recv_exactly(sock, 9)
+    if len(head) < 9:
+        return "it closed the connection without an HTTP/2 (gRPC) answer"
+    if head[3] != 0x04 or head[5:9] != b"\0\0\0\0":
+        return f"its first bytes {head!r} are no HTTP/2 (gRPC) SETTINGS frame"
+    return None
+
+
+def check_reachable(
+    backend: str, address: str, timeout: float = CONNECT_TIMEOUT, source: str = "--address"
+) -> None:
+    """Fail fast, with one line naming the address (and where it came from: ``--address`` or
+    an environment variable), unless a Ray or Dask endpoint answers there.
+
+    Two steps, each within ``timeout`` (so at most 2 ``timeout`` in all): a TCP connection,
+    then the protocol: a Dask scheduler opens with its comm handshake, Ray's GCS and client
+    server (gRPC) answer the HTTP/2 preface with a SETTINGS frame. Without this, Ray's and
+    Dask's clients retry for 30 s or more, or hang at a listener that is something else (an
+    HTTP server), and end in a traceback. ``tls://`` addresses get the TCP step only.
     Raises BackendUnavailableError.
     """
     target = _host_port(backend, address)
     if target is None:
         return
+    where = f"{address} ({source})" if source != "--address" else address
     try:
-        socket.create_connection(target, timeout=timeout).close()
+        sock = socket.create_connection(target, timeout=timeout)
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
         raise BackendUnavailableError(
-            f"backend {backend!r}: cannot connect to the cluster at {address} "
-            f"({reason}); start the scheduler there or omit --address for a local cluster"
+            f"backend {backend!r}: cannot connect to the cluster at {where} "
+            f"({reason}); start the scheduler there or "
+            f"{'omit --address' if source == '--address' else 'unset ' + source} for a local "
+            "cluster"
         ) from None
+    with sock:
+        if address.strip().startswith("tls://"):
+            return
+        sock.settimeout(timeout)
+        try:
+            why = _speaks_dask(sock) if backend == "dask" else _speaks_grpc(sock)
+        except TimeoutError:
+            why = f"it sent no {'Dask handshake' if backend == 'dask' else 'gRPC answer'} " \
+                f"within {timeout:g} s"
+        except OSError as exc:
+            why = f"the connection failed ({exc.strerror or type(exc).__name__})"
+    if why is not None:
+        what = "a Dask scheduler" if backend == "dask" else "a Ray cluster (GCS or ray:// server)"
+        raise BackendUnavailableError(
+            f"backend {backend!r}: {where} is not {what}: {why}"
+        )
+
+
+def cluster_address(backend: str, address: str | None) -> tuple[str | None, str]:
+    """The address the client will use and where it comes from: ``--address``, else the
+    backend's environment variable (:data:`ADDRESS_ENV`), else (None, "") a local cluster."""
+    if address:
+        return address, "--address"
+    env = ADDRESS_ENV.get(backend)
+    value = os.environ.get(env, "").strip() if env else ""
+    return (value, env) if value and env else (None, "")
 
 
 @contextlib.contextmanager
@@ -162,8 +240,9 @@ def backend_context(backend: str, n_jobs: int, address: str | None = None) -> It
         with joblib.parallel_config(backend="loky", n_jobs=n_jobs):
             yield
         return
+    address, source = cluster_address(backend, address)
     if address:
-        check_reachable(backend, address)
+        check_reachable(backend, address, source=source)
     if backend == "ray":
         try:  # the optional 'dist' extra
             import ray  # the optional 'dist' extra
