@@ -89,10 +89,12 @@ def test_without_obstacles_it_is_the_lqr_bit_for_bit():
     np.testing.assert_array_equal(nom(p, v, v), lqr(p, v, v))
 
 
-def test_on_its_last_leg_an_agent_gets_the_lqr():
+def test_on_its_last_leg_an_agent_gets_the_saturated_lqr():
+    from dataclasses import replace
+
     params = scaled_params(2)
     obst = np.array([[0.0, 5.0, 1.0]])  # off every straight path below
-    nom, lqr = PathNominal(params), LQR(params)
+    nom, lqr = PathNominal(params, max_speed=2.5), LQR(replace(params, lqr_max_speed=2.5))
     goals = np.array([[6.0, -2.0], [-6.0, -3.0]])
     reset_nominal(nom, goals, obst)
     lqr.reset(goals)

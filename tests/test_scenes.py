@@ -137,7 +137,7 @@ def test_deadlock_resolution_option_errors():
         make_policy("none", deadlock_resolution=True)
     with pytest.raises(ValueError, match="angle must be in"):
         make_policy("pcca", deadlock_resolution={"angle": 120})
-    with pytest.raises(ValueError, match="deadlock_resolution must be True, False or a dict"):
+    with pytest.raises(ValueError, match="must be True, False, .turns., .right_hand. or a dict"):
         make_policy("pcca", deadlock_resolution="yes")
 
 
@@ -169,7 +169,7 @@ def test_scene_table_adds_h_obs_min_only_with_obstacles(tmp_path):
         assert not np.allclose(starts[0], starts[1])  # per-trial perturbations
     with pytest.raises(ValueError, match="scene must be one of"):
         TableConfig(scene="nope")
-    with pytest.raises(ValueError, match="n_agents for scene 'crossing' must be in 4..8"):
+    with pytest.raises(ValueError, match="n_agents for scene 'crossing' must be in 4..16"):
         TableConfig(scene="crossing", n_agents=2)
 
 
@@ -257,3 +257,52 @@ def test_deadlock_resolution_empty_dict_is_on_and_reported(tmp_path):
         assert "n_deadlock_active" in next(csv.reader(f))
     assert policy_label("pcca", {"deadlock_resolution": {}}) == "PCCA + deadlock res."
     assert policy_label("pcca", {"deadlock_resolution": False}) == "PCCA"
+
+
+@pytest.mark.parametrize("angle,offset", [(30.0, 2.0), (-50.0, -3.0), (45.0, -2.5)])
+def test_an_angled_off_centre_doorway(angle, offset):
+    from cbf_marl.policies.bottleneck import bottlenecks
+
+    sc = named_scenario("doorway", 8, seed=1, angle=angle, offset=offset, width=1.5)
+    params = scaled_params(8)
+    sc.validate(params)
+    th = np.radians(angle)
+    along = np.array([-np.sin(th), np.cos(th)])
+    normal = np.array([np.cos(th), np.sin(th)])
+    np.testing.assert_allclose(sc.obstacles[:, :2] @ normal, 0.0, atol=1e-12)  # on the line
+    side = sc.starts @ normal
+    assert (side < 0).sum() == 4 and (side > 0).sum() == 4  # 4 agents a side
+    assert np.all(np.sign(sc.goals @ normal) == -np.sign(side))  # through the wall
+    g = bottlenecks(sc.obstacles, params)
+    assert len(g) == 1  # the door, found from the map
+    np.testing.assert_allclose(g.m[0], offset * along, atol=1e-9)
+    assert 2 * g.w[0] == pytest.approx(1.5 * 2 * params.agent_radius)
+    with pytest.raises(ValueError, match="scene 'doorway' has no option 'angel'"):
+        named_scenario("doorway", 8, angel=30)
+
+
+@pytest.mark.parametrize("name", ["obstacles", "obstacles_dense"])
+def test_blocked_obstacle_fields_block_every_straight_path(name):
+    from cbf_marl.policies.path import segments_clear
+
+    params = scaled_params(8)
+    for seed in range(3):
+        sc = named_scenario(name, 8, seed=seed, blocked=True)
+        ob = sc.obstacles
+        assert not segments_clear(sc.starts, sc.goals, ob[:, :2], ob[:, 2] + 2.0).any()
+        sc.validate(params)
+    assert len(named_scenario("obstacles_dense", 8).obstacles) == 8
+    assert len(named_scenario("obstacles_dense", 16).obstacles) > 8  # the same density
+
+
+def test_scene_options_reach_the_table():
+    from cbf_marl.montecarlo.config import TableConfig
+
+    prm = scaled_params(8)
+    cfg = TableConfig(trials=2, scene="doorway", n_agents=8, params=prm,
+                      scene_options={"angle": 30.0, "offset": 2.0})
+    assert "--scene-option angle=30.0" in cfg.command()
+    plain = TableConfig(trials=2, scene="doorway", n_agents=8, params=prm).trial_set()
+    assert not np.allclose(cfg.trial_set()[0].obstacles[:3], plain[0].obstacles[:3])
+    with pytest.raises(ValueError, match="scene_options need a scene"):
+        TableConfig(scene_options={"angle": 3.0})

@@ -7,7 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from cbf_marl.commands.paths import check_output_file
-from cbf_marl.commands.table import parse_option_value
+from cbf_marl.commands.table import parse_key_values
 from cbf_marl.montecarlo.report import load_scenario, load_tables_json
 from cbf_marl.montecarlo.trial import run_trial
 from cbf_marl.params import ArenaParams, apply_param_overrides, scaled_params
@@ -37,6 +37,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "trials: trial TRIAL of `cbf-marl table --scene NAME --seed SEED`")
     p.add_argument("--scene-jitter", type=float, default=None,
                    help="the scene's start/goal perturbation radius (default 0.1; 0: exact)")
+    p.add_argument("--scene-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="a layout option of the scene as in `cbf-marl table --scene-option`")
     p.add_argument("--policy-option", action="append", default=[], metavar="KEY=VALUE",
                    help="a filter option as in `cbf-marl table --policy-option`, e.g. "
                    "deadlock_resolution=True; repeatable")
@@ -86,12 +88,8 @@ def run(args: argparse.Namespace) -> int:
     matplotlib.use("Agg")
     from cbf_marl.envs.rendering import save_panels_animation  # matplotlib, after Agg
 
-    options = {}
-    for item in args.policy_option:
-        key, eq, val = item.partition("=")
-        if not eq or not key.strip().isidentifier():
-            raise ValueError(f"--policy-option needs KEY=VALUE, got {item!r}")
-        options[key.strip()] = parse_option_value(val)
+    options = parse_key_values(args.policy_option, "--policy-option")
+    scene_options = parse_key_values(args.scene_option, "--scene-option")
     make_policy(args.policy, **options)  # unknown names or options: ValueError
     if args.scenario is not None and args.scene is not None:
         raise ValueError("--scenario and --scene exclude each other")
@@ -125,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         margin = _table2_margin(args.from_dir, args.policy, seed, args.n_agents, args.nominal)
     if args.scene is not None:
         sc = scene_trials(args.scene, args.trial + 1, args.seed, params, args.n_agents,
-                          args.scene_jitter)[args.trial]
+                          args.scene_jitter, **scene_options)[args.trial]
         what = f"{args.scene} trial {args.trial} (seed {args.seed}, table {args.table})"
         default_out = f"{args.scene}_{args.policy}_trial{args.trial}.gif"
     elif sc is None:

@@ -8,6 +8,7 @@ import math
 import sys
 import warnings
 from dataclasses import replace
+from typing import Any
 
 from cbf_marl.commands import CLIError
 from cbf_marl.commands.paths import check_output_dir
@@ -75,6 +76,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="radius of the scene's seeded start/goal perturbation (default 0.1; 0: the exact "
         "symmetric scene)",
+    )
+    p.add_argument(
+        "--scene-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a layout option of the scene, e.g. angle=30, offset=2, width=1.5 (doorway), "
+        "blocked=True, n_obstacles=6 (obstacles); repeatable",
     )
     p.add_argument(
         "--n-agents",
@@ -166,6 +175,18 @@ def parse_policy_options(values: list[str], rows: tuple[str, ...]) -> dict[str, 
     return per_row
 
 
+def parse_key_values(values: list[str], flag: str) -> dict[str, Any]:
+    """``KEY=VALUE`` flags as a dict (VALUE: :func:`parse_option_value`)."""
+    out: dict[str, Any] = {}
+    for item in values:
+        key, eq, val = item.partition("=")
+        key = key.strip()
+        if not eq or not key.isidentifier():
+            raise ValueError(f"{flag} needs KEY=VALUE, got {item!r}")
+        out[key] = parse_option_value(val)
+    return out
+
+
 def parse_tables(spec: str) -> tuple[int, ...]:
     try:
         tables = tuple(sorted({int(s) for s in spec.split(",") if s.strip()}))
@@ -219,6 +240,7 @@ def run(args: argparse.Namespace) -> int:
         params=params,
         scene=args.scene,
         scene_jitter=args.scene_jitter,
+        scene_options=parse_key_values(args.scene_option, "--scene-option"),
     )
     format_before = warnings.formatwarning
     warnings.formatwarning = _one_line_warning

@@ -40,6 +40,8 @@ class TableConfig:
             (:func:`cbf_marl.scenes.scene_trials`). None: the paper's.
         scene_jitter: radius of the scene's start/goal perturbation (None: the scene's default
             0.1; 0: the exact symmetric scene, every trial the same).
+        scene_options: the scene builder's layout options (``named_scenario(**options)``, e.g.
+            ``{"angle": 30, "offset": 2}`` for the doorway, ``{"blocked": True}``).
     """
 
     trials: int = 100
@@ -53,6 +55,7 @@ class TableConfig:
     max_steps: int | None = None
     scene: str | None = None
     scene_jitter: float | None = None
+    scene_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
@@ -100,15 +103,19 @@ class TableConfig:
                 raise ValueError(
                     f"n_agents for scene {self.scene!r} must be in {lo}..{hi}, got {self.n_agents}"
                 )
-            named_scenario(self.scene, self.n_agents, self.run_params, 0, self.scene_jitter)
+            named_scenario(self.scene, self.n_agents, self.run_params, 0, self.scene_jitter,
+                           **self.scene_options)
         elif self.scene_jitter is not None:
             raise ValueError("scene_jitter needs a scene")
+        elif self.scene_options:
+            raise ValueError("scene_options need a scene")
+        object.__setattr__(self, "scene_options", dict(self.scene_options))
 
     def trial_set(self) -> list[Scenario]:
         """The trials every row runs: the paper's random ones, or the scene's."""
         if self.scene is not None:
             return scene_trials(self.scene, self.trials, self.seed, self.run_params,
-                                self.n_agents, self.scene_jitter)
+                                self.n_agents, self.scene_jitter, **self.scene_options)
         return sample_trials(self.trials, self.seed, self.run_params, self.n_agents)
 
     @property
@@ -131,6 +138,7 @@ class TableConfig:
             parts.append(f"--scene {self.scene}")
         if self.scene_jitter is not None:
             parts.append(f"--scene-jitter {self.scene_jitter:g}")
+        parts += [f"--scene-option {k}={v!r}" for k, v in sorted(self.scene_options.items())]
         plain = tuple(p for p in self.policies if not is_mix(p))
         if plain:
             parts.append("--policies " + ("all" if plain == tuple(POLICIES) else ",".join(plain)))

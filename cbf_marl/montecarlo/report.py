@@ -281,6 +281,7 @@ def tables_json(run: TablesRun) -> dict[str, Any]:
             "n_agents": cfg.n_agents,
             "scene": cfg.scene,
             "scene_jitter": cfg.scene_jitter,
+            **({"scene_options": dict(cfg.scene_options)} if cfg.scene_options else {}),
             "nominal": cfg.nominal,
             "policies": list(cfg.policies),
             "tables": list(cfg.computed_tables),

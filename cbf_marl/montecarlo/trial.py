@@ -236,6 +236,9 @@ def _simulate(
     v = scenario.velocities.copy()
     a_prev = np.zeros((n, 2))
     filt.reset(n)
+    set_goals = getattr(filt.deadlock, "set_goals", None)
+    if set_goals is not None:  # the bottleneck protocol: agent i's own goal (row i only)
+        set_goals(goals)
     reset_nominal(nom, goals, scenario.obstacles)
     dt, umax, true_r_sq = params.dt, params.max_accel, params.true_r_sq
 

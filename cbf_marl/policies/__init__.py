@@ -37,9 +37,10 @@ def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) 
     A spec with counts (``"pcca:4,none:1"``) makes a :class:`~cbf_marl.policies.mixed.Mixed`
     population: agent i runs the i-th listed policy. ``pos_noise``, ``vel_noise`` and
     ``noise_seed`` give a decentralized policy's agents noisy views of the others
-    (:class:`~cbf_marl.policies.base.Sensing`). ``deadlock_resolution=True`` (or a dict of
-    options) turns on the right-hand-rule deadlock resolution of every agent with a filter
-    (:mod:`cbf_marl.policies.deadlock`; default off, the paper's).
+    (:class:`~cbf_marl.policies.base.Sensing`). ``deadlock_resolution=True`` turns on turn
+    taking at the map's bottlenecks with the right-hand rule elsewhere for every agent with a
+    filter (:mod:`cbf_marl.policies.bottleneck`), ``"right_hand"`` (or a dict of options) the
+    right-hand rule alone (:mod:`cbf_marl.policies.deadlock`); default off, the paper's.
     """
     noise = {k: options.pop(k) for k in SENSING_OPTIONS if k in options}
     deadlock = options.pop("deadlock_resolution", None)
@@ -48,7 +49,7 @@ def make_policy(policy: str, params: ArenaParams | None = None, **options: Any) 
         filt = Mixed(params, assignment=policy, **options)
     else:
         filt = instantiate(policy, params, **options)
-    resolver = make_deadlock_resolution(deadlock, filt.params.dt)
+    resolver = make_deadlock_resolution(deadlock, filt.params.dt, filt.params)
     if resolver is not None:
         if isinstance(filt, Passthrough):
             raise ValueError("deadlock_resolution needs a safety filter; policy 'none' has none")

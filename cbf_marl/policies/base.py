@@ -36,6 +36,7 @@ from cbf_marl.barriers import (
 )
 from cbf_marl.neighbors import check_sensing_radius, neighbour_lists, radius_pairs
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.bottleneck import BottleneckProtocol
 from cbf_marl.policies.deadlock import DeadlockResolution
 from cbf_marl.qp import Solution, get_backend, solve_least_infeasible
 
@@ -161,7 +162,7 @@ class SafetyFilter(abc.ABC):
     decentralized: ClassVar[bool] = True
     equation: ClassVar[str] = ""
     #: the ``deadlock_resolution`` option (None: off, the paper's); see policies/deadlock.py
-    deadlock: DeadlockResolution | None = None
+    deadlock: DeadlockResolution | BottleneckProtocol | None = None
 
     def __init__(
         self,
@@ -222,8 +223,8 @@ class SafetyFilter(abc.ABC):
             raise ValueError(f"u_nom must have shape ({n}, 2), got {u_nom.shape}")
         if not np.all(np.isfinite(u_nom)):
             raise ValueError("u_nom must be finite (no NaN or inf)")
-        if self.deadlock is not None:  # row i from agent i's own v_i and u_0i only
-            u_nom = self.deadlock(state.v, u_nom)
+        if self.deadlock is not None:  # row i: agent i's own u_0i and what it observes
+            u_nom = self.deadlock.resolve(state.p, state.v, u_nom, state.obstacles)
         return u_nom
 
 

@@ -1,5 +1,9 @@
 """Deadlock resolution: a consistent right-hand rotation of a stalled agent's nominal control.
 
+Since issue 21 ``deadlock_resolution=True`` is the turn taking at bottlenecks of
+:mod:`cbf_marl.policies.bottleneck`, which keeps this rotation for the agents away from every
+bottleneck; ``deadlock_resolution="right_hand"`` is this rule alone.
+
 CBF-QP collision avoidance has deadlocks: states where the filtered control of every agent is
 zero (it balances the nominal against the barrier rows) although no agent is at its goal, e.g.
 two agents exactly head-on (Wang, Ames & Egerstedt, "Safety barrier certificates for
@@ -31,12 +35,17 @@ unchanged (the same array object): the filter is exactly the paper's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbf_marl.metrics import GRIDLOCK_SPEED
+from cbf_marl.params import ArenaParams
+
+if TYPE_CHECKING:
+    from cbf_marl.policies.bottleneck import BottleneckProtocol
 
 FloatArray = NDArray[np.float64]
 
@@ -85,6 +94,12 @@ class DeadlockResolution:
         #: agent-samples at which the rotation was applied (diagnostics)
         self.n_active = 0
 
+    def resolve(
+        self, p: FloatArray, v: FloatArray, u_nom: FloatArray, obstacles: FloatArray
+    ) -> FloatArray:
+        """The filter's entry (the same as the bottleneck protocol's): ``self(v, u_nom)``."""
+        return self(v, u_nom)
+
     def __call__(self, v: FloatArray, u_nom: FloatArray) -> FloatArray:
         """The nominal each agent hands its filter; v, u_nom of shape (n_agents, 2)."""
         speed2 = np.add.reduce(v * v, axis=1)
@@ -110,21 +125,41 @@ def deadlock_enabled(option: object) -> bool:
     return option is not None and option is not False
 
 
-def make_deadlock_resolution(option: object, dt: float) -> DeadlockResolution | None:
-    """The ``deadlock_resolution`` filter option: False/None (the paper), True (defaults) or a
-    dict of :class:`DeadlockResolution` fields (``angle`` in degrees)."""
+def make_deadlock_resolution(
+    option: object, dt: float, params: ArenaParams | None = None
+) -> DeadlockResolution | BottleneckProtocol | None:
+    """The ``deadlock_resolution`` filter option: False/None (the paper), True (turn taking at
+    the map's bottlenecks and the right-hand rule elsewhere,
+    :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol`), ``"right_hand"`` (the
+    right-hand rule alone, as before issue 21), or a dict of :class:`DeadlockResolution` fields
+    (``angle`` in degrees; the right-hand rule) or, with ``"rule": "turns"``, of
+    :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol` fields."""
+    from cbf_marl.policies.bottleneck import BottleneckProtocol  # it uses DeadlockResolution
+
     if not deadlock_enabled(option):
         return None
-    if option is True:
+    if option is True or option == "turns":
+        prm = replace(params or ArenaParams(), dt=dt)
+        return BottleneckProtocol(prm, right_hand=DeadlockResolution(dt))
+    if option == "right_hand":
         return DeadlockResolution(dt)
     if isinstance(option, dict):
         kw = dict(option)
-        if "angle" in kw:
-            kw["angle"] = math.radians(float(kw["angle"]))
+        rule = kw.pop("rule", "right_hand")
         try:
+            if rule == "turns":
+                prm = replace(params or ArenaParams(), dt=dt)
+                return BottleneckProtocol(prm, right_hand=DeadlockResolution(dt), **kw)
+            if rule != "right_hand":
+                raise ValueError(
+                    f"deadlock_resolution: rule must be 'turns' or 'right_hand', got {rule!r}"
+                )
+            if "angle" in kw:
+                kw["angle"] = math.radians(float(kw["angle"]))
             return DeadlockResolution(dt, **kw)
         except TypeError as exc:
             raise ValueError(f"deadlock_resolution: {exc}") from None
     raise ValueError(
-        f"deadlock_resolution must be True, False or a dict of options, got {option!r}"
+        "deadlock_resolution must be True, False, 'turns', 'right_hand' or a dict of options, "
+        f"got {option!r}"
     )

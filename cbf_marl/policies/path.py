@@ -56,6 +56,8 @@ FloatArray = NDArray[np.float64]
 
 #: default clearance added to r0 + rho_k when inflating the obstacles for planning
 DEFAULT_MARGIN = 0.3
+#: default speed bound of the path nominal among obstacles (the saturated LQR's v_max, m/s)
+DEFAULT_MAX_SPEED = 3.0
 #: default number of polygon vertices per inflated obstacle
 DEFAULT_SIDES = 16
 _TOL = 1e-9
@@ -191,6 +193,10 @@ class PathNominal(LQR):
         switch: how far before a corner (along the next leg) it counts as passed
             (default r0 / 2).
         check_every: samples between the corner checks (default 2).
+        max_speed: with obstacles, the saturated LQR's speed bound v_max (the position error
+            clipped to e_max = (k_v / k_p) v_max, :class:`~cbf_marl.policies.nominal.LQR`;
+            default :data:`DEFAULT_MAX_SPEED`; ``params.lqr_max_speed`` when that is finite;
+            inf: none). Without obstacles it is not used: the paper's LQR.
     """
 
     def __init__(
@@ -200,8 +206,18 @@ class PathNominal(LQR):
         n_sides: int = DEFAULT_SIDES,
         switch: float | None = None,
         check_every: int = 2,
+        max_speed: float | None = None,
     ) -> None:
         super().__init__(params)
+        prm_vmax = self.params.lqr_max_speed
+        vmax = (prm_vmax if math.isfinite(prm_vmax) else DEFAULT_MAX_SPEED) if max_speed is None \
+            else float(max_speed)
+        if not vmax > 0:
+            raise ValueError(f"path nominal: max_speed must be > 0, got {max_speed!r}")
+        self.max_speed = vmax
+        self._lqr_max_error = self.max_error  # the LQR's own (inf: the paper's)
+        kp, kv = float(self.K[0, 0]), float(self.K[0, 2])
+        self._path_max_error = kv / kp * vmax
         if not (math.isfinite(margin) and margin >= 0):
             raise ValueError(f"path nominal: margin must be a number >= 0, got {margin!r}")
         if isinstance(n_sides, bool) or not isinstance(n_sides, int) or n_sides < 6:
@@ -231,6 +247,8 @@ class PathNominal(LQR):
             return
         self.obstacles = obst
         self.roadmap = Roadmap(obst, self.params, self.margin, self.n_sides) if len(obst) else None
+        # with obstacles the speed bound; without, the LQR's own saturation (the paper's: none)
+        self.max_error = self._lqr_max_error if self.roadmap is None else self._path_max_error
 
     def reset(self, goals: FloatArray) -> None:
         super().reset(goals)
