@@ -164,13 +164,14 @@ class _Batch:
         """For items w with active sets S (Kw, m): lam with G_SS lam_S = -r0_S (0 off S),
         z = z* + H^-1 A_S' lam_S, r = A z - lb, ok (False: G_SS singular). Items are solved
         in groups of equal |S| (no padding work)."""
+        every = w.size == self.K  # w = arange(K): no copies
         cnt = np.count_nonzero(S, axis=1)
         lam = _zeros((w.size, self.m))
         ok = np.ones(w.size, dtype=bool)
         dz = _zeros((w.size, self.zs.shape[1]))  # H^-1/2 A_S' lam_S
-        r0w = self.r0[w]
+        r0w = self.r0 if every else self.r0[w]
         k, i = np.nonzero(S)  # item-major, rows ascending
-        base = (self.item[w] * self.m)[k] + i  # flat row index
+        base = ((self.item if every else self.item[w]) * self.m)[k] + i  # flat row index
         offs = np.cumsum(cnt) - cnt  # item j's nonzeros: offs[j], ..., offs[j] + cnt[j] - 1
         for q in np.unique(cnt):
             if q == 0:
@@ -178,9 +179,10 @@ class _Batch:
             sel = np.flatnonzero(cnt == q)  # items with q active rows, in order
             nq = sel.size
             take = (offs[sel][:, None] + np.arange(q)).ravel()
+            kt, itk = k[take], i[take]
             As = np.take(self.rows, base[take], axis=0).reshape(nq, q, -1)
             Gs = np.matmul(As, As.transpose(0, 2, 1))  # G_SS = A_S H^-1 A_S'
-            rhs = -r0w[k[take], i[take]].reshape(nq, q)
+            rhs = -r0w[kt, itk].reshape(nq, q)
             if q == 1:
                 g = Gs[:, 0, 0]
                 good = g > _PIVOT_TOL
@@ -189,10 +191,10 @@ class _Batch:
                 x, good = _cholesky_solve(np.ascontiguousarray(Gs.transpose(1, 2, 0)), rhs.T)
                 lq = x.T
             ok[sel] = good
-            lam[k[take], i[take]] = lq.ravel()
+            lam[kt, itk] = lq.ravel()
             dz[sel] = np.matmul(lq[:, None, :], As)[:, 0]
-        z = self.zs[w] + self.sqrt_hinv * dz
-        if w.size == self.K:
+        z = (self.zs if every else self.zs[w]) + self.sqrt_hinv * dz
+        if every:
             r = self.grp.matvec(self.A, z) - self.lb
         else:
             r = np.matmul(self.A[self.item[w]], z[..., None])[..., 0] - self.lb[w]
@@ -203,10 +205,10 @@ class _Batch:
         r: FloatArray,
     ) -> NDArray[np.bool_]:
         """The KKT conditions on each item's own rows with its explicit z (module docstring)."""
-        rt = self.rtol[w]
+        rt = self.rtol if w.size == self.K else self.rtol[w]
         ltol = KKT_TOL * (1.0 + lam.max(axis=1, initial=0.0))
         # off S: r >= -tol; on S: |r| <= tol (NaN fails both)
-        rows_ok = np.all((r >= -rt) & ((r <= rt) | ~S), axis=1)
+        rows_ok = np.all(np.where(S, np.abs(r), -r) <= rt, axis=1)
         return rows_ok & (lam.min(axis=1, initial=0.0) >= -ltol) & np.isfinite(z).all(axis=1)
 
 
