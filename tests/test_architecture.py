@@ -41,6 +41,7 @@ FORBIDDEN: tuple[tuple[str, tuple[str, ...]], ...] = (
         ),
     ),
     ("cbf_marl.qp", ("cbf_marl.policies",)),
+    ("cbf_marl.qp_batch", ("cbf_marl.policies", "cbf_marl.envs")),
     ("cbf_marl.barriers", ("cbf_marl.policies",)),
     ("cbf_marl.dynamics", ("cbf_marl.policies",)),
     ("cbf_marl.params", ("cbf_marl.policies",)),
