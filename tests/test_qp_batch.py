@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cbf_marl import qp, qp_batch
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import POLICIES, make_policy
 from cbf_marl.policies.base import LEAST_INFEASIBLE, NOMINAL, QP
@@ -186,3 +187,42 @@ def test_vector_env_pdas_shield_tracks_the_exact_one(shield):
         arena_v0.vector_env(2, shield=shield, batch_solver="daqp")
     rl = arena_rl_v0.vector_env(2, shield=shield, batch_solver="pdas")
     assert rl.shield.bf.batch_solver == "pdas"
+
+
+def _flaky(H, f, A, lb):  # noqa: ANN001, ANN202
+    """DAQP, except that it "fails" on a deterministic third of the problems (by their data)."""
+    if int(abs(float(np.sum(lb))) * 1e3) % 3 == 0:
+        return qp.Solution(None, "failed: test")
+    return qp._solve_daqp(H, f, A, lb)
+
+
+@pytest.mark.parametrize("policy", list(POLICIES))
+def test_pdas_leftovers_go_to_the_filters_solver_and_fallback(policy, monkeypatch):
+    """With the vectorised solver answering nothing, every QP goes to the filter's own solver
+    (here one that fails a third of them) and on to the filter's fallback: the loop path's
+    statuses and flags, least-infeasible and braking included, and its controls (bit for bit
+    where the QP arrays are the loop's; PCCA's bounds come from a grouped product, round-off
+    apart)."""
+    monkeypatch.setitem(qp.SOLVERS, "flaky", _flaky)
+    monkeypatch.setattr(qp_batch, "solve_batch", _answers_nothing)
+    loop = batch_filter(make_policy(policy, PRM, solver="flaky"), 5)
+    fast = batch_filter(make_policy(policy, PRM, solver="flaky"), 5, batch_solver="pdas")
+    loop.reset(64)
+    fast.reset(64)
+    n_li = 0
+    for p, v, a, u0, k in STATES[:15]:
+        X, xx = pair_differences(p, v)
+        ref = loop.step(p, v, a, u0, k, X, xx)
+        got = fast.step(p, v, a, u0, k, X, xx)
+        assert np.array_equal(ref.status, got.status)
+        assert np.array_equal(ref.infeasible, got.infeasible)
+        for name in ("u", "wall_slack", "violation"):
+            assert np.allclose(getattr(ref, name), getattr(got, name), atol=1e-9), name
+        n_li += int(np.count_nonzero(ref.status >= LEAST_INFEASIBLE))
+    assert n_li > 0  # the fallbacks ran
+
+
+def _answers_nothing(hd, f, A, lb, item=None, **kw):  # noqa: ANN001, ANN202
+    K, nz = f.shape
+    z = np.zeros(K, dtype=np.int64)
+    return qp_batch.BatchSolution(np.zeros(K, bool), np.zeros((K, nz)), np.zeros(lb.shape), z)
