@@ -11,8 +11,8 @@ K nearest others whose size does not grow with N, the same flat infos and cost a
 from typing import Any
 
 from pettingzoo import AECEnv
-from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
 
+from cbf_marl.envs.arena import ArenaAEC, aec
 from cbf_marl.rl.env import SharedPolicyEnv
 from cbf_marl.rl.vector import vector_env
 
@@ -26,9 +26,9 @@ def parallel_env(shield: str = "none", **kwargs: Any) -> SharedPolicyEnv:
 
 def raw_env(shield: str = "none", **kwargs: Any) -> AECEnv:
     """The RL-ready arena as an AEC env, without wrappers."""
-    return parallel_to_aec_wrapper(SharedPolicyEnv(shield=shield, **kwargs))
+    return ArenaAEC(SharedPolicyEnv(shield=shield, **kwargs))
 
 
 def env(shield: str = "none", **kwargs: Any) -> AECEnv:
     """The RL-ready arena as an AEC env with PettingZoo's OrderEnforcingWrapper."""
-    return parallel_to_aec(SharedPolicyEnv(shield=shield, **kwargs))
+    return aec(SharedPolicyEnv(shield=shield, **kwargs))

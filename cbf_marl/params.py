@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
+from cbf_marl.limits import check_float32_safe
+
 #: fields that may be +inf (meaning "no bound")
 _MAY_BE_INF = ("lqr_max_speed",)
 #: fields that may be None (meaning "the same as another field", see the docstring)
@@ -80,6 +82,7 @@ class ArenaParams:
                     raise ValueError(f"{f.name} must be a real number, got {v!r}")
                 if not math.isfinite(v) and not (f.name in _MAY_BE_INF and v == math.inf):
                     raise ValueError(f"{f.name} must be finite, got {v!r}")
+                check_float32_safe(f.name, v)
         positive = (
             "agent_radius",
             "arena_radius",

@@ -356,6 +356,11 @@ def named_scenario(
         raise ValueError(f"n_agents for scene {name!r} must be an integer in {lo}..{hi}, got {n!r}")
     if params is None:
         params = scaled_params(int(n))
+    if jitter is not None and name not in SYMMETRIC_SCENES and float(jitter) != 0.0:
+        raise ValueError(
+            f"scene {name!r} takes no jitter (its trials are random draws; jittered scenes: "
+            f"{', '.join(SYMMETRIC_SCENES)}), got {jitter!r}"
+        )
     jitter = DEFAULT_JITTER if jitter is None else float(jitter)
     if not (math.isfinite(jitter) and 0.0 <= jitter <= params.agent_radius):
         raise ValueError(f"jitter must be in [0, r0 = {params.agent_radius:g}], got {jitter!r}")
@@ -378,7 +383,15 @@ def named_scenario(
             sc.starts + shift[0], sc.goals + shift[1], name=sc.name, obstacles=sc.obstacles
         )
     # the scene carries its arena: run_trial(policy, named_scenario(...)) needs no params
-    return replace(sc, arena_radius=params.arena_radius).validate(params)
+    try:
+        return replace(sc, arena_radius=params.arena_radius).validate(params)
+    except ValueError as exc:
+        if not jitter:
+            raise
+        raise ValueError(
+            f"jitter={jitter:g} does not fit scene {name!r} with n_agents={n} ({exc}); use a "
+            "smaller jitter"
+        ) from None
 
 
 def _unit_many(rng: np.random.Generator, n: int) -> tuple[FloatArray, FloatArray]:

@@ -40,8 +40,24 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 from cbf_marl.envs.arena import ArenaEnv
 from cbf_marl.envs.arena import parallel_env as arena_parallel_env
 from cbf_marl.envs.infos import shield_infos
+from cbf_marl.envs.setup import MAX_NOMINAL
 from cbf_marl.policies import PublicState, SafetyFilter, make_policy
 from cbf_marl.policies.base import FilterResult
+
+
+def check_nominal(u_nom: np.ndarray, names: list[str]) -> None:
+    """ValueError naming the agents whose nominal (N, 2) is not finite or beyond MAX_NOMINAL."""
+    bad = ~np.isfinite(u_nom).all(axis=-1)
+    if bad.any():
+        agents = [names[i] for i in np.flatnonzero(bad)]
+        raise ValueError(f"nominal actions of {agents} are not finite (NaN or inf)")
+    big = (np.abs(u_nom) > MAX_NOMINAL).any(axis=-1)
+    if big.any():
+        agents = [names[i] for i in np.flatnonzero(big)]
+        raise ValueError(
+            f"nominal actions of {agents} exceed {MAX_NOMINAL:g} m/s^2 in a component (the CBF "
+            "QP is meaningless at that scale); give nominals within the action box"
+        )
 
 
 class SafetyShield(BaseParallelWrapper):
@@ -90,9 +106,7 @@ class SafetyShield(BaseParallelWrapper):
         if not a.agents:
             raise RuntimeError("the episode is over (all agents are done); call reset()")
         u_nom = a.actions_to_array(actions)
-        if not np.all(np.isfinite(u_nom)):
-            bad = [a.possible_agents[i] for i in np.flatnonzero(~np.isfinite(u_nom).all(1))]
-            raise ValueError(f"nominal actions of {bad} are not finite (NaN or inf)")
+        check_nominal(u_nom, a.possible_agents)
         res = self.filter_actions(u_nom)
         self.last_result = res
         self._n_inf += res.infeasible

@@ -404,3 +404,165 @@ def test_protocol_check_accepts_dask_and_grpc_answers():
         check_reachable("dask", f"127.0.0.1:{_serve_once(h2_settings)}", timeout=2)
     with pytest.raises(BackendUnavailableError, match="not a Ray cluster"):
         check_reachable("ray", f"127.0.0.1:{_serve_once(dask_hello)}", timeout=2)
+
+
+# ----- item 7: sizes checked with the memory they would need, before allocating ------------------
+def test_huge_env_is_refused_before_allocating():
+    from cbf_marl import arena_v0
+
+    with pytest.raises(ValueError, match=r"n_agents=100000 .* would need about .* of memory"):
+        arena_v0.parallel_env(n_agents=100000)
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--trials", "1000000000"], "--trials 1000000000"),
+        (["--n-agents", "5000"], "--n-agents must be in 1..1000"),
+    ],
+)
+def test_huge_tables_are_refused_before_any_trial(argv, needle, tmp_path, capsys, monkeypatch):
+    import cbf_marl.scenarios as scenarios
+
+    def boom(*a, **k):  # pragma: no cover - drawing the trials is the failure
+        raise AssertionError("the trial set was drawn")
+
+    monkeypatch.setattr(scenarios, "sample_trials", boom)
+    assert main(["table", "--out", str(tmp_path / "o"), "--no-progress", *argv]) == 2
+    assert needle in _one_line(capsys)
+    assert not (tmp_path / "o").exists()
+
+
+def test_table_memory_estimate_is_linear_in_trials():
+    from cbf_marl.montecarlo.config import TableConfig, table_memory_bytes
+
+    cfg = TableConfig(trials=100)
+    assert cfg.memory_bytes() == pytest.approx(table_memory_bytes(100, 5, 6, 2))
+    assert cfg.memory_bytes(10**9) == pytest.approx(10**7 * cfg.memory_bytes())
+    cfg.check_size()  # the paper's run fits anywhere
+
+
+# ----- item 9: float32-safe limits of every Box bound and observation ----------------------------
+@pytest.mark.parametrize("kw", [{"max_accel": 1e300}, {"arena_radius": 1e300}])
+def test_values_beyond_float32_are_refused(kw):
+    from cbf_marl import arena_v0
+    from cbf_marl.params import ArenaParams
+
+    with pytest.raises(ValueError, match=f"{next(iter(kw))} must be at most 1e\\+15"):
+        arena_v0.parallel_env(**kw)
+    with pytest.raises(ValueError, match=f"{next(iter(kw))} must be at most"):
+        ArenaParams(**kw)
+
+
+def test_largest_allowed_values_keep_spaces_and_observations_finite():
+    import numpy as np
+
+    from cbf_marl import arena_v0
+
+    env = arena_v0.parallel_env(n_agents=3, max_accel=1e15, arena_radius=1e15)
+    obs, _ = env.reset(seed=0)
+    a = env.possible_agents[0]
+    assert np.isfinite(env.action_space(a).high).all()
+    assert np.isfinite(env.observation_space(a).high[4:6]).all()
+    big = {k: env.action_space(k).high.astype(float) for k in env.agents}
+    for _ in range(3):
+        obs, rew, *_ = env.step(big)
+        assert all(np.isfinite(o).all() for o in obs.values())
+        assert all(np.isfinite(r) for r in rew.values())
+
+
+# ----- item 8: a shielded env given a huge finite nominal ----------------------------------------
+def test_shield_refuses_a_nominal_it_cannot_filter_and_filters_one_it_can():
+    import numpy as np
+
+    from cbf_marl.shield import shielded_env
+
+    for policy in ("pcca", "centralized"):
+        env = shielded_env(policy, n_agents=3)
+        env.reset(seed=0)
+        with pytest.raises(ValueError, match=r"nominal actions of \['agent_0'\] exceed 1e\+06"):
+            env.step({a: np.array([1e20 if a == "agent_0" else 0.0, 0.0]) for a in env.agents})
+        _, _, _, _, infos = env.step({a: np.array([1e6, 0.0]) for a in env.agents})
+        assert all(infos[a]["filter_status"] in (0, 1) for a in env.agents)  # a QP answer
+    from cbf_marl import arena_v0
+
+    venv = arena_v0.vector_env(num_envs=2, shield="pcca", n_agents=3)
+    venv.reset(seed=0)
+    u = np.zeros((2, 3, 2))
+    u[1, 2, 0] = 1e20
+    with pytest.raises(ValueError, match=r"\[sub-env, agent\] \[\[1, 2\]\]"):
+        venv.step(u)
+
+
+# ----- item 10: the smaller ones, each a one-line error --------------------------------------------
+SMALL = [
+    (["--sensing-radius=-inf"], "--sensing-radius must be > 0"),
+    (["--policies", ""], "--policies needs 'all' or at least one"),
+    (["--policies", "df,df"], "--policies names df more than once"),
+    (["--mix", "pcca:4,none:1", "--mix", "pcca:4,none:1"], "is given more than once"),
+    (["--policies", "df", "--policy-option", "sensing_radius=5", "--sensing-radius", "10"],
+     "give the sensing radius once"),
+    (["--scene", "obstacles", "--scene-jitter", "0.5", "--n-agents", "4"], "takes no jitter"),
+    (["--scene", "antipodal", "--scene-jitter", "2", "--n-agents", "24"],
+     "jitter=2 does not fit scene 'antipodal'"),
+    (["--scene", "doorway", "--scene-jitter", "2", "--n-agents", "8"],
+     "jitter=2 does not fit scene 'doorway'"),
+]
+
+
+@pytest.mark.parametrize("argv, needle", SMALL)
+def test_small_table_mistakes_are_one_line(argv, needle, tmp_path, capsys):
+    assert main(["table", "--trials", "2", "--horizon", "5", "--no-progress", "--jobs", "1",
+                 "--out", str(tmp_path / "o"), *argv]) == 2
+    assert needle in _one_line(capsys)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--policies", "df,df"], "--policies names df more than once"),
+        (["--n-agents", "5,5"], "--n-agents names 5 more than once"),
+        (["--sensing-radius=-inf"], "--sensing-radius must be > 0"),
+    ],
+)
+def test_small_bench_mistakes_are_one_line(argv, needle, capsys):
+    assert main(["bench", "--steps", "1", *argv]) == 2
+    assert needle in _one_line(capsys)
+
+
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--log-std-init", "nan"], "log_std_init must be a number"),
+        (["--reward", "reward_progress=nan"], "reward weight reward_progress must be finite"),
+        (["--max-accel", "0"], "max_accel must be a finite number > 0"),
+    ],
+)
+def test_small_train_mistakes_leave_no_folder(argv, needle, tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    assert main(["train", "--timesteps", "64", "--out", str(tmp_path / "o"), *argv]) == 2
+    assert needle.replace("must be finite", "must be a finite number") in _one_line(capsys)
+    assert not (tmp_path / "o").exists()
+
+
+def test_complex_actions_and_done_agents_are_value_errors():
+    import numpy as np
+
+    from cbf_marl import arena_v0
+
+    env = arena_v0.parallel_env(n_agents=2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action of agent_0 must be real"):
+        env.step({"agent_0": np.array([1 + 2j, 0]), "agent_1": np.zeros(2)})
+    venv = arena_v0.vector_env(num_envs=1, n_agents=2)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="must be real"):
+        venv.step(np.zeros((1, 2, 2)) + 1j)
+    aec = arena_v0.env(n_agents=2, max_cycles=1)
+    aec.reset(seed=0)
+    aec.step(np.zeros(2))
+    aec.step(np.zeros(2))  # the episode is truncated: both agents are done
+    with pytest.raises(ValueError, match="is done .* step it with None"):
+        aec.step(np.zeros(2))
+    aec.step(None)  # PettingZoo's convention still works

@@ -65,8 +65,14 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         check_output_file(args.json, "--json")  # before any timing
     policies = list(POLICIES) if args.policies == ["all"] else args.policies
+    if not policies:
+        raise ValueError("--policies needs 'all' or at least one policy name")
     for name in policies:
         get_policy_class(name)  # unknown names: ValueError listing the known ones
+    for what, values in (("--policies", policies), ("--n-agents", args.n_agents)):
+        dup = sorted({str(v) for v in values if values.count(v) > 1})
+        if dup:
+            raise ValueError(f"{what} names {', '.join(dup)} more than once")
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}")
     if any(n < 1 for n in args.n_agents):

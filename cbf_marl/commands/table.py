@@ -21,6 +21,8 @@ from cbf_marl.policies.spec import option_accepted, parse_mixes, parse_policy_li
 from cbf_marl.scenes import SCENES
 
 _HELP_SUPPRESS = argparse.SUPPRESS
+#: the largest --n-agents (the help's "up to 1000": the sampler and the cache are measured there)
+MAX_TABLE_AGENTS = 1000
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -199,7 +201,7 @@ def parse_tables(spec: str) -> tuple[int, ...]:
 
 def sensing_option(radius: float | None) -> list[str]:
     """``--sensing-radius R`` as the filter option of every row (none: the paper's inf)."""
-    if radius is None or math.isinf(radius):
+    if radius is None or radius == math.inf:
         return []
     if not radius > 0:  # NaN too
         raise ValueError(f"--sensing-radius must be > 0 (or inf), got {radius}")
@@ -212,8 +214,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--trials must be >= 1, got {args.trials}")
     if args.seed < 0:
         raise ValueError(f"--seed must be >= 0, got {args.seed}")
-    if args.n_agents < 1:
-        raise ValueError(f"--n-agents must be >= 1, got {args.n_agents}")
+    if not 1 <= args.n_agents <= MAX_TABLE_AGENTS:
+        raise ValueError(f"--n-agents must be in 1..{MAX_TABLE_AGENTS}, got {args.n_agents}")
     if args.jobs == 0:
         raise ValueError("--jobs must be a positive number of workers or -1 (all cores)")
     if args.backend not in BACKENDS:
@@ -225,7 +227,15 @@ def run(args: argparse.Namespace) -> int:
         params = replace(params, horizon=args.horizon)
     params = apply_param_overrides(params, args.param, forbidden=("n_agents", "barrier_margin"))
     mixes = parse_mixes(args.mix)
-    policies = () if args.policies is None and mixes else parse_policy_list(args.policies or "all")
+    if args.policies is None:
+        policies = () if mixes else parse_policy_list("all")
+    else:
+        policies = parse_policy_list(args.policies)  # "" is an error, not "all"
+    if args.sensing_radius is not None and any(
+        o.partition("=")[0].strip() == "sensing_radius" for o in args.policy_option
+    ):
+        raise ValueError("give the sensing radius once: --sensing-radius or --policy-option "
+                         "sensing_radius=..., not both")
     rows = (*policies, *mixes)
     config = TableConfig(
         trials=args.trials,
@@ -242,6 +252,7 @@ def run(args: argparse.Namespace) -> int:
         scene_jitter=args.scene_jitter,
         scene_options=parse_key_values(args.scene_option, "--scene-option"),
     )
+    config.check_size("--trials")  # before the trial set is drawn
     format_before = warnings.formatwarning
     warnings.formatwarning = _one_line_warning
     try:

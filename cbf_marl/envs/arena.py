@@ -14,7 +14,8 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 from pettingzoo import AECEnv, ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec, parallel_to_aec_wrapper
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from cbf_marl.barriers import nearest_obstacles
 from cbf_marl.dynamics import clip_accel
@@ -441,9 +442,28 @@ def parallel_env(**kwargs: Any) -> ArenaEnv:
     return ArenaEnv(**kwargs)
 
 
+class ArenaAEC(parallel_to_aec_wrapper):
+    """PettingZoo's parallel-to-AEC conversion, with a ValueError naming the agent (instead of
+    a bare AssertionError) when a done agent is stepped with an action other than None."""
+
+    def step(self, action: Any) -> None:
+        agent = self.agent_selection
+        if action is not None and (self.terminations.get(agent) or self.truncations.get(agent)):
+            raise ValueError(
+                f"{agent} is done (terminated or truncated): step it with None (PettingZoo's "
+                "convention for done agents) or call reset()"
+            )
+        super().step(action)
+
+
+def aec(par_env: Any) -> AECEnv:
+    """``par_env`` as an AEC env with PettingZoo's OrderEnforcingWrapper (:class:`ArenaAEC`)."""
+    return OrderEnforcingWrapper(ArenaAEC(par_env))
+
+
 def raw_env(**kwargs: Any) -> AECEnv:
     """The arena as an AEC env, without wrappers."""
-    return parallel_to_aec_wrapper(ArenaEnv(**kwargs))
+    return ArenaAEC(ArenaEnv(**kwargs))
 
 
 def env(**kwargs: Any) -> AECEnv:
@@ -452,4 +472,4 @@ def env(**kwargs: Any) -> AECEnv:
     No ClipOutOfBounds / AssertOutOfBounds wrapper: the env clips actions itself and counts
     the clipping in ``infos[agent]["accel_clipped"]``.
     """
-    return parallel_to_aec(ArenaEnv(**kwargs))
+    return aec(ArenaEnv(**kwargs))

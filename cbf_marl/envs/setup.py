@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from cbf_marl.limits import check_float32_safe, check_memory, largest_fitting
 from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.scenarios import Scenario, check_fits
 
@@ -24,6 +25,14 @@ from cbf_marl.scenarios import Scenario, check_fits
 #: least-infeasible points ask for up to 152), so Tables I/II are unchanged.
 DEFAULT_MAX_ACCEL = 10.0
 
+#: the largest nominal acceleration component the shield filters (m/s^2; the Monte Carlo's
+#: ``ArenaParams.max_accel``). Beyond it the QP's rows are ill-conditioned against the cost
+#: (measured, issue 20 item 8: PCCA reports every QP infeasible and brakes from |u_0| = 1e20 on,
+#: Centralized from 1e15), so such a nominal is refused with a ValueError naming the agents.
+#: Between the action box (±max_accel) and this the nominal is filtered as given and the env
+#: clips the filter's output (``filter_u_safe`` is before that clip); give nominals in the box.
+MAX_NOMINAL = 1e6
+
 #: Random starts and goals need N r0^2 <= this * R0^2: the sequential sampler places 15, 30 or
 #: 50 agents reliably at 0.42 and fails at 0.47-0.5 (random sequential adsorption jams near 0.55).
 MAX_RANDOM_DENSITY = 0.4
@@ -36,6 +45,7 @@ def _check_radius(arena_radius: object) -> float:
         or not math.isfinite(arena_radius)
     ):
         raise ValueError(f"arena_radius must be a finite number, got {arena_radius!r}")
+    check_float32_safe("arena_radius", float(arena_radius))
     return float(arena_radius)
 
 
@@ -68,6 +78,7 @@ def env_params(
             raise ValueError(f"n_agents must be an integer, got {n_agents!r}")
         if n_agents < 1:
             raise ValueError(f"n_agents must be >= 1, got {n_agents!r}")
+        check_env_size(int(n_agents))
         if int(n_agents) != base.n_agents:
             prm = scaled_params(int(n_agents), base, radius)
     if radius is not None:
@@ -106,7 +117,31 @@ def check_max_accel(max_accel: object) -> float:
         or not 0 < max_accel < math.inf
     ):
         raise ValueError(f"max_accel must be a finite number > 0, got {max_accel!r}")
+    check_float32_safe("max_accel", float(max_accel))
     return float(max_accel)
+
+
+def env_memory_bytes(n_agents: int, observed_obstacles: int = 0) -> float:
+    """Estimated bytes of an arena of ``n_agents``: per agent a float32 Box (low, high) and an
+    observation of obs_dim = 6 + 6 (N - 1) + 3 M entries (and a float64 working copy), the
+    others' index N (N - 1), and the pair terms of the N (N - 1) / 2 pairs (about 8 float64
+    arrays)."""
+    n = float(n_agents)
+    obs_dim = 6 + 6 * (n - 1) + 3 * observed_obstacles
+    return n * obs_dim * (4 * 2 + 4 + 8) + 8 * n * (n - 1) + 64 * n * (n - 1) / 2
+
+
+def check_env_size(n_agents: int, observed_obstacles: int = 0) -> None:
+    """ValueError naming ``n_agents`` when the arena would not fit in memory (before any
+    allocation; issue 20 item 7)."""
+    need = env_memory_bytes(n_agents, observed_obstacles)
+    if need > 1e8:  # only then is it worth reading /proc/meminfo
+        check_memory(
+            f"n_agents={n_agents} (observations of 6 + 6 (N - 1) entries per agent, "
+            "N (N - 1) / 2 pairs)",
+            need,
+            largest_fitting(lambda k: env_memory_bytes(k, observed_obstacles), 1, n_agents),
+        )
 
 
 def check_scenario(scenario: Scenario, params: ArenaParams, what: str) -> None:
@@ -172,6 +207,8 @@ def actions_to_array(
     u = np.empty((n, 2))
     for i, name in enumerate(names):
         a = actions[name]
+        if np.iscomplexobj(a):  # np.asarray(..., float64) would drop the imaginary part
+            raise ValueError(f"action of {name} must be real, got the complex {a!r}")
         try:
             arr = np.asarray(a, dtype=np.float64)
         except (TypeError, ValueError):

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from cbf_marl.dynamics import step as zoh_step
 from cbf_marl.envs.arena import ArenaEnv, Measures, measure, observations
 from cbf_marl.envs.infos import ARENA_INFO_KEYS, SHIELD_INFO_KEYS, STATUS_RESET
+from cbf_marl.envs.setup import MAX_NOMINAL
 from cbf_marl.policies import PublicState, SafetyFilter, make_policy
 from cbf_marl.policies.base import NOMINAL
 from cbf_marl.policies.batch import BatchFilter, BatchStep, batch_filter
@@ -61,6 +62,8 @@ def check_num_envs(num_envs: object) -> int:
 def check_actions(actions: object, shape: tuple[int, ...], name: str = "actions") -> FloatArray:
     """``actions`` as a float64 array of ``shape`` (a private copy), or a ValueError naming
     ``name`` (wrong shape, not numeric, NaN or inf)."""
+    if np.iscomplexobj(actions):  # type: ignore[arg-type]  # float64 would drop the imaginary part
+        raise ValueError(f"{name} must be real, got a complex array")
     try:
         u = np.array(actions, dtype=np.float64)
     except (TypeError, ValueError):
@@ -347,6 +350,14 @@ class ArenaVectorEnv:
         if not self._started:
             raise RuntimeError("call reset() before step()")
         u = check_actions(actions, (self.num_envs, self.n, 2))
+        if self.shield is not None:
+            big = (np.abs(u) > MAX_NOMINAL).any(axis=-1)
+            if big.any():
+                raise ValueError(
+                    f"nominal actions exceed {MAX_NOMINAL:g} m/s^2 at [sub-env, agent] "
+                    f"{np.argwhere(big)[:8].tolist()} (the CBF QP is meaningless at that "
+                    "scale); give nominals within the action box"
+                )
         return self._finish(*self._advance(u))
 
     def _advance(self, u: FloatArray) -> tuple[FloatArray, BoolArray, BoolArray]:

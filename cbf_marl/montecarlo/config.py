@@ -8,11 +8,22 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from cbf_marl.limits import check_memory, largest_fitting
 from cbf_marl.params import ArenaParams, scaled_params
 from cbf_marl.policies import POLICIES, Mixed, get_policy_class
 from cbf_marl.policies.spec import canonical_row, is_mix, option_accepted, parse_mix
 from cbf_marl.scenarios import Scenario, sample_trials
 from cbf_marl.scenes import SCENE_N_RANGE, SCENES, named_scenario, scene_trials
+
+
+def table_memory_bytes(trials: int, n_agents: int, n_rows: int, n_tables: int) -> float:
+    """Estimated bytes of a table run: per trial its scenario, and per row and table its result
+    dict and trials.csv record (Python floats: ~32 bytes each, per-agent lists and the
+    N (N - 1) / 2 pair minima)."""
+    n = float(n_agents)
+    per_result = 2000.0 + 6 * 32 * n + 32 * n * (n - 1) / 2
+    return float(trials) * (2 * n_rows * n_tables * per_result + 600 + 48 * n)
+
 
 #: display names of the tables
 TABLE_NAMES = {1: "Table I", 2: "Table II"}
@@ -110,6 +121,24 @@ class TableConfig:
         elif self.scene_options:
             raise ValueError("scene_options need a scene")
         object.__setattr__(self, "scene_options", dict(self.scene_options))
+
+    def memory_bytes(self, trials: int | None = None) -> float:
+        """Estimated bytes the run holds in memory (:func:`table_memory_bytes`)."""
+        return table_memory_bytes(self.trials if trials is None else trials, self.n_agents,
+                                  len(self.policies), len(self.computed_tables))
+
+    def check_size(self, flag: str = "trials") -> None:
+        """ValueError naming ``flag`` when the run's results would not fit in memory (before the
+        trial set is drawn; issue 20 item 7)."""
+        need = self.memory_bytes()
+        if need > 1e8:
+            check_memory(
+                f"{flag} {self.trials} ({len(self.policies)} rows x "
+                f"{len(self.computed_tables)} tables of N = {self.n_agents} trials, all held "
+                "until the tables are written)",
+                need,
+                largest_fitting(self.memory_bytes, 1, self.trials),
+            )
 
     def trial_set(self) -> list[Scenario]:
         """The trials every row runs: the paper's random ones, or the scene's."""

@@ -274,6 +274,7 @@ def run_tables(
     for policy in config.policies:  # fail early on bad policy options
         if config.options(policy) or is_mix(policy):
             make_policy(policy, params, **config.options(policy))
+    config.check_size("trials")
     scenarios = config.trial_set()
     cache = TrialCache(out_dir / "cache")
 

@@ -103,6 +103,9 @@ def parse_policy_list(spec: str) -> tuple[str, ...]:
         raise ValueError("--policies needs 'all' or at least one policy name")
     for n in names:
         get_policy_class(n)
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"--policies names {', '.join(dup)} more than once")
     order = {k: i for i, k in enumerate([*POLICIES, "none"])}
     return tuple(sorted(dict.fromkeys(names), key=lambda k: order.get(k, len(order))))
 
@@ -118,5 +121,8 @@ def parse_mixes(values: list[str]) -> tuple[str, ...]:
                 raise ValueError(
                     f"--mix {spec!r}: expected policy:count pairs, e.g. pcca:4,none:1"
                 )
-            out.append(canonical_row(spec))
-    return tuple(dict.fromkeys(out))
+            row = canonical_row(spec)
+            if row in out:
+                raise ValueError(f"--mix {spec.strip()!r} is given more than once")
+            out.append(row)
+    return tuple(out)

@@ -28,6 +28,7 @@ import csv
 import dataclasses
 import json
 import logging
+import math
 import platform
 import sys
 import time
@@ -47,6 +48,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Check
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
 import cbf_marl
+from cbf_marl.envs.setup import check_max_accel
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies import EXTRA_FILTERS, POLICIES
 from cbf_marl.policies.rl import CONFIG_FILE, MODEL_FILE, SPEC_ATTR
@@ -196,6 +198,15 @@ class TrainConfig:
         unknown = sorted(set(self.rewards) - set(DEFAULT_REWARDS))
         if unknown:
             raise ValueError(f"unknown reward weights {unknown}; known: {list(DEFAULT_REWARDS)}")
+        # checked here, before train() creates the output directory (issue 20 item 10)
+        for k, v in self.rewards.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"reward weight {k} must be a finite number, got {v!r}")
+        if self.max_accel is not None:
+            check_max_accel(self.max_accel)
+        lsi = self.hyperparameters.get("policy_kwargs", {}).get("log_std_init")
+        if lsi is not None and not (isinstance(lsi, (int, float)) and -20 <= lsi <= 5):
+            raise ValueError(f"log_std_init must be a number in [-20, 5], got {lsi!r}")
         for s in self.eval_shields:
             if s not in SHIELDS:
                 raise ValueError(f"unknown eval shield {s!r}; known: {', '.join(SHIELDS)}")
