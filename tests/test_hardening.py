@@ -494,7 +494,7 @@ def test_shield_refuses_a_nominal_it_cannot_filter_and_filters_one_it_can():
         venv.step(u)
 
 
-# ----- item 10: the smaller ones, each a one-line error --------------------------------------------
+# ----- item 10: the smaller ones, each a one-line error -----------------------------------------
 SMALL = [
     (["--sensing-radius=-inf"], "--sensing-radius must be > 0"),
     (["--policies", ""], "--policies needs 'all' or at least one"),
