@@ -55,3 +55,4 @@ nav:
           - Seed 11: results/rl_front_gated_seed11.md
       - Safe-RL comparison: results/safe_rl.md
       - Scene tables: results/scenes.md
+      - MARL baselines (TorchRL, BenchMARL): results/baselines.md

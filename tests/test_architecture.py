@@ -24,6 +24,7 @@ HEAVY = (
     "torch", "stable_baselines3", "supersuit", "matplotlib", "ray", "dask", "rich", "tqdm.rich",
     "scipy.spatial",  # 0.3 s to import; only a finite sensing radius needs it (neighbors.py)
     "rvo2",  # the optional orca extra: imported where ORCA runs (policies/orca.py)
+    "torchrl", "tensordict", "benchmarl",  # the integrations extra (cbf_marl/integrations)
 )
 
 #: (importer prefix, forbidden target prefixes)
@@ -255,3 +256,16 @@ def test_function_local_imports_only_defer_heavy_dependencies():
             elif not _has_reason(lines, line):
                 bad.append(f"{m}:{line} lazy import of {t} without a reason comment")
     assert not bad, "\n".join(bad)
+
+
+def test_only_the_integrations_import_the_integrations():
+    """cbf_marl.integrations (TorchRL, BenchMARL) is a leaf: the core never imports it."""
+    bad = [
+        f"{m}:{line} imports {t}"
+        for m, imps in IMPORTS.items()
+        if not m.startswith("cbf_marl.integrations")
+        for t, line, _ in imps
+        if (_internal(t) or "").startswith("cbf_marl.integrations")
+    ]
+    assert not bad, "\n".join(bad)
+    assert "cbf_marl.integrations.torchrl_env" in HEAVY_MODULES

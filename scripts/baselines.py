@@ -1,0 +1,162 @@
+"""The MARL baselines of docs/results/baselines.md: TorchRL MAPPO, BenchMARL MAPPO and IPPO on
+the default ``arena_rl_v0`` task (5 agents, 200-step episodes), without and with the PCCA shield.
+
+One run at a time (each is one example script with ``--log``; heavy, run it in the background)::
+
+    python scripts/baselines.py run benchmarl_mappo-none --frames 120000 --max-minutes 18
+    python scripts/baselines.py plot
+
+``run NAME`` runs the example of NAME (``{torchrl_mappo, benchmarl_mappo, benchmarl_ippo}-{none,
+pcca}``) and writes its per-batch curve (frames, success, episode cost, return: the episodes
+that ended in each collected batch) to ``docs/results/baselines/NAME.jsonl`` with the exact
+command, the commit, the wall time and the load in ``NAME.json`` (``--max-minutes`` stops a
+run at that wall time, keeping the batches logged so far, and says so there). ``plot`` draws
+every logged run (success, cost, return against frames, as VMAS and BenchMARL publish them) into
+``docs/results/baselines.png`` and writes the table between the ``baselines`` markers of
+``docs/results/baselines.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from _docs import fmt, replace_section
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "docs" / "results" / "baselines"
+ALGOS = ("torchrl_mappo", "benchmarl_mappo", "benchmarl_ippo")
+SHIELDS = ("none", "pcca")
+NAMES = tuple(f"{a}-{s}" for a in ALGOS for s in SHIELDS)
+#: arenas per batch and episode length (both examples' defaults): a batch is 30 x 200 frames
+N_ENVS, MAX_CYCLES = 30, 200
+
+
+def command(name: str, frames: int, seed: int) -> list[str]:
+    """The example's command line of run ``name`` (relative paths, as documented)."""
+    algo, shield = name.split("-")
+    log = f"docs/results/baselines/{name}.jsonl"
+    if algo == "torchrl_mappo":
+        batches = max(1, frames // (N_ENVS * MAX_CYCLES))
+        return ["python", "examples/torchrl_ppo.py", "--batches", str(batches),
+                "--shield", shield, "--seed", str(seed), "--log", log]  # fmt: skip
+    return ["python", "examples/benchmarl_mappo.py", "--algorithm", algo.split("_")[1],
+            "--shield", shield, "--frames", str(frames), "--seed", str(seed),
+            "--log", log]  # fmt: skip
+
+
+def run(name: str, frames: int, seed: int, max_minutes: float | None = None) -> Path:
+    if name not in NAMES:
+        raise SystemExit(f"run name must be one of {', '.join(NAMES)}; got {name!r}")
+    OUT.mkdir(parents=True, exist_ok=True)
+    log = OUT / f"{name}.jsonl"
+    log.unlink(missing_ok=True)
+    cmd = command(name, frames, seed)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
+                            capture_output=True, text=True).stdout.strip()  # fmt: skip
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, *cmd[1:]], cwd=ROOT)
+    try:  # the wall-clock budget: stop after max_minutes, keeping the batches logged so far
+        proc.wait(timeout=None if max_minutes is None else 60.0 * max_minutes)
+        stopped = False
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        proc.wait()
+        stopped = True
+    if not stopped and proc.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed with exit code {proc.returncode}")
+    meta = {"name": name, "command": " ".join(cmd), "commit": commit, "frames": frames,
+            "seed": seed, "wall_s": round(time.perf_counter() - t0, 1),
+            "stopped_at_max_minutes": max_minutes if stopped else None,
+            "load_start": round(load0, 1), "load_end": round(os.getloadavg()[0], 1)}  # fmt: skip
+    (OUT / f"{name}.json").write_text(json.dumps(meta, indent=1) + "\n")
+    return log
+
+
+def load(name: str) -> tuple[dict, list[dict]] | None:
+    log, meta = OUT / f"{name}.jsonl", OUT / f"{name}.json"
+    if not (log.is_file() and meta.is_file()):
+        return None
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    return json.loads(meta.read_text()), rows
+
+
+def tail_mean(rows: list[dict], key: str, k: int = 3) -> float | None:
+    vals = [r[key] for r in rows[-k:] if r.get(key) is not None and r[key] == r[key]]
+    return sum(vals) / len(vals) if vals else None
+
+
+def plot(doc: Path, png: Path) -> None:
+    import matplotlib  # the Agg backend before pyplot: no display here
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # plotting only
+
+    runs = {n: r for n in NAMES if (r := load(n)) is not None}
+    if not runs:
+        raise SystemExit(f"no run logged in {OUT.relative_to(ROOT)}: `run NAME` first")
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    panels = (("success", "success (fraction of agents at goal)"),
+              ("cost", "episode cost (summed over agents)"),
+              ("return", "return (per agent)"))  # fmt: skip
+    colors = dict(zip(ALGOS, ("tab:blue", "tab:orange", "tab:green"), strict=True))
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        for name, (_, rows) in runs.items():
+            algo, shield = name.split("-")
+            xs = [r["frames"] for r in rows if r.get(key) == r.get(key) and r.get(key) is not None]
+            ys = [r[key] for r in rows if r.get(key) == r.get(key) and r.get(key) is not None]
+            ax.plot(xs, ys, color=colors[algo], ls="-" if shield == "none" else "--",
+                    marker=".", label=f"{algo.replace('_', ' ')}, shield {shield}")  # fmt: skip
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("frames (env steps x arenas)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    lines = [
+        "| Run | Frames | Wall (s) | Load | Success | Episode cost | Return | Commit |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, (meta, rows) in runs.items():
+        lines.append(
+            f"| `{name}` | {rows[-1]['frames'] if rows else 0} | {meta['wall_s']:.0f} | "
+            f"{meta['load_start']:.0f}-{meta['load_end']:.0f} | "
+            f"{fmt(tail_mean(rows, 'success'), 2)} | {fmt(tail_mean(rows, 'cost'), 1)} | "
+            f"{fmt(tail_mean(rows, 'return'), 1)} | {meta['commit']} |"
+        )
+    lines += ["", "Commands (from the repository root):", "", "```bash"]
+    lines += [runs[n][0]["command"] for n in runs] + ["python scripts/baselines.py plot", "```"]
+    replace_section(doc, "baselines", "\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run", help="run one baseline (see the module docstring)")
+    r.add_argument("name", choices=NAMES)
+    r.add_argument("--frames", type=int, default=120_000)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--max-minutes", type=float, default=None,
+                   help="stop the run after this wall time (the logged batches are kept)")
+    p = sub.add_parser("plot", help="draw the logged runs and write the page's table")
+    p.add_argument("--doc", default=str(ROOT / "docs" / "results" / "baselines.md"))
+    p.add_argument("--png", default=str(ROOT / "docs" / "results" / "baselines.png"))
+    args = ap.parse_args(argv)
+    if args.cmd == "run":
+        run(args.name, args.frames, args.seed, args.max_minutes)
+    else:
+        plot(Path(args.doc), Path(args.png))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
