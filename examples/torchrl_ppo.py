@@ -7,7 +7,7 @@ import json
 
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
-from torchrl.collectors import SyncDataCollector
+from torchrl.collectors import Collector
 from torchrl.envs import RewardSum, TransformedEnv
 from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import ClipPPOLoss, ValueEstimators
@@ -40,7 +40,7 @@ loss.set_keys(reward=(G, "reward"), action=(G, "action"), value=(G, "state_value
               done=(G, "done"), terminated=(G, "terminated"))  # fmt: skip
 loss.make_value_estimator(ValueEstimators.GAE, gamma=0.99, lmbda=0.9)
 optim = torch.optim.Adam(loss.parameters(), lr=3e-4)
-collector = SyncDataCollector(env, actor, frames_per_batch=B * T, total_frames=B * T * args.batches)
+collector = Collector(env, actor, frames_per_batch=B * T, total_frames=B * T * args.batches)
 for k, batch in enumerate(collector):
     for key in ("done", "terminated"):  # the arena's done, per agent (as for VMAS)
         batch["next", G, key] = batch["next", key].unsqueeze(-1).expand(*batch.shape, N, 1)
