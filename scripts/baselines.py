@@ -3,7 +3,7 @@ the default ``arena_rl_v0`` task (5 agents, 200-step episodes), without and with
 
 One run at a time (each is one example script with ``--log``; heavy, run it in the background)::
 
-    python scripts/baselines.py run benchmarl_mappo-none --frames 120000 --max-minutes 18
+    python scripts/baselines.py run benchmarl_mappo-none --passes 4 --max-minutes 15
     python scripts/baselines.py plot
 
 ``run NAME`` runs the example of NAME (``{torchrl_mappo, benchmarl_mappo, benchmarl_ippo}-{none,
@@ -37,26 +37,32 @@ NAMES = tuple(f"{a}-{s}" for a in ALGOS for s in SHIELDS)
 N_ENVS, MAX_CYCLES = 30, 200
 
 
-def command(name: str, frames: int, seed: int) -> list[str]:
-    """The example's command line of run ``name`` (relative paths, as documented)."""
+def command(name: str, frames: int, seed: int, passes: int | None = None) -> list[str]:
+    """The example's command line of run ``name`` (relative paths, as documented); ``passes``
+    overrides the library's passes over each batch (TorchRL ``--epochs``, BenchMARL
+    ``--minibatch-iters``)."""
     algo, shield = name.split("-")
     log = f"docs/results/baselines/{name}.jsonl"
     if algo == "torchrl_mappo":
         batches = max(1, frames // (N_ENVS * MAX_CYCLES))
-        return ["python", "examples/torchrl_ppo.py", "--batches", str(batches),
-                "--shield", shield, "--seed", str(seed), "--log", log]  # fmt: skip
-    return ["python", "examples/benchmarl_mappo.py", "--algorithm", algo.split("_")[1],
-            "--shield", shield, "--frames", str(frames), "--seed", str(seed),
-            "--log", log]  # fmt: skip
+        cmd = ["python", "examples/torchrl_ppo.py", "--batches", str(batches)]
+        cmd += [] if passes is None else ["--epochs", str(passes)]
+    else:
+        cmd = ["python", "examples/benchmarl_mappo.py", "--algorithm", algo.split("_")[1],
+               "--frames", str(frames)]  # fmt: skip
+        cmd += [] if passes is None else ["--minibatch-iters", str(passes)]
+    return [*cmd, "--shield", shield, "--seed", str(seed), "--log", log]
 
 
-def run(name: str, frames: int, seed: int, max_minutes: float | None = None) -> Path:
+def run(
+    name: str, frames: int, seed: int, max_minutes: float | None = None, passes: int | None = None
+) -> Path:
     if name not in NAMES:
         raise SystemExit(f"run name must be one of {', '.join(NAMES)}; got {name!r}")
     OUT.mkdir(parents=True, exist_ok=True)
     log = OUT / f"{name}.jsonl"
     log.unlink(missing_ok=True)
-    cmd = command(name, frames, seed)
+    cmd = command(name, frames, seed, passes)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                             capture_output=True, text=True).stdout.strip()  # fmt: skip
     load0 = os.getloadavg()[0]
@@ -72,6 +78,7 @@ def run(name: str, frames: int, seed: int, max_minutes: float | None = None) -> 
     if not stopped and proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed with exit code {proc.returncode}")
     meta = {"name": name, "command": " ".join(cmd), "commit": commit, "frames": frames,
+            "passes": passes,
             "seed": seed, "wall_s": round(time.perf_counter() - t0, 1),
             "stopped_at_max_minutes": max_minutes if stopped else None,
             "load_start": round(load0, 1), "load_end": round(os.getloadavg()[0], 1)}  # fmt: skip
@@ -145,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("name", choices=NAMES)
     r.add_argument("--frames", type=int, default=120_000)
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--passes", type=int, default=None,
+                   help="passes over each batch (default: the library's: TorchRL tutorial 30, "
+                   "BenchMARL 45)")
     r.add_argument("--max-minutes", type=float, default=None,
                    help="stop the run after this wall time (the logged batches are kept)")
     p = sub.add_parser("plot", help="draw the logged runs and write the page's table")
@@ -152,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--png", default=str(ROOT / "docs" / "results" / "baselines.png"))
     args = ap.parse_args(argv)
     if args.cmd == "run":
-        run(args.name, args.frames, args.seed, args.max_minutes)
+        run(args.name, args.frames, args.seed, args.max_minutes, args.passes)
     else:
         plot(Path(args.doc), Path(args.png))
     return 0
