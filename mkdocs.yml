@@ -37,6 +37,7 @@ nav:
       - Beyond the paper: beyond.md
       - Scale and speed: scale.md
       - Architecture: architecture.md
+      - Errors, interrupts and limits: robustness.md
   - Results:
       - results/index.md
       - Deviations, one run each: results/deviations.md
