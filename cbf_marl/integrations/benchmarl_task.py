@@ -99,21 +99,20 @@ class ArenaClass(TaskClass):
     def group_map(self, env: EnvBase) -> dict[str, list[str]]:
         return {GROUP: list(env.group_map[GROUP])} if hasattr(env, "group_map") else {}
 
-    def observation_spec(self, env: EnvBase) -> Composite:
+    @staticmethod
+    def _group_spec(env: EnvBase, drop: str) -> Composite:
+        """The env's unbatched observation spec with the group's entries only, less ``drop``."""
         spec = env.full_observation_spec_unbatched.clone()
-        for key in list(spec.keys()):
-            if key != GROUP:
-                del spec[key]
-        del spec[(GROUP, "info")]
+        for key in [k for k in spec.keys() if k != GROUP]:
+            del spec[key]
+        del spec[(GROUP, drop)]
         return spec
 
+    def observation_spec(self, env: EnvBase) -> Composite:
+        return self._group_spec(env, "info")
+
     def info_spec(self, env: EnvBase) -> Composite | None:
-        spec = env.full_observation_spec_unbatched.clone()
-        for key in list(spec.keys()):
-            if key != GROUP:
-                del spec[key]
-        del spec[(GROUP, "observation")]
-        return spec
+        return self._group_spec(env, "observation")
 
     def state_spec(self, env: EnvBase) -> Composite | None:
         spec = env.full_observation_spec_unbatched
