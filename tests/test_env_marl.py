@@ -7,7 +7,7 @@ import pytest
 
 from cbf_marl import arena_v0
 from cbf_marl.envs.arena import DEFAULT_MAX_ACCEL, ArenaEnv
-from cbf_marl.envs.infos import ARENA_INFO_KEYS, SHIELD_INFO_KEYS
+from cbf_marl.envs.infos import ARENA_INFO_KEYS, RL_INFO_KEYS, SHIELD_INFO_KEYS
 from cbf_marl.metrics import safety_violations
 from cbf_marl.montecarlo import run_trial
 from cbf_marl.params import ArenaParams, scaled_arena_radius
@@ -188,7 +188,7 @@ def test_arena_rl_v0_reset_infos_match_step_infos(shield):
     _, _, _, _, infos = env.step({a: np.ones(2, np.float32) for a in env.agents})
     assert set(reset_infos) == set(env.possible_agents)
     assert set(reset_infos["agent_0"]) == set(infos["agent_0"])
-    assert set(infos["agent_0"]) == set(ARENA_INFO_KEYS) | set(SHIELD_INFO_KEYS)
+    assert set(infos["agent_0"]) == set(ARENA_INFO_KEYS) | set(SHIELD_INFO_KEYS) | set(RL_INFO_KEYS)
     _check_flat(reset_infos)
     _check_flat(infos)
     aec = arena_rl_v0.env(shield=shield, n_agents=4)

@@ -162,7 +162,8 @@ def test_time_limit_truncated_is_set_at_truncation_only():
 
 def test_success_and_intervention_rewards():
     at_goal = Scenario(starts=[[-5.0, 0.0], [5.0, 0.0]], goals=[[-5.0, 0.0], [5.0, 0.0]])
-    kw = dict(n_agents=2, scenario=at_goal, reward_effort=0.0)
+    off = dict(reward_goal=0.0, reward_time=0.0, reward_distance=0.0)  # arena_rl_v0's terms
+    kw = dict(n_agents=2, scenario=at_goal, reward_effort=0.0, **off)
     env = SharedPolicyEnv(shield="none", reward_success=3.0, **kw)
     env.reset(seed=0)
     _, rew, term, _, _ = env.step({a: np.zeros(2, np.float32) for a in env.agents})
@@ -180,6 +181,7 @@ def test_success_and_intervention_rewards():
         reward_effort=0.0,
         reward_collision=0.0,
         reward_intervention=-1.0,
+        **off,
     )
     env = SharedPolicyEnv(shield="centralized", **kw)
     env.reset(seed=0)

@@ -114,6 +114,7 @@ def test_intervention_penalty_is_normalised_by_a_fixed_scale_not_the_residual_sc
     # residual's action scale (3 here), so the LQR part's clipping is not amplified by 25/9
     kw = dict(n_agents=2, scenario=_OVERLAP, reward_progress=0.0, reward_effort=0.0)
     kw.update(reward_collision=0.0, reward_intervention=-1.0)
+    kw.update(reward_goal=0.0, reward_time=0.0, reward_distance=0.0)  # arena_rl_v0's terms
     acts = {"agent_0": np.array([1, 0], np.float32), "agent_1": np.array([-1, 0], np.float32)}
     spec = RLSpec(accel_scale=3.0, residual_q=5.0, residual_gate=0.3)
     env = SharedPolicyEnv(shield="centralized", spec=spec, **kw)

@@ -52,6 +52,11 @@ SHIELD_INFO_KEYS = (
     "filter_n_infeasible",
 )
 
+#: the keys ``arena_rl_v0`` (:class:`cbf_marl.rl.env.SharedPolicyEnv`) adds to the shield's:
+#: ``action_clipped``, the cumulative number of normalized action components outside [-1, 1]
+#: this episode (clipped before scaling; the arena's ``accel_clipped`` counts its own box)
+RL_INFO_KEYS = ("action_clipped",)
+
 
 def arena_infos(env: Any) -> dict[str, dict[str, Any]]:
     """The flat infos of every agent of an :class:`ArenaEnv` at its current state."""

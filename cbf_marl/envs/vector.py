@@ -235,6 +235,7 @@ class ArenaVectorEnv:
             None if shield is None else VectorShield(shield, a, B, policy_options, batch_solver)
         )
         self.info_keys = ARENA_INFO_KEYS + (() if self.shield is None else SHIELD_INFO_KEYS)
+        self._arena_info_keys = self.info_keys  # those of _infos (a subclass may add keys)
         self._others = a._others
         self._gens: list[np.random.Generator] | None = None
         self._scenarios: list[Scenario] = []
@@ -455,7 +456,7 @@ class ArenaVectorEnv:
                 r.u,
                 self.n_infeasible,
             )
-        return {k: np.array(c) for k, c in zip(self.info_keys, cols, strict=True)}
+        return {k: np.array(c) for k, c in zip(self._arena_info_keys, cols, strict=True)}
 
     def close(self) -> None:
         """Nothing to release (no renderer)."""

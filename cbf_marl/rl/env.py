@@ -1,5 +1,5 @@
-"""The arena as a shared-policy RL environment: features in, normalized actions out, CBF shield
-in the loop.
+"""The arena as a shared-policy RL environment (``arena_rl_v0``): features in, normalized actions
+out, optional CBF shield in the loop.
 
 :class:`SharedPolicyEnv` is a PettingZoo ParallelEnv over :class:`cbf_marl.shield.SafetyShield`
 (itself over :class:`cbf_marl.envs.arena.ArenaEnv`). Every agent has the same spaces, so one
@@ -7,33 +7,41 @@ policy can drive all of them (parameter sharing):
 
 * observation: :func:`cbf_marl.rl.features.rl_features` (goal-relative, the K nearest others
   sorted by distance, wall distance), ``Box(-clip, clip, (13 + 6 K,), float32)``;
+  ``state()`` / ``state_space``: :func:`cbf_marl.rl.features.rl_state`, normalised alike,
+  ``Box(-clip, clip, (8 N,), float32)``;
 * action: a normalized ``a_i`` in ``Box(-1, 1, (2,), float32)``; the nominal acceleration is
-  ``accel_scale * clip(a_i, -1, 1)``. The shield filters the nominal with the chosen CBF policy
-  (``shield="none"``: no filter) and the arena steps with the *filtered* accelerations;
-* terminations (all agents converged at once), truncations (``max_cycles``) and infos: those
-  of the arena and the shield's flat ``filter_*`` keys (docs/env.md), the safety cost
-  included. Agents never leave mid-episode.
+  ``accel_scale * clip(a_i, -1, 1)`` (components outside [-1, 1] are counted in
+  ``infos[agent]["action_clipped"]``). The shield filters the nominal with the chosen CBF
+  policy (``shield="none"``, the default: no filter) and the arena steps with the *filtered*
+  accelerations;
+* terminations (all agents converged at once, or with ``terminate_on_arrival`` per agent),
+  truncations (``max_cycles``) and infos: those of the arena and the shield's flat ``filter_*``
+  keys (docs/env.md) plus ``action_clipped``, the safety cost included.
 
-Rewards: the arena's terms (progress, collision, wall, arrival, effort; weights
-``reward_progress`` ... ``reward_effort``, see :class:`ArenaEnv`) plus two terms of the
-shared-policy task, added to every agent i:
+Rewards (docs/env.md, "Rewards of arena_rl_v0"): the arena's terms (progress, collision, wall,
+arrival, effort; weights ``reward_progress`` ... ``reward_effort``, see :class:`ArenaEnv`) plus
+the terms of the shared-policy task (:func:`task_rewards`), added to every
+agent i. Default weights: :data:`cbf_marl.rl.rewards.ARENA_RL_REWARDS`.
 
-| Term         | Weight kwarg (default)          | Value                                        |
+| Term         | Weight kwarg                    | Value                                        |
 |--------------|---------------------------------|----------------------------------------------|
-| success      | ``reward_success`` (0.0)        | 1 on the step every agent has converged      |
-| intervention | ``reward_intervention`` (0.0)   | ``|u_i - u_0i|^2 / INTERVENTION_SCALE^2``,   |
+| success      | ``reward_success``              | 1 on the step the episode terminates          |
+| intervention | ``reward_intervention``         | ``|u_i - u_0i|^2 / INTERVENTION_SCALE^2``,   |
 |              |                                 | how much the shield (and the env's clip)     |
 |              |                                 | changed u_0i (fixed 5 m/s^2, not the action  |
 |              |                                 | scale: a residual's small scale would blow   |
 |              |                                 | up the shield's clipping of the LQR part)    |
-| proximity    | ``reward_proximity`` (0.0)      | ``max(0, 1 - gap_i / proximity_margin)``,    |
+| proximity    | ``reward_proximity``            | ``max(0, 1 - gap_i / proximity_margin)``,    |
 |              |                                 | gap_i = min_j |xi_ij| - 2 r0 (at the new state)|
-| time         | ``reward_time`` (0.0)           | 1 on every step (a team clock: the episode,   |
+| time         | ``reward_time``                 | 1 on every step (a team clock: the episode,   |
 |              |                                 | and the clock, stop when all have converged)  |
-| overlap      | ``reward_overlap`` (0.0)        | ``max(0, -h_i)``, the depth of agent i's worst |
+| overlap      | ``reward_overlap``              | ``max(0, -h_i)``, the depth of agent i's worst |
 |              |                                 | overlap in barrier units (m^2), the h_min metric|
-| cost         | ``reward_cost`` (0.0)           | ``c_i = infos[agent]["cost"]``, the safety cost |
+| cost         | ``reward_cost``                 | ``c_i = infos[agent]["cost"]``, the safety cost |
 |              |                                 | (fixed: cost penalty; -lambda: PPO-Lagrangian)  |
+| distance     | ``reward_distance``             | ``d_i / (d_i + distance_scale)``,              |
+|              |                                 | d_i = |g_i - p_i|                              |
+| goal         | ``reward_goal``                 | 1 on every step agent i is converged            |
 
 The success term is a team reward: an agent alone at its goal earns the arena's one-off arrival
 bonus, but the episode (and the paper's success criterion) needs all of them there at once. The
@@ -42,10 +50,19 @@ keeps the pair at h ~ 0, where discrete-time filters let |xi| dip just below 2 r
 proximity term, graded over the last ``proximity_margin`` (1 m) before contact, does the same
 before the shield even acts, where the binary collision term gives no gradient.
 
-``reset`` returns the same flat infos as ``step`` (the arena's and the shield's ``filter_*``
-keys, docs/env.md), the cost included. ``reset_infos=False`` returns empty ones instead, for
-SuperSuit's vector env, which merges the reset infos of the next episode into the final step's
-infos (they would overwrite the final ``h_min``, ``collided``, ``episode_cost`` ...).
+Per-agent termination (``terminate_on_arrival=True``): on the step agent i is first converged
+it is terminated (``terminations[i]`` True, its last observation, reward and infos returned)
+and leaves ``agents``; afterwards it is absent from every dict and takes no action, but it stays
+in the arena, where the others (and the shield) still see it, holding its goal with the arena's
+LQR (``params.lqr_q``) as its nominal. The episode ends when every agent has terminated (or at
+``max_cycles``, truncating the live ones). Default off: SuperSuit's vector env needs every agent
+alive (use ``supersuit.black_death_v3`` with the option).
+
+``reset`` returns the same flat infos as ``step`` (the arena's, the shield's ``filter_*`` keys
+and ``action_clipped``, docs/env.md), the cost included. ``reset_infos=False`` returns empty
+ones instead: SuperSuit's vector env merges the reset infos of the next episode into the final
+step's infos (they would overwrite the final ``h_min``, ``collided``, ``episode_cost`` ...);
+:class:`cbf_marl.rl.vec_env.SuperSuitVecEnv` keeps them apart without it.
 
 Example::
 
@@ -65,10 +82,28 @@ from numpy.typing import NDArray
 from pettingzoo import ParallelEnv
 
 from cbf_marl.envs.arena import ArenaEnv
+from cbf_marl.envs.infos import RL_INFO_KEYS
 from cbf_marl.params import ArenaParams
-from cbf_marl.rl.features import RLSpec, nominal_accel, rl_features
+from cbf_marl.rl.features import (
+    RLSpec,
+    count_clipped,
+    lqr_axis_gains,
+    nominal_accel,
+    rl_features,
+    rl_state,
+)
+from cbf_marl.rl.rewards import ARENA_REWARD_KEYS, ARENA_RL_REWARDS
 from cbf_marl.scenarios import Scenario
 from cbf_marl.shield import SafetyShield
+
+__all__ = [
+    "DEFAULT_MAX_CYCLES",
+    "DEFAULT_SHIELD",
+    "INTERVENTION_SCALE",
+    "TASK_REWARDS",
+    "SharedPolicyEnv",
+    "task_rewards",
+]
 
 #: the training horizon: 400 steps = 20 s, ample for LQR-like agents to converge (~15 s)
 DEFAULT_MAX_CYCLES = 400
@@ -76,7 +111,6 @@ DEFAULT_MAX_CYCLES = 400
 #: normalisation of the intervention term (m/s^2): the plain policy's default action scale, fixed so
 #: that a residual with a small scale is not punished more for the shield clipping its LQR part
 INTERVENTION_SCALE = 5.0
-
 
 #: the shared-policy task's reward weights (module docstring), attributes of SharedPolicyEnv
 TASK_REWARDS = (
@@ -86,6 +120,8 @@ TASK_REWARDS = (
     "reward_overlap",
     "reward_cost",
     "reward_time",
+    "reward_distance",
+    "reward_goal",
 )
 
 
@@ -97,11 +133,17 @@ def task_rewards(
     min_distance: NDArray[np.float64],
     cost: NDArray[np.float64],
     terminated: NDArray[np.bool_],
+    goal_distance: NDArray[np.float64] | None = None,
+    converged: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.float64] | None:
     """The shared-policy task's terms added to the arena's rewards (module docstring), or None
     when every weight is 0: arrays (..., N) (or (..., N, 2)) after the step, ``terminated``
-    (...,) the team's end; ``w`` has the weights (a SharedPolicyEnv, or the vector env). One
-    function for the single env and the vector env (leading batch axes, the same floats)."""
+    (...,) the team's end, ``goal_distance`` d_i = |g_i - p_i| and ``converged`` (..., N)
+    (needed by the distance and goal terms); ``w`` has the weights (a SharedPolicyEnv, or the
+    vector env). One function for the single env and the vector env (leading batch axes, the
+    same floats). The distance term is d_i / (d_i + distance_scale): it saturates at 1 far
+    away, where the arena's progress term pulls, and is steep within ``distance_scale`` (the
+    goal tolerance) of the goal, where the last centimetres decide convergence."""
     if not any(getattr(w, name) for name in TASK_REWARDS):
         return None
     du = (a_prev - u_nom) / INTERVENTION_SCALE  # a_prev: what was applied
@@ -111,16 +153,29 @@ def task_rewards(
     if w.reward_proximity and a_prev.shape[-2] > 1:
         gap = min_distance - 2.0 * w.params.agent_radius
         extra = extra + w.reward_proximity * np.clip(1.0 - gap / w.proximity_margin, 0.0, 1.0)
-    return np.where(terminated[..., None], extra + w.reward_success, extra)
+    extra = np.where(terminated[..., None], extra + w.reward_success, extra)
+    if w.reward_distance or w.reward_goal:
+        if goal_distance is None or converged is None:
+            raise ValueError("reward_distance and reward_goal need goal_distance and converged")
+        d = goal_distance
+        extra = extra + w.reward_distance * (d / (d + w.distance_scale))
+        extra = extra + w.reward_goal * converged
+    return extra
+
+
+#: the default shield of ``arena_rl_v0`` and :class:`SharedPolicyEnv`: none (the task as it is;
+#: ``shield="pcca"`` etc. put a CBF filter in the loop; ``cbf-marl train`` passes its own)
+DEFAULT_SHIELD = "none"
 
 
 class SharedPolicyEnv(ParallelEnv):
     """The shielded arena with the shared policy's observations and actions (module docstring).
 
     Args:
-        shield: a policy registry key (``"centralized"``, ``"pcca"``, ...) or ``"none"``; a
-            comma list (``"pcca,centralized"``) cycles through them, one per episode, starting
-            at ``seed % len`` on a seeded reset (so arena k of a vector env starts at shield k).
+        shield: a policy registry key (``"centralized"``, ``"pcca"``, ...) or ``"none"`` (the
+            default, :data:`DEFAULT_SHIELD`); a comma list (``"pcca,centralized"``) cycles
+            through them, one per episode, starting at ``seed % len`` on a seeded reset (so
+            arena k of a vector env starts at shield k).
         spec: the observation/action interface (:class:`RLSpec`).
         params: arena parameters (paper defaults); ``n_agents`` overrides its agent count.
         n_agents: number of agents.
@@ -135,10 +190,17 @@ class SharedPolicyEnv(ParallelEnv):
         reward_overlap: weight of the overlap-depth term (module docstring).
         reward_cost: weight of the safety cost c_i (module docstring).
         reward_time: weight of the per-step team clock (module docstring).
+        reward_distance: weight of the saturating distance to the goal, per step (module
+            docstring).
+        distance_scale: the length (m) of the distance term (default 0.1, the goal tolerance).
+        reward_goal: weight of the per-step at-goal term (module docstring).
+        terminate_on_arrival: per-agent termination: an agent that converges is terminated
+            and leaves ``agents`` (module docstring, "Per-agent termination").
         max_accel: the arena's per-component action bound (None: its default).
         reset_infos: return the infos at reset too (module docstring).
         arena_radius: R0 (default: the paper's, scaled with ``n_agents``; see ArenaEnv).
         **reward_weights: the arena's ``reward_progress``, ``reward_collision``, ...
+            (defaults: :data:`cbf_marl.rl.rewards.ARENA_RL_REWARDS`).
     """
 
     metadata = {
@@ -150,7 +212,7 @@ class SharedPolicyEnv(ParallelEnv):
 
     def __init__(
         self,
-        shield: str = "centralized",
+        shield: str = DEFAULT_SHIELD,
         spec: RLSpec | None = None,
         params: ArenaParams | None = None,
         n_agents: int | None = None,
@@ -158,13 +220,17 @@ class SharedPolicyEnv(ParallelEnv):
         render_mode: str | None = None,
         scenario: Scenario | None = None,
         policy_options: dict[str, Any] | None = None,
-        reward_success: float = 0.0,
-        reward_intervention: float = 0.0,
-        reward_proximity: float = 0.0,
+        reward_success: float = ARENA_RL_REWARDS["reward_success"],
+        reward_intervention: float = ARENA_RL_REWARDS["reward_intervention"],
+        reward_proximity: float = ARENA_RL_REWARDS["reward_proximity"],
         proximity_margin: float = 1.0,
-        reward_overlap: float = 0.0,
-        reward_cost: float = 0.0,
-        reward_time: float = 0.0,
+        distance_scale: float = 0.1,
+        reward_overlap: float = ARENA_RL_REWARDS["reward_overlap"],
+        reward_cost: float = ARENA_RL_REWARDS["reward_cost"],
+        reward_time: float = ARENA_RL_REWARDS["reward_time"],
+        reward_distance: float = ARENA_RL_REWARDS["reward_distance"],
+        reward_goal: float = ARENA_RL_REWARDS["reward_goal"],
+        terminate_on_arrival: bool = False,
         reset_infos: bool = True,
         arena_radius: float | None = None,
         max_accel: float | None = None,
@@ -173,6 +239,14 @@ class SharedPolicyEnv(ParallelEnv):
         self.spec = spec or RLSpec()
         if not isinstance(self.spec, RLSpec):
             raise ValueError(f"spec must be an RLSpec, got {type(self.spec).__name__}")
+        if not isinstance(shield, str) or not shield.strip():
+            raise ValueError(f"shield must be a policy name or 'none', got {shield!r}")
+        if not isinstance(terminate_on_arrival, (bool, np.bool_)):
+            raise ValueError(
+                f"terminate_on_arrival must be True or False, got {terminate_on_arrival!r}"
+            )
+        arena_weights = {k: ARENA_RL_REWARDS[k] for k in ARENA_REWARD_KEYS}
+        arena_weights.update(reward_weights)  # unknown names: ArenaEnv's TypeError
         self.arena = ArenaEnv(
             params,
             n_agents=n_agents,
@@ -182,30 +256,39 @@ class SharedPolicyEnv(ParallelEnv):
             arena_radius=arena_radius,
             max_accel=max_accel,
             observed_obstacles=None,  # the default: a fixed scenario's obstacles
-            **reward_weights,
+            **arena_weights,
         )
         self.reset_infos = bool(reset_infos)
+        self.terminate_on_arrival = bool(terminate_on_arrival)
         weights = {
             "reward_success": reward_success,
             "reward_intervention": reward_intervention,
             "reward_proximity": reward_proximity,
             "proximity_margin": proximity_margin,
+            "distance_scale": distance_scale,
             "reward_overlap": reward_overlap,
             "reward_cost": reward_cost,
             "reward_time": reward_time,
+            "reward_distance": reward_distance,
+            "reward_goal": reward_goal,
         }
         for name, w in weights.items():
             if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w):
                 raise ValueError(f"{name} must be a finite number, got {w!r}")
         if proximity_margin <= 0:
             raise ValueError(f"proximity_margin must be > 0, got {proximity_margin!r}")
+        if distance_scale <= 0:
+            raise ValueError(f"distance_scale must be > 0, got {distance_scale!r}")
         self.reward_success = float(reward_success)
         self.reward_intervention = float(reward_intervention)
         self.reward_proximity = float(reward_proximity)
         self.proximity_margin = float(proximity_margin)
+        self.distance_scale = float(distance_scale)
         self.reward_overlap = float(reward_overlap)
         self.reward_cost = float(reward_cost)  # written by LagrangianCallback every rollout
         self.reward_time = float(reward_time)
+        self.reward_distance = float(reward_distance)
+        self.reward_goal = float(reward_goal)
         # a comma list cycles the shields over episodes (arena k of a vector env starts at k)
         self.shield_names = tuple(name.strip() for name in shield.split(","))
         self.shields = [
@@ -218,7 +301,12 @@ class SharedPolicyEnv(ParallelEnv):
         self.params = self.arena.params
         self.render_mode = render_mode
         self.possible_agents = list(self.arena.possible_agents)
+        self._index = {name: i for i, name in enumerate(self.possible_agents)}
         self.agents: list[str] = []
+        n = len(self.possible_agents)
+        self.action_clipped = np.zeros(n, dtype=np.int64)
+        self.live = np.zeros(n, dtype=bool)
+        self._hold_gains = lqr_axis_gains(self.params.lqr_q)
         c = np.float32(self.spec.clip)
         self.observation_spaces = {
             a: spaces.Box(-c, c, (self.spec.dim,), np.float32) for a in self.possible_agents
@@ -226,6 +314,7 @@ class SharedPolicyEnv(ParallelEnv):
         self.action_spaces = {
             a: spaces.Box(-1.0, 1.0, (2,), np.float32) for a in self.possible_agents
         }
+        self.state_space = spaces.Box(-c, c, (8 * n,), np.float32)
 
     def observation_space(self, agent: str) -> spaces.Box:
         return self.observation_spaces[agent]
@@ -233,13 +322,28 @@ class SharedPolicyEnv(ParallelEnv):
     def action_space(self, agent: str) -> spaces.Box:
         return self.action_spaces[agent]
 
+    @property
+    def reward_weights(self) -> dict[str, float]:
+        """Every reward weight in force (the arena's and the task's), by kwarg name."""
+        w = self.arena.reward_weights
+        return {
+            **{k: getattr(w, k) for k in ARENA_REWARD_KEYS},
+            **{k: getattr(self, k) for k in TASK_REWARDS},
+        }
+
     def features(self) -> NDArray[np.float32]:
         """Every agent's observation at the current state, shape (N, spec.dim)."""
         a = self.arena
         return rl_features(a.p, a.v, a.goals, a.a_prev, a.params, self.spec)
 
-    def _obs_dict(self) -> dict[str, NDArray[np.float32]]:
-        return dict(zip(self.possible_agents, self.features(), strict=True))
+    def _obs_dict(self, names: list[str]) -> dict[str, NDArray[np.float32]]:
+        f = self.features()
+        return {name: f[self._index[name]] for name in names}
+
+    def _add_infos(self, infos: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+        for name, info in infos.items():
+            info[RL_INFO_KEYS[0]] = int(self.action_clipped[self._index[name]])
+        return infos
 
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
@@ -251,28 +355,82 @@ class SharedPolicyEnv(ParallelEnv):
         self._episode += 1
         _, infos = self.shield.reset(seed=seed, options=options)
         self.agents = list(self.arena.agents)
-        return self._obs_dict(), infos if self.reset_infos else {a: {} for a in self.agents}
+        self.live = np.ones(len(self.possible_agents), dtype=bool)
+        self.action_clipped = np.zeros(len(self.possible_agents), dtype=np.int64)
+        if not self.reset_infos:
+            return self._obs_dict(self.agents), {a: {} for a in self.agents}
+        return self._obs_dict(self.agents), self._add_infos(infos)
+
+    def _actions_array(self, actions: dict[str, Any]) -> NDArray[np.float64]:
+        """The normalized actions (N, 2) of a dict over the live agents (zeros elsewhere)."""
+        a = self.arena
+        if self.live.all():
+            return a.actions_to_array(actions)
+        dead = sorted(str(k) for k in actions if k in self._index and not self.live[self._index[k]])
+        if dead:
+            raise ValueError(f"bad actions dict: agents {dead} are terminated (agents are "
+                             f"{self.agents})")
+        full = {name: actions[name] if name in actions or self.live[i] else np.zeros(2)
+                for i, name in enumerate(self.possible_agents)}
+        unknown = sorted(str(k) for k in actions if k not in self._index)
+        if unknown:
+            raise ValueError(f"bad actions dict: unknown agents {unknown} (agents are "
+                             f"{self.agents})")
+        missing = [name for name in self.agents if name not in actions]
+        if missing:
+            raise ValueError(f"bad actions dict: no action for live agents {missing}")
+        return a.actions_to_array(full)
 
     def step(self, actions: dict[str, Any]):  # type: ignore[override]
         a = self.arena
-        if not a.agents:
+        if not self.agents:
             raise RuntimeError("the episode is over (all agents are done); call reset()")
         names = self.possible_agents
-        u_nom = nominal_accel(
-            a.actions_to_array(actions), a.p, a.v, a.goals, self.spec, a.params
-        )
+        act = self._actions_array(actions)
+        self.action_clipped = self.action_clipped + count_clipped(act) * self.live
+        u_nom = nominal_accel(act, a.p, a.v, a.goals, self.spec, a.params)
+        if not self.live.all():  # terminated agents hold their goal with the arena's LQR
+            kp, kv = self._hold_gains
+            hold = kp * (a.goals - a.p) - kv * a.v
+            u_nom = np.where(self.live[:, None], u_nom, hold)
         _, rew, term, trunc, infos = self.shield.step(dict(zip(names, u_nom, strict=True)))
-        self.agents = list(a.agents)
+        if self.terminate_on_arrival:
+            done_now = self.live & a.converged
+            terminated = bool(term[names[0]]) or bool(np.all(~self.live | a.converged))
+        else:
+            terminated = bool(term[names[0]])
+            done_now = np.full(len(names), terminated)
+        truncated = bool(trunc[names[0]])
         cost = np.array([infos[name]["cost"] for name in names], dtype=np.float64)
         extra = task_rewards(
-            self, a.a_prev, u_nom, a.h_agents, a.min_distance, cost, np.asarray(term[names[0]])
+            self,
+            a.a_prev,
+            u_nom,
+            a.h_agents,
+            a.min_distance,
+            cost,
+            np.asarray(terminated),
+            np.sqrt(a._goal_d2),
+            a.converged,
         )
         if extra is not None:
             rew = {name: rew[name] + float(extra[i]) for i, name in enumerate(names)}
-        return self._obs_dict(), rew, term, trunc, infos
+        live_names = [name for i, name in enumerate(names) if self.live[i]]
+        obs = self._obs_dict(live_names)
+        rewards = {name: rew[name] for name in live_names}
+        terms = {name: bool(done_now[self._index[name]]) or terminated for name in live_names}
+        truncs = {name: truncated for name in live_names}
+        infos = self._add_infos({name: infos[name] for name in live_names})
+        self.live = self.live & ~done_now
+        if terminated or truncated:
+            self.live[:] = False
+        self.agents = [name for i, name in enumerate(names) if self.live[i]]
+        return obs, rewards, terms, truncs, infos
 
     def state(self) -> NDArray[np.float32]:
-        return self.arena.state()
+        """The global state normalised like the observations (:func:`rl_state`), (8 N,)."""
+        a = self.arena
+        return rl_state(a.p, a.v, a.goals, a.a_prev, self.spec)
 
     def render(self) -> Any:
         return self.arena.render()

@@ -245,6 +245,36 @@ def rl_features(
     return out.astype(np.float32)
 
 
+def rl_state(
+    p: FloatArray,
+    v: FloatArray,
+    goals: FloatArray,
+    a_prev: FloatArray,
+    spec: RLSpec | None = None,
+) -> NDArray[np.float32]:
+    """The global state of the shared-policy env, normalised like :func:`rl_features`: per
+    agent ``(p_i / pos_scale, v_i / vel_scale, g_i / pos_scale, a_i / accel_scale)``, the
+    arena's ``state()`` layout, concatenated over the agents and clipped to ``±clip``: shape
+    (..., 8 N) float32 for inputs (..., N, 2) (leading batch axes kept)."""
+    spec = spec or RLSpec()
+    ips = 1.0 / spec.pos_scale
+    cols = (
+        np.asarray(p, dtype=np.float64) * ips,
+        np.asarray(v, dtype=np.float64) * (1.0 / spec.vel_scale),
+        np.asarray(goals, dtype=np.float64) * ips,
+        np.asarray(a_prev, dtype=np.float64) * (1.0 / spec.accel_scale),
+    )
+    out = np.concatenate(cols, axis=-1)
+    np.clip(out, -spec.clip, spec.clip, out=out)
+    return out.reshape(*out.shape[:-2], -1).astype(np.float32)
+
+
+def count_clipped(actions: NDArray[Any]) -> NDArray[np.int64]:
+    """Components of the normalized actions (..., N, 2) outside [-1, 1], per agent (..., N):
+    what :func:`actions_to_accel` clips (``infos[agent]["action_clipped"]`` sums them)."""
+    return np.count_nonzero(np.abs(np.asarray(actions, dtype=np.float64)) > 1.0, axis=-1)
+
+
 def actions_to_accel(actions: NDArray[Any], spec: RLSpec) -> FloatArray:
     """Normalized actions (N, 2) -> nominal accelerations ``accel_scale * clip(a, -1, 1)``."""
     return spec.accel_scale * np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)

@@ -81,7 +81,8 @@ SHIELDS: tuple[str, ...] = (*EXTRA_FILTERS, *POLICIES)
 #: collision weight: -10 per step of contact made a shielded pair that grazes at h ~ -0.01 for a
 #: few seconds cost -1000, and those rare episodes swamped the return; -2 still outweighs the
 #: whole progress reward (~1 per metre) after a few steps. Plus the team success bonus and the
-#: shield-intervention penalty.
+#: shield-intervention penalty. Every weight of SharedPolicyEnv is listed, so that the defaults of
+#: ``arena_rl_v0`` (:data:`cbf_marl.rl.rewards.ARENA_RL_REWARDS`) never change training.
 DEFAULT_REWARDS: dict[str, float] = {
     "reward_progress": 1.0,
     "reward_collision": -2.0,
@@ -93,6 +94,8 @@ DEFAULT_REWARDS: dict[str, float] = {
     "reward_proximity": -0.1,
     "reward_overlap": 0.0,
     "reward_time": 0.0,
+    "reward_distance": 0.0,
+    "reward_goal": 0.0,
 }
 
 

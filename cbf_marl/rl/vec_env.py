@@ -1,6 +1,26 @@
 """SB3 VecEnvs of the arena's agents, truncation reported: over SuperSuit's vector env
-(:class:`SuperSuitVecEnv`) and over the array vector env (:class:`ArenaVecEnv`, what
-``cbf-marl train`` uses)."""
+(:class:`SuperSuitVecEnv`, with seeds and the final step's infos) and over the array vector env
+(:class:`ArenaVecEnv`, what ``cbf-marl train`` uses).
+
+PettingZoo's SB3 recipe is ``ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(env), k,
+base_class="stable_baselines3")`` then ``PPO("MlpPolicy", venv)``. SuperSuit 3.11 gets three
+things wrong there, and :class:`SuperSuitVecEnv` (wrapped around either SuperSuit base class)
+fixes them::
+
+    venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(env), 8,
+                                 base_class="stable_baselines3")
+    model = PPO("MlpPolicy", SuperSuitVecEnv(venv), seed=0)
+
+* **seed**: ``PPO(..., seed=0)`` calls ``venv.seed(0)``, which SuperSuit's SB3 wrapper forwards
+  to its ``ConcatVecEnv``: ``AttributeError: 'ConcatVecEnv' object has no attribute 'seed'``;
+  its ``reset`` drops SB3's seed too.
+* **truncation**: it reports ``done = terminated or truncated`` without
+  ``TimeLimit.truncated``, so SB3 treats the horizon as a terminal state (value 0).
+* **final infos**: on the last step of an episode it auto-resets and merges the *next*
+  episode's reset infos over the final step's (``{**final, **reset}``), so every key the env
+  also returns at reset (``h_min``, ``collided``, ``episode_cost``, ...) reads the new
+  episode's values (an episode with cost 29 reported 0).
+"""
 
 from __future__ import annotations
 
@@ -10,31 +30,73 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
+__all__ = ["ArenaVecEnv", "SuperSuitVecEnv"]
+
+
+class _ResetInfosApart:
+    """A PettingZoo ParallelEnv whose ``reset`` returns empty infos and keeps the real ones in
+    ``last_reset_infos``: SuperSuit's merge then leaves the final step's infos as they are."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.last_reset_infos: dict[str, dict[str, Any]] = {}
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):  # noqa: D102
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self.last_reset_infos = infos
+        return obs, {agent: {} for agent in infos}
+
+    def __getattr__(self, name: str) -> Any:  # step, agents, spaces, render, close, ...
+        if name == "env":  # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
 
 class SuperSuitVecEnv(VecEnv):
-    """An SB3 VecEnv over SuperSuit's gymnasium vector env of PettingZoo agents.
+    """An SB3 VecEnv over SuperSuit's vector env of PettingZoo agents (module docstring).
 
-    SuperSuit's own SB3 wrapper drops the seed and reports ``done = terminated or truncated``
-    without ``TimeLimit.truncated``, so SB3 would treat the 20 s horizon as a terminal state.
-    Here, for every finished slot, ``infos[i]["TimeLimit.truncated"]`` is True exactly when
-    truncation (not termination) ended the episode, and ``infos[i]["terminal_observation"]``
-    (set by SuperSuit) holds the last observation, which SB3 bootstraps from. ``seed(s)`` takes
-    effect at the next ``reset`` (arena k then gets ``s + k``).
+    For every finished slot, ``infos[i]["TimeLimit.truncated"]`` is True exactly when
+    truncation (not termination) ended the episode, ``infos[i]["terminal_observation"]`` (set by
+    SuperSuit) holds the last observation, which SB3 bootstraps from, and the other keys are the
+    final step's infos; the next episode's reset infos go to ``reset_infos[i]``, as SB3's own
+    vector envs do. ``seed(s)`` takes effect at the next ``reset`` (arena k then gets ``s + k``).
 
     Args:
-        venv: ``concat_vec_envs_v1(pettingzoo_env_to_vec_env_v1(env), n, base_class="gymnasium")``.
-        n_agents: agents per arena (consecutive slots belong to one arena).
+        venv: ``concat_vec_envs_v1(pettingzoo_env_to_vec_env_v1(env), n,
+            base_class="gymnasium")`` or ``base_class="stable_baselines3"`` (in process, the
+            default ``num_cpus=0``).
+        n_agents: agents per arena (consecutive slots belong to one arena); default: the
+            first arena's.
     """
 
-    def __init__(self, venv: Any, n_agents: int) -> None:
+    def __init__(self, venv: Any, n_agents: int | None = None) -> None:
+        if not hasattr(venv, "vec_envs") and hasattr(venv, "venv"):  # SuperSuit's SB3 wrapper
+            venv = venv.venv
+        if not hasattr(venv, "vec_envs"):
+            raise ValueError(
+                "venv must be supersuit.concat_vec_envs_v1(...) with num_cpus=0 (in process), "
+                f"got {type(venv).__name__}"
+            )
+        for sub in venv.vec_envs:  # keep the final step's infos apart from the reset's
+            if not isinstance(sub.par_env, _ResetInfosApart):
+                sub.par_env = _ResetInfosApart(sub.par_env)
         self.venv = venv
-        self.n_agents = n_agents
+        self.n_agents = int(n_agents if n_agents is not None else venv.vec_envs[0].num_envs)
+        if venv.num_envs % self.n_agents:
+            raise ValueError(
+                f"n_agents={n_agents} does not divide the {venv.num_envs} vector slots"
+            )
         self._actions: np.ndarray | None = None
         super().__init__(venv.num_envs, venv.observation_space, venv.action_space)
 
     # the PettingZoo env behind each slot
     def _par_env(self, i: int) -> Any:
-        return self.venv.vec_envs[i // self.n_agents].par_env
+        return self.venv.vec_envs[i // self.n_agents].par_env.env
+
+    def _reset_infos_of(self, arena: int) -> list[dict[str, Any]]:
+        sub = self.venv.vec_envs[arena]
+        infos = sub.par_env.last_reset_infos
+        return [dict(infos.get(agent, {})) for agent in sub.par_env.possible_agents]
 
     def _indices(self, indices: Any) -> list[int]:
         if indices is None:
@@ -45,10 +107,12 @@ class SuperSuitVecEnv(VecEnv):
 
     def reset(self) -> np.ndarray:
         seed, options = self._seeds[0], self._options[0] or None
-        obs, infos = self.venv.reset(seed=seed, options=options)
+        obs, _ = self.venv.reset(seed=seed, options=options)
         self._reset_seeds()
         self._reset_options()
-        self.reset_infos = list(infos)
+        self.reset_infos = [
+            info for k in range(len(self.venv.vec_envs)) for info in self._reset_infos_of(k)
+        ]
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -66,6 +130,8 @@ class SuperSuitVecEnv(VecEnv):
                 raise RuntimeError("the vector env did not report a terminal_observation")
             info["TimeLimit.truncated"] = bool(truncs[i] and not terms[i])
             infos[i] = info
+            arena, slot = divmod(int(i), self.n_agents)
+            self.reset_infos[i] = self._reset_infos_of(arena)[slot]
         return obs, np.asarray(rewards, dtype=np.float32), dones, infos
 
     def close(self) -> None:

@@ -21,9 +21,10 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from cbf_marl.envs.infos import RL_INFO_KEYS
 from cbf_marl.envs.vector import ArenaVectorEnv, BoolArray, FloatArray, check_actions
-from cbf_marl.rl.env import TASK_REWARDS, SharedPolicyEnv, task_rewards
-from cbf_marl.rl.features import nominal_accel, rl_features
+from cbf_marl.rl.env import DEFAULT_SHIELD, TASK_REWARDS, SharedPolicyEnv, task_rewards
+from cbf_marl.rl.features import count_clipped, nominal_accel, rl_features
 
 __all__ = ["RLVectorEnv", "vector_env"]
 
@@ -39,7 +40,11 @@ class RLVectorEnv(ArenaVectorEnv):
     metadata = {**ArenaVectorEnv.metadata, "name": "arena_rl_v0"}
 
     def __init__(
-        self, num_envs: int = 1, shield: str = "none", batch_solver: str = "loop", **kwargs: Any
+        self,
+        num_envs: int = 1,
+        shield: str = DEFAULT_SHIELD,
+        batch_solver: str = "loop",
+        **kwargs: Any,
     ) -> None:
         if not isinstance(shield, str) or "," in shield:
             raise ValueError(
@@ -50,7 +55,9 @@ class RLVectorEnv(ArenaVectorEnv):
         template = SharedPolicyEnv(shield=shield, **kwargs)  # validates; the task's weights
         a = template.arena
         self.spec = template.spec
-        for name in (*TASK_REWARDS, "proximity_margin"):
+        if template.terminate_on_arrival:
+            raise ValueError("terminate_on_arrival is not supported by the vector env")
+        for name in (*TASK_REWARDS, "proximity_margin", "distance_scale"):
             setattr(self, name, getattr(template, name))
         super().__init__(
             num_envs,
@@ -70,6 +77,18 @@ class RLVectorEnv(ArenaVectorEnv):
         self.obs_dim = self.spec.dim
         self.observation_space = spaces.Box(-c, c, (B, n, self.obs_dim), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (B, n, 2), np.float32)
+        self.info_keys = self.info_keys + RL_INFO_KEYS
+        self.action_clipped = np.zeros((B, n), dtype=np.int64)
+
+    def reset_at(self, mask: BoolArray, options: dict[str, Any] | None = None) -> None:
+        super().reset_at(mask, options)
+        if hasattr(self, "action_clipped"):  # not yet during the base constructor
+            self.action_clipped[np.flatnonzero(mask)] = 0
+
+    def _infos(self) -> dict[str, Any]:
+        infos = super()._infos()
+        infos[RL_INFO_KEYS[0]] = self.action_clipped.copy()  # SharedPolicyEnv's
+        return infos
 
     def _observations(self) -> NDArray[np.float32]:
         return rl_features(self.p, self.v, self.goals, self.a_prev, self.params, self.spec)
@@ -82,11 +101,12 @@ class RLVectorEnv(ArenaVectorEnv):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         act = check_actions(actions, (self.num_envs, self.n, 2))
+        self.action_clipped = self.action_clipped + count_clipped(act)
         u_nom = nominal_accel(act, self.p, self.v, self.goals, self.spec, self.params)
         rewards, terminated, truncated = self._advance(u_nom)
         extra = task_rewards(
             self, self.a_prev, u_nom, self.h_agents, self.min_distance, self.violations.cost,
-            terminated,
+            terminated, np.sqrt(self._goal_d2), self.converged,
         )
         if extra is not None:
             rewards = rewards + extra
@@ -94,7 +114,7 @@ class RLVectorEnv(ArenaVectorEnv):
 
 
 def vector_env(
-    num_envs: int = 1, shield: str = "none", batch_solver: str = "loop", **kwargs: Any
+    num_envs: int = 1, shield: str = DEFAULT_SHIELD, batch_solver: str = "loop", **kwargs: Any
 ) -> RLVectorEnv:
     """B RL-ready arenas as one :class:`RLVectorEnv` (keyword arguments of ``parallel_env``;
     ``batch_solver`` as in :func:`cbf_marl.envs.vector.vector_env`)."""

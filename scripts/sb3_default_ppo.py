@@ -1,0 +1,158 @@
+"""SB3 PPO with its default hyperparameters on ``arena_rl_v0`` through PettingZoo's own SuperSuit
+recipe, then deterministic episodes on unseen seeds, unshielded and behind a shield.
+
+Exactly what a new user does (docs/env.md, "Learnable out of the box")::
+
+    env = arena_rl_v0.parallel_env()                      # the defaults
+    venv = ss.pettingzoo_env_to_vec_env_v1(env)
+    venv = ss.concat_vec_envs_v1(venv, k, base_class="stable_baselines3")
+    model = PPO("MlpPolicy", venv, verbose=args.verbose)                          # SB3's defaults
+    model.learn(1_000_000)                                  # agent-steps
+
+SuperSuit's SB3 wrapper has no ``seed`` (``PPO(..., seed=s)`` raises), so the run is seeded from
+outside the recipe: SB3's ``set_random_seed(s)`` (torch, numpy, random) before the model is
+built and one seeded reset of SuperSuit's vector env (arena j gets seed s + j) before
+``learn``. Evaluation: ``--eval-episodes`` episodes of ``arena_rl_v0.parallel_env(shield=...)``
+reset with seeds ``eval_seed, eval_seed + 1, ...``, every agent acting with
+``model.predict(obs, deterministic=True)``; per filter it prints the share of agents converged
+(``infos[agent]["converged"]``: within 0.1 m of the goal at under 0.1 m/s) at the episode's end,
+the share within 0.1 m, episodes with every agent home, h_min, collisions and the episode cost::
+
+    python scripts/sb3_default_ppo.py --timesteps 1000000 --eval-episodes 20 --eval-seed 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def evaluate(model: Any, shield: str, episodes: int, seed: int, env_kw: dict) -> dict[str, Any]:
+    """Deterministic episodes of ``model`` on ``arena_rl_v0.parallel_env(shield=shield)``."""
+    from cbf_marl import arena_rl_v0
+
+    env = arena_rl_v0.parallel_env(shield=shield, **env_kw)
+    converged, near, all_home, h_min, cost, collided, steps = [], [], 0, np.inf, [], 0, []
+    for ep in range(episodes):
+        obs, infos = env.reset(seed=seed + ep)
+        last = dict(infos)
+        while env.agents:
+            live = list(env.agents)
+            actions, _ = model.predict(np.stack([obs[a] for a in live]), deterministic=True)
+            obs, _, _, _, infos = env.step(dict(zip(live, actions, strict=True)))
+            last.update(infos)
+        arena = env.unwrapped.arena if hasattr(env.unwrapped, "arena") else env.arena
+        conv = [bool(last[a]["converged"]) for a in env.possible_agents]
+        dist = np.linalg.norm(arena.p - arena.goals, axis=1)
+        converged.append(float(np.mean(conv)))
+        near.append(float(np.mean(dist < arena.params.goal_pos_tol)))
+        all_home += int(all(conv))
+        ep_h = min(float(last[a]["h_min"]) for a in env.possible_agents)
+        h_min = min(h_min, ep_h)
+        collided += int(ep_h < 0.0)
+        cost.append(float(sum(last[a]["episode_cost"] for a in env.possible_agents)))
+        steps.append(arena.num_steps)
+    env.close()
+    return {
+        "shield": shield,
+        "episodes": episodes,
+        "eval_seeds": [seed, seed + episodes - 1],
+        "agents_converged": float(np.mean(converged)),
+        "agents_within_tol": float(np.mean(near)),
+        "episodes_all_home": all_home,
+        "h_min": float(h_min),
+        "episodes_collided": collided,
+        "episode_cost_mean": float(np.mean(cost)),
+        "episode_steps_mean": float(np.mean(steps)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--timesteps", type=int, default=1_000_000, help="agent-steps of training")
+    ap.add_argument("--n-arenas", type=int, default=8, help="k of concat_vec_envs_v1 (default 8)")
+    ap.add_argument("--seed", type=int, default=0, help="training seed (torch, numpy, arenas)")
+    ap.add_argument("--train-shield", default=None, help="shield of training (default: env's)")
+    ap.add_argument("--eval-shields", default="none,pcca", help="comma list (default none,pcca)")
+    ap.add_argument("--eval-episodes", type=int, default=20)
+    ap.add_argument("--eval-seed", type=int, default=1000, help="first evaluation seed")
+    ap.add_argument("--env-kw", default="{}", help="JSON kwargs of parallel_env (default: none)")
+    ap.add_argument("--torch-threads", type=int, default=1)
+    ap.add_argument("--out", default=None, help="also write the record as JSON here")
+    ap.add_argument("--save", default=None, help="save the model here (.zip)")
+    ap.add_argument("--verbose", type=int, default=0, help="SB3's verbose (1: a table per rollout)")
+    args = ap.parse_args(argv)
+
+    import supersuit as ss
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import set_random_seed
+
+    from cbf_marl import arena_rl_v0
+
+    env_kw = json.loads(args.env_kw)
+    if not isinstance(env_kw, dict):
+        raise SystemExit("--env-kw must be a JSON object")
+    torch.set_num_threads(args.torch_threads)
+    train_kw = dict(env_kw)
+    if args.train_shield is not None:
+        train_kw["shield"] = args.train_shield
+
+    t0 = time.perf_counter()
+    set_random_seed(args.seed)
+    env = arena_rl_v0.parallel_env(**train_kw)
+    venv = ss.pettingzoo_env_to_vec_env_v1(env)
+    venv = ss.concat_vec_envs_v1(venv, args.n_arenas, base_class="stable_baselines3")
+    venv.venv.reset(seed=args.seed)  # SuperSuit's SB3 wrapper cannot seed (module docstring)
+    model = PPO("MlpPolicy", venv, verbose=args.verbose)
+    model.learn(args.timesteps)
+    train_wall = time.perf_counter() - t0
+    if args.save:
+        model.save(args.save)
+
+    t1 = time.perf_counter()
+    results = [
+        evaluate(model, s.strip(), args.eval_episodes, args.eval_seed, env_kw)
+        for s in args.eval_shields.split(",")
+    ]
+    eval_wall = time.perf_counter() - t1
+    cmd = "python scripts/sb3_default_ppo.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    record = {
+        "command": cmd,
+        "timesteps": args.timesteps,
+        "n_arenas": args.n_arenas,
+        "n_agents": len(env.possible_agents),
+        "seed": args.seed,
+        "train_shield": train_kw.get("shield", "default"),
+        "env_kw": env_kw,
+        "train_wall_s": round(train_wall, 1),
+        "eval_wall_s": round(eval_wall, 1),
+        "python": platform.python_version(),
+        "results": results,
+    }
+    print(f"trained {args.timesteps} agent-steps in {train_wall:.0f} s ({cmd})")
+    for r in results:
+        print(
+            f"shield={r['shield']:<12} agents converged at the end"
+            f" {100 * r['agents_converged']:5.1f} %"
+            f"  within 0.1 m {100 * r['agents_within_tol']:5.1f} %"
+            f"  all home {r['episodes_all_home']}/{r['episodes']}"
+            f"  h_min {r['h_min']:+.3f}  collided {r['episodes_collided']}"
+            f"  cost {r['episode_cost_mean']:.1f}  steps {r['episode_steps_mean']:.0f}"
+            f"  (seeds {r['eval_seeds'][0]}-{r['eval_seeds'][1]})"
+        )
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
