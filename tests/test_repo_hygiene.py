@@ -176,3 +176,12 @@ def test_every_docs_page_is_in_the_site_nav():
     pages = {p.relative_to(ROOT / "docs").as_posix() for p in (ROOT / "docs").rglob("*.md")}
     assert pages - nav == set(), "pages missing from mkdocs.yml's nav"
     assert nav - pages == set(), "mkdocs.yml's nav names pages that do not exist"
+
+
+def test_every_result_page_is_listed_on_the_results_index():
+    """docs/results/index.md names every generated page with the command that writes it."""
+    index = ROOT / "docs" / "results" / "index.md"
+    targets = LINK.findall(index.read_text(encoding="utf-8"))
+    linked = {(index.parent / t.partition("#")[0]).resolve() for t in targets}
+    pages = {p.resolve() for p in index.parent.glob("*.md") if p != index}
+    assert sorted(p.name for p in pages - linked) == []
