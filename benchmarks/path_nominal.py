@@ -4,8 +4,9 @@
 
 1. Replays the states of one recorded trial (PCCA with the path nominal on trial 0 of the scene,
    seed 0) through ``LQR`` and ``PathNominal`` and prints the best-of-``repeat`` time per call
-   of each and their ratio (the target: <= 2x). The path nominal's planning (its roadmap and
-   every agent's first plan, once per trial) is timed separately.
+   of each and their ratio (the target: <= 2x), with and without the replans of agents pushed
+   off their paths. The path nominal's planning (its roadmap and every agent's first plan, once
+   per trial) is timed separately.
 2. The closed loop: wall time per sample of the whole trial (nominal + PCCA filter) with either
    nominal on the same scene, and the ratio.
 3. The graph search of one plan: scipy.sparse.csgraph.dijkstra (used) against networkx's
@@ -52,20 +53,33 @@ def main() -> None:
 
     reset_nominal(lqr, sc.goals, sc.obstacles)
     t_lqr = min(timeit.repeat(replay(lqr), number=1, repeat=args.repeat))
-    t_plan, t_path = np.inf, np.inf
+    t_plan, t_path, t_track = np.inf, np.inf, np.inf
     for _ in range(args.repeat):
         nom = PathNominal(params)
         t0 = time.perf_counter()
         reset_nominal(nom, sc.goals, sc.obstacles)
         nom(*states[0])  # the roadmap and every agent's first plan
         t1 = time.perf_counter()
+        replan = [0.0]
+        plan = nom._plan
+
+        def timed(i, p_i, plan=plan, replan=replan):  # noqa: ANN001, ANN202
+            t = time.perf_counter()
+            plan(i, p_i)
+            replan[0] += time.perf_counter() - t
+
+        nom._plan = timed  # type: ignore[method-assign]
         replay(nom)()
-        t_plan, t_path = min(t_plan, t1 - t0), min(t_path, time.perf_counter() - t1)
+        t2 = time.perf_counter()
+        t_plan, t_path = min(t_plan, t1 - t0), min(t_path, t2 - t1)
+        t_track = min(t_track, t2 - t1 - replan[0])
         path = nom
-    t_lqr, t_path = t_lqr / (len(states) - 1), t_path / (len(states) - 1)
-    print(f"per call: LQR {1e6 * t_lqr:.1f} us, path {1e6 * t_path:.1f} us, "
-          f"ratio {t_path / t_lqr:.2f}x (planning once per trial: {1e3 * t_plan:.1f} ms, "
-          f"{path.n_replans} replans in the replay)")
+    k = len(states) - 1
+    t_lqr, t_path, t_track = t_lqr / k, t_path / k, t_track / k
+    print(f"per call: LQR {1e6 * t_lqr:.1f} us; path {1e6 * t_path:.1f} us with its "
+          f"{path.n_replans} replans (pushed off its path), ratio {t_path / t_lqr:.2f}x; "
+          f"tracking only {1e6 * t_track:.1f} us, ratio {t_track / t_lqr:.2f}x "
+          f"(planning once per trial: {1e3 * t_plan:.1f} ms)")
 
     walls = {}
     for nom in ("lqr", "path"):

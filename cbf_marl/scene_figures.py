@@ -28,12 +28,14 @@ def scene_run(
     seed: int = 0,
     trial: int = 0,
     jitter: float | None = None,
+    nominal: str = "lqr",
     **policy_options: Any,
 ) -> tuple[TrialResult, Scenario, ArenaParams]:
     """(recorded TrialResult, Scenario, params) of trial ``trial`` of a scene table."""
     params = replace(scaled_params(n_agents), barrier_margin=0.0)
     sc = scene_trials(name, trial + 1, seed, params, n_agents, jitter)[trial]
-    return run_trial(policy, sc, params, record=True, **policy_options), sc, params
+    res = run_trial(policy, sc, params, nominal=nominal, record=True, **policy_options)
+    return res, sc, params
 
 
 def policy_label(policy: str, policy_options: dict[str, Any]) -> str:
@@ -84,19 +86,23 @@ def scene_gif(
     max_time: float | None = 40.0,
     dpi: int = 50,
     jitter: float | None = None,
+    nominal: str = "lqr",
     **policy_options: Any,
 ) -> Path:
     """A GIF of the trial: ``stride`` steps per frame at ``fps`` (playback ``stride dt fps``
     times real time: 4x by default), cut at ``max_time`` seconds (None: the whole run)."""
     from cbf_marl.envs.rendering import save_animation  # imports matplotlib
 
-    res, sc, params = scene_run(name, n_agents, policy, seed, trial, jitter, **policy_options)
+    res, sc, params = scene_run(name, n_agents, policy, seed, trial, jitter, nominal,
+                                **policy_options)
     traj = res.trajectory()[0]
     if max_time is not None:
         traj = traj[: int(round(max_time / params.dt)) + 1]
+    label = policy_label(policy, policy_options)
+    if nominal != "lqr":
+        label += f", {nominal} nominal"
     return save_animation(traj, sc.goals, sc.starts, params, path, fps=fps, stride=stride,
-                          policy=policy_label(policy, policy_options), obstacles=sc.obstacles,
-                          dpi=dpi)
+                          policy=label, obstacles=sc.obstacles, dpi=dpi)
 
 
 def write_scene_pictures(

@@ -7,7 +7,7 @@ Each (scene, deadlock resolution off/on) pair is one ``cbf-marl table`` run (cac
     python scripts/scenes.py --trials 10 --n-agents 8 --jobs 2
 
 is the same as, per scene S, ``cbf-marl table --scene S --n-agents 8 --trials 10 --tables 1
---out results/scenes/S/paper`` and the same with ``--policy-option deadlock_resolution=True
+--out results/scenes/S/paper`` and the same with ``--policy-option deadlock_resolution=right_hand
 --out results/scenes/S/dr``; the script then writes the summary table between the ``scenes``
 markers of docs/results/scenes.md and the pictures into docs/figures/scenes/. ``antipodal`` and
 ``swap`` are also run exactly symmetric (``--scene-jitter 0 --trials 1``, rows "(exact)").
@@ -27,7 +27,9 @@ from cbf_marl.policies import POLICIES
 from cbf_marl.policies.spec import row_label
 from cbf_marl.scenes import SCENES
 
-MODES = {"paper": {}, "dr": {"deadlock_resolution": True}}
+#: "dr": the right-hand rule alone (``deadlock_resolution=True`` is turn taking since issue 21:
+#: scripts/scene_tables.py)
+MODES = {"paper": {}, "dr": {"deadlock_resolution": "right_hand"}}
 #: the symmetric scenes also run exactly (no perturbation: one trial, ``--scene-jitter 0``)
 EXACT = ("antipodal", "swap")
 

@@ -84,7 +84,9 @@ class Bottlenecks:
         return len(self.w)
 
 
-def bottlenecks(obstacles: FloatArray, params: ArenaParams) -> Bottlenecks:
+def bottlenecks(
+    obstacles: FloatArray, params: ArenaParams, cuts_only: bool = True
+) -> Bottlenecks:
     """The gaps of free width in (2 r0, 4 r0) between two obstacles or an obstacle and the
     arena's wall that are the only way between two parts of the arena (module docstring)."""
     obst = np.asarray(obstacles, dtype=float).reshape(-1, 3)
@@ -116,11 +118,11 @@ def bottlenecks(obstacles: FloatArray, params: ArenaParams) -> Bottlenecks:
 
     single = (2.0 * r0 < gap) & (gap < 4.0 * r0)
     for k, j in zip(*np.nonzero(np.triu(single, 1)), strict=True):
-        if label[k] == label[j]:  # closing the gap would cut the arena: the only way through
+        if label[k] == label[j] or not cuts_only:  # closing the gap would cut the arena
             u = (c[j] - c[k]) / dc[k, j]
             add(c[k] + rho[k] * u, c[j] - rho[j] * u)
     for k in np.flatnonzero((2.0 * r0 < wall_gap) & (wall_gap < 4.0 * r0) & (dist0 > 1e-9)):
-        if label[k] == label[M]:
+        if label[k] == label[M] or not cuts_only:
             u = c[k] / dist0[k]
             add(c[k] + rho[k] * u, R0 * u)
     if not ms:
@@ -151,6 +153,7 @@ class BottleneckProtocol:
     claim_speed: float = 0.2
     hold_time: float = 0.5
     ramp_time: float = 0.5
+    cuts_only: bool = True
     right_hand: DeadlockResolution | None = field(default=None)
 
     def __post_init__(self) -> None:
@@ -201,7 +204,7 @@ class BottleneckProtocol:
     def _map(self, obstacles: FloatArray) -> None:
         if self._obstacles is None or not np.array_equal(obstacles, self._obstacles):
             self._obstacles = np.array(obstacles, dtype=float).reshape(-1, 3)
-            self.gaps = bottlenecks(self._obstacles, self.params)
+            self.gaps = bottlenecks(self._obstacles, self.params, self.cuts_only)
 
     def resolve(self, p: FloatArray, v: FloatArray, u_nom: FloatArray,
                 obstacles: FloatArray) -> FloatArray:

@@ -33,7 +33,8 @@ nominal *is* the LQR (the same floats: Tables I/II unchanged). Every ``check_eve
 (default 2: 0.1 s) each agent checks whether it is past its corner, (p_i - T_i) . t_i >
 -``switch`` with t_i the unit direction of the next leg (then T_i becomes the next corner), and
 whether it has been pushed more than r0 further from T_i than the leg was long; every
-``check_every * 5`` samples whether its segment to T_i is still clear. A pushed or blocked agent
+``check_every * 10`` samples (1 s) whether its segment to T_i (on the last leg: to its goal)
+is still clear. A pushed or blocked agent
 is replanned from where it is.
 
 Row i depends only on agent i's own position, velocity and goal and on the static map (public):
@@ -73,17 +74,19 @@ def segments_clear(
     """
     if len(centres) == 0 or len(a) == 0:
         return np.ones(len(a), dtype=bool)
-    ab = b - a  # (P, 2)
-    ac = centres[None, :, :] - a[:, None, :]  # (P, M, 2)
-    L2 = np.maximum(np.add.reduce(ab * ab, axis=1), 1e-300)[:, None]
-    t = np.clip(np.einsum("pmk,pk->pm", ac, ab) / L2, 0.0, 1.0)
-    closest = ac - t[..., None] * ab[:, None, :]  # c_k - (a + t (b - a))
-    d = np.sqrt(np.add.reduce(closest * closest, axis=2))  # (P, M)
-    bc = centres[None, :, :] - b[:, None, :]
-    da = np.sqrt(np.add.reduce(ac * ac, axis=2))
-    db = np.sqrt(np.add.reduce(bc * bc, axis=2))
-    r = np.minimum(radii[None, :], np.minimum(da, db))
-    return np.all(d >= r - _TOL * (1.0 + r), axis=1)
+    # component arithmetic on (P, M) arrays (einsum and clip cost more on these tiny arrays)
+    ax, ay, bx, by = a[:, :1], a[:, 1:], b[:, :1], b[:, 1:]
+    cx, cy = centres[:, 0], centres[:, 1]
+    abx, aby = bx - ax, by - ay
+    acx, acy = cx - ax, cy - ay  # c_k - a_p
+    L2 = np.maximum(abx * abx + aby * aby, 1e-300)
+    t = np.minimum(np.maximum((acx * abx + acy * aby) / L2, 0.0), 1.0)
+    dx, dy = acx - t * abx, acy - t * aby  # c_k - (a + t (b - a))
+    d2 = dx * dx + dy * dy
+    bcx, bcy = cx - bx, cy - by
+    r = np.minimum(radii, np.sqrt(np.minimum(acx * acx + acy * acy, bcx * bcx + bcy * bcy)))
+    lim = np.maximum(r - _TOL * (1.0 + r), 0.0)
+    return np.all(d2 >= lim * lim, axis=1)
 
 
 def roadmap_nodes(
@@ -336,18 +339,23 @@ class PathNominal(LQR):
             self._plan(i, p[i])
             self._turning = not self._direct.all()
         self._k += 1
-        if self._k % self.check_every == 0 and self._turning:
+        if self._k % self.check_every == 0:
             self._check(p)
         return self._control(p - self._vgoal, v)
 
     def _check(self, p: FloatArray) -> None:
         """Corners passed: next corner; pushed back or blocked: replan (module docstring)."""
-        passed = np.add.reduce(p * self._tangent, axis=1) > self._c
-        d = p - self._target
-        off = np.add.reduce(d * d, axis=1) > self._leg2
-        if self._k % (5 * self.check_every) == 0:
+        if self._turning:
+            passed = np.add.reduce(p * self._tangent, axis=1) > self._c
+            d = p - self._target
+            off = np.add.reduce(d * d, axis=1) > self._leg2
+        elif self._k % (10 * self.check_every):
+            return
+        else:
+            passed = off = np.zeros(len(p), dtype=bool)
+        if self._k % (10 * self.check_every) == 0:  # pushed behind an obstacle (any leg)?
             assert self.roadmap is not None
-            off |= ~(self._direct | self.roadmap.clear(p, self._target))
+            off = off | ~self.roadmap.clear(p, self._target)
         if not (passed.any() or off.any()):
             return
         for i in np.flatnonzero(off):
@@ -357,3 +365,16 @@ class PathNominal(LQR):
             self._idx[i] += 1
             self._set_target(int(i), p[i])
         self._turning = not self._direct.all()
+
+    def _control(self, err: FloatArray, v: FloatArray) -> FloatArray:
+        """The LQR's u_0i = -K [e_i; v_i] (:meth:`LQR._control`), its saturation without
+        ``np.linalg.norm`` (the same clip: e_i e_max / max(|e_i|, e_max))."""
+        if self.max_error < np.inf and self.roadmap is not None:
+            e_max = self.max_error
+            e2 = np.add.reduce(err * err, axis=1)
+            err = err * (e_max / np.sqrt(np.maximum(e2, e_max * e_max)))[:, None]
+            if self._scalar is not None:
+                kp, kv = self._scalar
+                return -kp * err - kv * v
+            return -err @ self._kp.T - v @ self._kv.T
+        return super()._control(err, v)
