@@ -59,15 +59,15 @@ def test_task_rewards_broadcast_over_batch_axes():
     assert r is not None and r.shape == (B, n)
     for b in range(B):
         np.testing.assert_array_equal(r[b], task_rewards(w, *(x[b] for x in args)))
-    # the distance term: d / (d + 0.1) (steep at the goal, 1 far away), the goal term per step
+    # the distance term: d (m) per step, the goal term: 1 per step converged
     w = SharedPolicyEnv(n_agents=2, **{**{k: 0.0 for k in TASK_REWARDS}, "reward_distance": -1.0})
     d = np.array([0.0, 0.1, 100.0])
     z = np.zeros((3, 2))
     got = task_rewards(w, z, z, z[:, 0], z[:, 0], z[:, 0], np.array(False), d, d < 0.05)
-    np.testing.assert_allclose(got, [0.0, -0.5, -100 / 100.1])
+    np.testing.assert_allclose(got, [0.0, -0.1, -100.0])
     w.reward_goal = 2.0
     got = task_rewards(w, z, z, z[:, 0], z[:, 0], z[:, 0], np.array(False), d, d < 0.05)
-    np.testing.assert_allclose(got, [2.0, -0.5, -100 / 100.1])
+    np.testing.assert_allclose(got, [2.0, -0.1, -100.0])
     with pytest.raises(ValueError, match="goal_distance"):
         task_rewards(w, z, z, z[:, 0], z[:, 0], z[:, 0], np.array(False))
 

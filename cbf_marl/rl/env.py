@@ -39,8 +39,7 @@ agent i. Default weights: :data:`cbf_marl.rl.rewards.ARENA_RL_REWARDS`.
 |              |                                 | overlap in barrier units (m^2), the h_min metric|
 | cost         | ``reward_cost``                 | ``c_i = infos[agent]["cost"]``, the safety cost |
 |              |                                 | (fixed: cost penalty; -lambda: PPO-Lagrangian)  |
-| distance     | ``reward_distance``             | ``d_i / (d_i + distance_scale)``,              |
-|              |                                 | d_i = |g_i - p_i|                              |
+| distance     | ``reward_distance``             | ``d_i = |g_i - p_i|`` (m)                       |
 | goal         | ``reward_goal``                 | 1 on every step agent i is converged            |
 
 The success term is a team reward: an agent alone at its goal earns the arena's one-off arrival
@@ -141,9 +140,7 @@ def task_rewards(
     (...,) the team's end, ``goal_distance`` d_i = |g_i - p_i| and ``converged`` (..., N)
     (needed by the distance and goal terms); ``w`` has the weights (a SharedPolicyEnv, or the
     vector env). One function for the single env and the vector env (leading batch axes, the
-    same floats). The distance term is d_i / (d_i + distance_scale): it saturates at 1 far
-    away, where the arena's progress term pulls, and is steep within ``distance_scale`` (the
-    goal tolerance) of the goal, where the last centimetres decide convergence."""
+    same floats)."""
     if not any(getattr(w, name) for name in TASK_REWARDS):
         return None
     du = (a_prev - u_nom) / INTERVENTION_SCALE  # a_prev: what was applied
@@ -157,8 +154,7 @@ def task_rewards(
     if w.reward_distance or w.reward_goal:
         if goal_distance is None or converged is None:
             raise ValueError("reward_distance and reward_goal need goal_distance and converged")
-        d = goal_distance
-        extra = extra + w.reward_distance * (d / (d + w.distance_scale))
+        extra = extra + w.reward_distance * goal_distance
         extra = extra + w.reward_goal * converged
     return extra
 
@@ -190,9 +186,7 @@ class SharedPolicyEnv(ParallelEnv):
         reward_overlap: weight of the overlap-depth term (module docstring).
         reward_cost: weight of the safety cost c_i (module docstring).
         reward_time: weight of the per-step team clock (module docstring).
-        reward_distance: weight of the saturating distance to the goal, per step (module
-            docstring).
-        distance_scale: the length (m) of the distance term (default 0.1, the goal tolerance).
+        reward_distance: weight of the distance to the goal, per step (module docstring).
         reward_goal: weight of the per-step at-goal term (module docstring).
         terminate_on_arrival: per-agent termination: an agent that converges is terminated
             and leaves ``agents`` (module docstring, "Per-agent termination").
@@ -224,7 +218,6 @@ class SharedPolicyEnv(ParallelEnv):
         reward_intervention: float = ARENA_RL_REWARDS["reward_intervention"],
         reward_proximity: float = ARENA_RL_REWARDS["reward_proximity"],
         proximity_margin: float = 1.0,
-        distance_scale: float = 0.1,
         reward_overlap: float = ARENA_RL_REWARDS["reward_overlap"],
         reward_cost: float = ARENA_RL_REWARDS["reward_cost"],
         reward_time: float = ARENA_RL_REWARDS["reward_time"],
@@ -265,7 +258,6 @@ class SharedPolicyEnv(ParallelEnv):
             "reward_intervention": reward_intervention,
             "reward_proximity": reward_proximity,
             "proximity_margin": proximity_margin,
-            "distance_scale": distance_scale,
             "reward_overlap": reward_overlap,
             "reward_cost": reward_cost,
             "reward_time": reward_time,
@@ -277,13 +269,10 @@ class SharedPolicyEnv(ParallelEnv):
                 raise ValueError(f"{name} must be a finite number, got {w!r}")
         if proximity_margin <= 0:
             raise ValueError(f"proximity_margin must be > 0, got {proximity_margin!r}")
-        if distance_scale <= 0:
-            raise ValueError(f"distance_scale must be > 0, got {distance_scale!r}")
         self.reward_success = float(reward_success)
         self.reward_intervention = float(reward_intervention)
         self.reward_proximity = float(reward_proximity)
         self.proximity_margin = float(proximity_margin)
-        self.distance_scale = float(distance_scale)
         self.reward_overlap = float(reward_overlap)
         self.reward_cost = float(reward_cost)  # written by LagrangianCallback every rollout
         self.reward_time = float(reward_time)

@@ -57,7 +57,7 @@ class RLVectorEnv(ArenaVectorEnv):
         self.spec = template.spec
         if template.terminate_on_arrival:
             raise ValueError("terminate_on_arrival is not supported by the vector env")
-        for name in (*TASK_REWARDS, "proximity_margin", "distance_scale"):
+        for name in (*TASK_REWARDS, "proximity_margin"):
             setattr(self, name, getattr(template, name))
         super().__init__(
             num_envs,
