@@ -19,12 +19,16 @@ reset with seeds ``eval_seed, eval_seed + 1, ...``, every agent acting with
 the share within 0.1 m, episodes with every agent home, h_min, collisions and the episode cost::
 
     python scripts/sb3_default_ppo.py --timesteps 1000000 --eval-episodes 20 --eval-seed 1000
+
+``--out R.json --md docs/results/sb3_default_ppo.md`` keep the record and write the page;
+``--render R.json --md PAGE`` writes the page of a saved record.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -74,6 +78,53 @@ def evaluate(model: Any, shield: str, episodes: int, seed: int, env_kw: dict) ->
     }
 
 
+def page(record: dict[str, Any]) -> str:
+    """The results page (docs/results/sb3_default_ppo.md) of a run's record."""
+    rows = [
+        "| shield | agents converged at the end | within 0.1 m | episodes all home | h_min "
+        "| episodes with contact | episode cost | steps |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in record["results"]:
+        rows.append(
+            f"| {r['shield']} | {100 * r['agents_converged']:.1f} % "
+            f"| {100 * r['agents_within_tol']:.1f} % | {r['episodes_all_home']}/{r['episodes']} "
+            f"| {r['h_min']:+.3f} | {r['episodes_collided']} | {r['episode_cost_mean']:.1f} "
+            f"| {r['episode_steps_mean']:.0f} |"
+        )
+    first, last = record["results"][0]["eval_seeds"]
+    return "\n".join(
+        [
+            "# SB3 PPO with its defaults on `arena_rl_v0`",
+            "",
+            "PettingZoo's SuperSuit recipe on `arena_rl_v0.parallel_env()` with every default "
+            "(5 agents, no shield, 400-step episodes, the rewards of docs/env.md), "
+            f"`ss.concat_vec_envs_v1(venv, {record['n_arenas']}, "
+            'base_class="stable_baselines3")`, '
+            f"`PPO(\"MlpPolicy\", venv)` with SB3's default hyperparameters, "
+            f"{record['timesteps']} agent-steps (training seed {record['seed']}), then "
+            f"{record['results'][0]['episodes']} deterministic episodes on the unseen seeds "
+            f"{first}-{last} of `arena_rl_v0.parallel_env(shield=...)` per row (the same "
+            "policy; `pcca`: behind the PCCA filter). Converged: within 0.1 m of the goal at "
+            "under 0.1 m/s (`infos[agent][\"converged\"]`) at the episode's end; h_min: the "
+            "minimum over the episodes of |xi_ij|^2 - (2 r0)^2; episode cost: the safety cost "
+            "summed over agents and steps.",
+            "",
+            *rows,
+            "",
+            f"Training {record['train_wall_s']:.0f} s, evaluation {record['eval_wall_s']:.0f} s "
+            f"wall on the shared 2-core machine (load {record.get('load', '?')}), Python "
+            f"{record['python']}, SB3 {record.get('sb3', '?')}, SuperSuit "
+            f"{record.get('supersuit', '?')}.",
+            "",
+            "```",
+            record["command"],
+            "```",
+            "",
+        ]
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--timesteps", type=int, default=1_000_000, help="agent-steps of training")
@@ -88,8 +139,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="also write the record as JSON here")
     ap.add_argument("--save", default=None, help="save the model here (.zip)")
     ap.add_argument("--verbose", type=int, default=0, help="SB3's verbose (1: a table per rollout)")
+    ap.add_argument("--md", default=None, help="also write the results page here")
+    ap.add_argument("--render", default=None, help="only write --md from this saved --out JSON")
     args = ap.parse_args(argv)
+    if args.render:
+        if not args.md:
+            raise SystemExit("--render needs --md")
+        Path(args.md).write_text(page(json.loads(Path(args.render).read_text())))
+        return 0
 
+    import stable_baselines3
     import supersuit as ss
     import torch
     from stable_baselines3 import PPO
@@ -135,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
         "train_wall_s": round(train_wall, 1),
         "eval_wall_s": round(eval_wall, 1),
         "python": platform.python_version(),
+        "sb3": stable_baselines3.__version__,
+        "supersuit": getattr(ss, "__version__", "?"),
+        "load": " ".join(f"{x:.1f}" for x in os.getloadavg()),
         "results": results,
     }
     print(f"trained {args.timesteps} agent-steps in {train_wall:.0f} s ({cmd})")
@@ -151,6 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+    if args.md:
+        Path(args.md).write_text(page(record))
     return 0
 
 

@@ -25,17 +25,17 @@ ARENA_REWARD_KEYS = (
 
 #: the default reward weights of ``arena_rl_v0.parallel_env()`` (docs/env.md)
 ARENA_RL_REWARDS: dict[str, float] = {
-    "reward_progress": 1.0,
+    "reward_progress": 0.1,
     "reward_collision": 0.0,
-    "reward_wall": -1.0,
-    "reward_arrival": 1.0,
-    "reward_effort": -0.001,
+    "reward_wall": -0.1,
+    "reward_arrival": 0.1,
+    "reward_effort": -0.0001,
     "reward_success": 0.0,
     "reward_intervention": 0.0,
     "reward_proximity": 0.0,
     "reward_overlap": 0.0,
     "reward_cost": 0.0,
-    "reward_time": -0.1,
-    "reward_distance": -0.1,
-    "reward_goal": 0.1,
+    "reward_time": -0.01,
+    "reward_distance": -0.01,
+    "reward_goal": 0.01,
 }
