@@ -140,6 +140,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save", default=None, help="save the model here (.zip)")
     ap.add_argument("--verbose", type=int, default=0, help="SB3's verbose (1: a table per rollout)")
     ap.add_argument("--md", default=None, help="also write the results page here")
+    ap.add_argument(
+        "--checkpoint-every", type=int, default=0, help="save DIR/model_T_steps.zip (with --save)"
+    )
+    ap.add_argument("--eval-model", default=None, help="evaluate this saved model, no training")
     ap.add_argument("--render", default=None, help="only write --md from this saved --out JSON")
     args = ap.parse_args(argv)
     if args.render:
@@ -165,15 +169,25 @@ def main(argv: list[str] | None = None) -> int:
         train_kw["shield"] = args.train_shield
 
     t0 = time.perf_counter()
-    set_random_seed(args.seed)
     env = arena_rl_v0.parallel_env(**train_kw)
-    venv = ss.pettingzoo_env_to_vec_env_v1(env)
-    venv = ss.concat_vec_envs_v1(venv, args.n_arenas, base_class="stable_baselines3")
-    venv.venv.reset(seed=args.seed)  # SuperSuit's SB3 wrapper cannot seed (module docstring)
-    model = PPO("MlpPolicy", venv, verbose=args.verbose)
-    model.learn(args.timesteps)
+    if args.eval_model:  # a saved model (e.g. a checkpoint): evaluation only
+        model = PPO.load(args.eval_model, device="cpu")
+        args.timesteps = int(model.num_timesteps)
+    else:
+        set_random_seed(args.seed)
+        venv = ss.pettingzoo_env_to_vec_env_v1(env)
+        venv = ss.concat_vec_envs_v1(venv, args.n_arenas, base_class="stable_baselines3")
+        venv.venv.reset(seed=args.seed)  # SuperSuit's SB3 wrapper cannot seed (docstring)
+        model = PPO("MlpPolicy", venv, verbose=args.verbose)
+        callback = None
+        if args.checkpoint_every and args.save:
+            from stable_baselines3.common.callbacks import CheckpointCallback
+
+            every = max(args.checkpoint_every // venv.num_envs, 1)
+            callback = CheckpointCallback(every, str(Path(args.save).parent), "model")
+        model.learn(args.timesteps, callback=callback)  # callbacks do not change training
     train_wall = time.perf_counter() - t0
-    if args.save:
+    if args.save and not args.eval_model:
         model.save(args.save)
 
     t1 = time.perf_counter()

@@ -33,6 +33,15 @@ from stable_baselines3.common.vec_env import VecEnv
 __all__ = ["ArenaVecEnv", "SuperSuitVecEnv"]
 
 
+def slot_indices(indices: Any, num_envs: int) -> list[int]:
+    """SB3's ``indices`` argument (None: all, an int, or a sequence) as a list of slots."""
+    if indices is None:
+        return list(range(num_envs))
+    if isinstance(indices, int):
+        return [indices]
+    return list(indices)
+
+
 class _ResetInfosApart:
     """A PettingZoo ParallelEnv whose ``reset`` returns empty infos and keeps the real ones in
     ``last_reset_infos``: SuperSuit's merge then leaves the final step's infos as they are."""
@@ -99,11 +108,7 @@ class SuperSuitVecEnv(VecEnv):
         return [dict(infos.get(agent, {})) for agent in sub.par_env.possible_agents]
 
     def _indices(self, indices: Any) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, int):
-            return [indices]
-        return list(indices)
+        return slot_indices(indices, self.num_envs)
 
     def reset(self) -> np.ndarray:
         seed, options = self._seeds[0], self._options[0] or None
@@ -225,11 +230,7 @@ class ArenaVecEnv(VecEnv):
         self.venv.close()
 
     def _indices(self, indices: Any) -> list[int]:
-        if indices is None:
-            return list(range(self.num_envs))
-        if isinstance(indices, int):
-            return [indices]
-        return list(indices)
+        return slot_indices(indices, self.num_envs)
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
         if attr_name == "render_mode":
