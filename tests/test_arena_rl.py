@@ -267,3 +267,24 @@ def test_the_documented_sb3_recipe_runs_as_written():
     scope: dict = {}
     exec(code.replace(learn, "obs = model.env.reset()"), scope)  # all but the 1M steps
     assert scope["obs"].shape == (40, 37) and scope["model"].seed == 0
+
+
+def test_vector_env_counts_clipped_actions_like_the_single_env():
+    venv = arena_rl_v0.vector_env(num_envs=2, n_agents=3)
+    _, infos = venv.reset(seed=5)
+    assert infos["action_clipped"].tolist() == [[0, 0, 0], [0, 0, 0]]
+    rng = np.random.default_rng(0)
+    single = [arena_rl_v0.parallel_env(n_agents=3) for _ in range(2)]
+    for b, env in enumerate(single):
+        env.reset(seed=5 + b)
+    for _ in range(3):
+        act = rng.uniform(-2, 2, (2, 3, 2)).astype(np.float32)
+        _, rew, _, _, infos = venv.step(act)
+        for b, env in enumerate(single):
+            _, r, _, _, inf = env.step(dict(zip(env.possible_agents, act[b], strict=True)))
+            got = [inf[a]["action_clipped"] for a in env.possible_agents]
+            assert infos["action_clipped"][b].tolist() == got
+            assert rew[b].tolist() == [r[a] for a in env.possible_agents]  # the same rewards
+    assert infos["action_clipped"].sum() > 0
+    with pytest.raises(ValueError, match="terminate_on_arrival"):
+        arena_rl_v0.vector_env(num_envs=2, terminate_on_arrival=True)
