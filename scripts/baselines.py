@@ -37,12 +37,14 @@ NAMES = tuple(f"{a}-{s}" for a in ALGOS for s in SHIELDS)
 N_ENVS, MAX_CYCLES = 30, 200
 
 
-def command(name: str, frames: int, seed: int, passes: int | None = None) -> list[str]:
+def command(
+    name: str, frames: int, seed: int, passes: int | None = None, out: Path = OUT
+) -> list[str]:
     """The example's command line of run ``name`` (relative paths, as documented); ``passes``
     overrides the library's passes over each batch (TorchRL ``--epochs``, BenchMARL
     ``--minibatch-iters``)."""
     algo, shield = name.split("-")
-    log = f"docs/results/baselines/{name}.jsonl"
+    log = str((out / f"{name}.jsonl").relative_to(ROOT))
     if algo == "torchrl_mappo":
         batches = max(1, frames // (N_ENVS * MAX_CYCLES))
         cmd = ["python", "examples/torchrl_ppo.py", "--batches", str(batches)]
@@ -55,14 +57,19 @@ def command(name: str, frames: int, seed: int, passes: int | None = None) -> lis
 
 
 def run(
-    name: str, frames: int, seed: int, max_minutes: float | None = None, passes: int | None = None
+    name: str,
+    frames: int,
+    seed: int,
+    max_minutes: float | None = None,
+    passes: int | None = None,
+    out: Path = OUT,
 ) -> Path:
     if name not in NAMES:
         raise SystemExit(f"run name must be one of {', '.join(NAMES)}; got {name!r}")
-    OUT.mkdir(parents=True, exist_ok=True)
-    log = OUT / f"{name}.jsonl"
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / f"{name}.jsonl"
     log.unlink(missing_ok=True)
-    cmd = command(name, frames, seed, passes)
+    cmd = command(name, frames, seed, passes, out)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                             capture_output=True, text=True).stdout.strip()  # fmt: skip
     load0 = os.getloadavg()[0]
@@ -82,12 +89,12 @@ def run(
             "seed": seed, "wall_s": round(time.perf_counter() - t0, 1),
             "stopped_at_max_minutes": max_minutes if stopped else None,
             "load_start": round(load0, 1), "load_end": round(os.getloadavg()[0], 1)}  # fmt: skip
-    (OUT / f"{name}.json").write_text(json.dumps(meta, indent=1) + "\n")
+    (out / f"{name}.json").write_text(json.dumps(meta, indent=1) + "\n")
     return log
 
 
-def load(name: str) -> tuple[dict, list[dict]] | None:
-    log, meta = OUT / f"{name}.jsonl", OUT / f"{name}.json"
+def load(name: str, out: Path = OUT) -> tuple[dict, list[dict]] | None:
+    log, meta = out / f"{name}.jsonl", out / f"{name}.json"
     if not (log.is_file() and meta.is_file()):
         return None
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
@@ -99,15 +106,15 @@ def tail_mean(rows: list[dict], key: str, k: int = 3) -> float | None:
     return sum(vals) / len(vals) if vals else None
 
 
-def plot(doc: Path, png: Path) -> None:
+def plot(doc: Path, png: Path, out: Path = OUT, section: str = "baselines") -> None:
     import matplotlib  # the Agg backend before pyplot: no display here
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # plotting only
 
-    runs = {n: r for n in NAMES if (r := load(n)) is not None}
+    runs = {n: r for n in NAMES if (r := load(n, out)) is not None}
     if not runs:
-        raise SystemExit(f"no run logged in {OUT.relative_to(ROOT)}: `run NAME` first")
+        raise SystemExit(f"no run logged in {out}: `run NAME` first")
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     panels = (("success", "success (fraction of agents at goal)"),
               ("cost", "episode cost (summed over agents)"),
@@ -141,8 +148,12 @@ def plot(doc: Path, png: Path) -> None:
             f"{fmt(tail_mean(rows, 'return'), 1)} | {meta['commit']} |"
         )
     lines += ["", "Commands (from the repository root):", "", "```bash"]
-    lines += [runs[n][0]["command"] for n in runs] + ["python scripts/baselines.py plot", "```"]
-    replace_section(doc, "baselines", "\n".join(lines))
+    plot_cmd = "python scripts/baselines.py plot"
+    if out != OUT:
+        plot_cmd += f" --dir {out.relative_to(ROOT)} --png {png.relative_to(ROOT)}"
+        plot_cmd += f" --section {section}"
+    lines += [runs[n][0]["command"] for n in runs] + [plot_cmd, "```"]
+    replace_section(doc, section, "\n".join(lines))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("name", choices=NAMES)
     r.add_argument("--frames", type=int, default=120_000)
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--dir", default=str(OUT), help="where the run's logs go")
     r.add_argument("--passes", type=int, default=None,
                    help="passes over each batch (default: the library's: TorchRL tutorial 30, "
                    "BenchMARL 45)")
@@ -160,11 +172,14 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("plot", help="draw the logged runs and write the page's table")
     p.add_argument("--doc", default=str(ROOT / "docs" / "results" / "baselines.md"))
     p.add_argument("--png", default=str(ROOT / "docs" / "results" / "baselines.png"))
+    p.add_argument("--dir", default=str(OUT), help="the runs' logs")
+    p.add_argument("--section", default="baselines", help="the page's marker name")
     args = ap.parse_args(argv)
     if args.cmd == "run":
-        run(args.name, args.frames, args.seed, args.max_minutes, args.passes)
+        out = Path(args.dir).resolve()
+        run(args.name, args.frames, args.seed, args.max_minutes, args.passes, out)
     else:
-        plot(Path(args.doc), Path(args.png))
+        plot(Path(args.doc), Path(args.png).resolve(), Path(args.dir).resolve(), args.section)
     return 0
 
 
