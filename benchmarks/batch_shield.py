@@ -12,9 +12,9 @@ timed. Every batched filter (``cbf_marl.policies.batch.batch_filter``) of each Q
 on the very same states (PCCA's memory evolves from its own answers), so the paths are compared
 on the same QPs in the same run. One thread (BLAS limited, as ``OMP_NUM_THREADS=1``).
 
-Printed per filter and path: CPU ms per batched step and agent-steps/s of the filter alone, the
-breakdown (constraint rows, screen, QP build, QP solve, fallbacks to the per-trial code, the
-rest), QPs solved per step, fallbacks per step, the largest |u - u_loop| against the exact
+Printed per filter and path: CPU ms per batched step, us per agent-step and agent-steps/s of the
+filter alone, the breakdown (constraint rows, screen, QP build, QP solve, fallbacks to the
+per-trial code, the rest), QPs solved per step, fallbacks per step, the largest |u - u_loop| against the exact
 path, and the speed-up against ``loop`` measured in this run. Then the QP-level comparison on
 the QPs of the last timed step: DAQP one by one (``qp.solve_stack``), ``qp_batch.solve_stack_
 pdas`` and, when installed (the ``bench`` extra: ``pip install -e ".[bench]"``), ProxQP's
@@ -239,9 +239,10 @@ def main() -> None:
     print(f"B = {B} arenas x N = {n} agents, random actions in +-{DEFAULT_MAX_ACCEL:g}, "
           f"{args.warmup} steps untimed then {args.steps} timed, seed {args.seed}; "
           f"one thread; load {os.getloadavg()[0]:.1f}")
-    print("| filter | QP path | ms / step | agent-steps/s | speed-up | rows | screen | QP build "
-          "| QP solve | fallbacks | rest | QPs / step | fallbacks / step | max abs du |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| filter | QP path | ms / step | us / agent-step | agent-steps/s | speed-up | rows | "
+          "screen | QP build | QP solve | fallbacks | rest | QPs / step | fallbacks / step | "
+          "max abs du |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     out: dict[str, Any] = {"envs": B, "agents": n, "steps": args.steps, "rows": {}}
     with threadpool_limits(1):
         for pol in args.policies.split(","):
@@ -249,7 +250,9 @@ def main() -> None:
             ref = rows[solvers[0]]["ms_per_step"]
             for bs, r in rows.items():
                 ph = " | ".join(f"{r['phases_ms'][p]:.1f}" for p in PHASES)
-                print(f"| {pol} | {bs} | {r['ms_per_step']:.1f} | {r['agent_steps_per_s']:,.0f} "
+                us = r["ms_per_step"] * 1e3 / (B * n)
+                print(f"| {pol} | {bs} | {r['ms_per_step']:.1f} | {us:.2f} | "
+                      f"{r['agent_steps_per_s']:,.0f} "
                       f"| {ref / r['ms_per_step']:.2f}x | {ph} | {r['qps_per_step']:.0f} | "
                       f"{r['fallbacks_per_step']:.1f} | {r['max_du_vs_first']:.1e} |", flush=True)
             cap = rows[solvers[0]].pop("captured")
