@@ -16,11 +16,11 @@ Printed per filter and path: CPU ms per batched step, us per agent-step and agen
 filter alone, the breakdown (constraint rows, screen, QP build, QP solve, fallbacks to the
 per-trial code, the rest), QPs solved per step, fallbacks per step, the largest |u - u_loop|
 against the exact path, and the speed-up against ``loop`` measured in this run. Then the
-QP-level comparison on the QPs of the last timed step: DAQP one by one (``qp.solve_stack``), ``qp_batch.solve_stack_
-pdas`` and, when installed (the ``bench`` extra: ``pip install -e ".[bench]"``), ProxQP's
-``dense.BatchQP`` solved by ``solve_in_parallel`` with one thread: us per QP and the largest
-difference from DAQP.
-CPU time (``time.process_time``): ratios hold on a busy machine; say the load (``uptime``).
+QP-level comparison on the QPs of the last timed step: DAQP one by one (``qp.solve_stack``),
+``qp_batch.solve_stack_pdas`` and, when installed (the ``bench`` extra: ``pip install -e
+".[bench]"``), ProxQP's ``dense.BatchQP`` solved by ``solve_in_parallel`` with one thread: us
+per QP and the largest difference from DAQP. CPU time (``time.process_time``): ratios hold on a
+busy machine; say the load (``uptime``).
 """
 
 from __future__ import annotations
