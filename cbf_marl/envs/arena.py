@@ -43,6 +43,7 @@ FloatArray = NDArray[np.float64]
 __all__ = [
     "DEFAULT_MAX_ACCEL",
     "ArenaEnv",
+    "advance",
     "env",
     "measure",
     "observations",
@@ -303,23 +304,7 @@ class ArenaEnv(RenderMixin, ParallelEnv):
 
     def _apply(self, u: FloatArray, observe: bool) -> tuple[Any, FloatArray, bool, bool]:
         """Advance the validated, clipped accelerations u (N, 2) by one ZOH step."""
-        self.p, self.v = zoh_step(self.p, self.v, u, self.params.dt)
-        self.a_prev = u
-        self.num_steps += 1
-        self._measure()
-        self.episode_cost = self.episode_cost + self.violations.cost
-        self.h_min_agents = np.minimum(self.h_min_agents, self.h_agents)
-        contact = self.h_agents < 0.0
-        self.collided = self.collided | contact
-        arrival = self.converged & ~self._arrived
-        self._arrived = self._arrived | self.converged
-
-        goal_d = np.sqrt(self._goal_d2)
-        rewards = self.reward_weights.rewards(
-            self._goal_d - goal_d, contact, self.violations.outside, arrival, u
-        )
-        self._goal_d = goal_d
-
+        rewards = advance(self, u)
         terminated = bool(self.converged.all())
         truncated = self.num_steps >= self.max_cycles
         if self.render_mode is not None:
@@ -367,6 +352,28 @@ class ArenaEnv(RenderMixin, ParallelEnv):
     def state(self) -> NDArray[np.float32]:
         """Global state: (p_i, v_i, g_i, a_i) for every agent i, shape (8 N,), float32."""
         return np.hstack([self.p, self.v, self.goals, self.a_prev]).astype(np.float32).ravel()
+
+
+def advance(env: Any, u: FloatArray) -> FloatArray:
+    """One ZOH step of the clipped accelerations u (..., N, 2) and the bookkeeping after it
+    (``env._measure()``, episode cost, h_min, collided, arrival, progress); returns the rewards
+    (..., N). Shared by :class:`ArenaEnv` and the vector env (arrays with a batch axis)."""
+    env.p, env.v = zoh_step(env.p, env.v, u, env.params.dt)
+    env.a_prev = u
+    env.num_steps = env.num_steps + 1
+    env._measure()
+    env.episode_cost = env.episode_cost + env.violations.cost
+    env.h_min_agents = np.minimum(env.h_min_agents, env.h_agents)
+    contact = env.h_agents < 0.0
+    env.collided = env.collided | contact
+    arrival = env.converged & ~env._arrived
+    env._arrived = env._arrived | env.converged
+    goal_d = np.sqrt(env._goal_d2)
+    rewards: FloatArray = env.reward_weights.rewards(
+        env._goal_d - goal_d, contact, env.violations.outside, arrival, u
+    )
+    env._goal_d = goal_d
+    return rewards
 
 
 class Measures(NamedTuple):

@@ -35,8 +35,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from numpy.typing import NDArray
 
-from cbf_marl.dynamics import step as zoh_step
-from cbf_marl.envs.arena import ArenaEnv, Measures, measure, observations
+from cbf_marl.envs.arena import ArenaEnv, Measures, advance, measure, observations
 from cbf_marl.envs.infos import ARENA_INFO_KEYS, SHIELD_INFO_KEYS, STATUS_RESET
 from cbf_marl.envs.setup import MAX_NOMINAL
 from cbf_marl.policies import PublicState, SafetyFilter, make_policy
@@ -397,24 +396,13 @@ class ArenaVectorEnv:
 
     def _apply(self, u: FloatArray) -> tuple[FloatArray, BoolArray, BoolArray]:
         """ArenaEnv._apply on every sub-env: ZOH step, measures, cost, rewards, the end."""
-        self.p, self.v = zoh_step(self.p, self.v, u, self.params.dt)
-        self.a_prev = u
-        self.num_steps = self.num_steps + 1
-        self._set_measures(measure(self.p, self.v, self.goals, self.params, self.obstacles))
-        self.episode_cost = self.episode_cost + self.violations.cost
-        self.h_min_agents = np.minimum(self.h_min_agents, self.h_agents)
-        contact = self.h_agents < 0.0
-        self.collided = self.collided | contact
-        arrival = self.converged & ~self._arrived
-        self._arrived = self._arrived | self.converged
-        goal_d = np.sqrt(self._goal_d2)
-        rewards = self.reward_weights.rewards(
-            self._goal_d - goal_d, contact, self.violations.outside, arrival, u
-        )
-        self._goal_d = goal_d
+        rewards = advance(self, u)
         terminated = np.asarray(self.converged.all(axis=1))
         truncated = np.asarray(self.num_steps >= self.max_cycles)
         return rewards, terminated, truncated
+
+    def _measure(self) -> None:
+        self._set_measures(measure(self.p, self.v, self.goals, self.params, self.obstacles))
 
     def _observations(self) -> NDArray[np.float32]:
         return observations(
