@@ -14,7 +14,7 @@ agent-steps/s (``steps * B * N / seconds``; autoresets included where an episode
 * ``arena_rl_v0.vector_env(B, shield="pcca")``: the RL face (features, normalised actions);
 * VMAS ``navigation`` (CPU, ``num_envs = B``, ``n_agents = N``, continuous actions), if
   ``vmas`` is installed (``pip install -e ".[bench]"``), else the row says "not installed";
-* MPE2 ``simple_spread_v3`` (one PettingZoo ParallelEnv, N agents), if ``mpe2`` is installed.
+* MPE2 ``simple_spread_v4`` (one PettingZoo ParallelEnv, N agents), if ``mpe2`` is installed.
 
 ``--batch-solver loop,pdas`` runs every shielded row once per QP path of the batched shield
 (``vector_env(..., batch_solver=...)``: ``loop`` the single env's floats, ``pdas`` all QPs of a
@@ -102,10 +102,10 @@ def _vmas_runner(B: int, n: int, steps: int, seed: int) -> Callable[[int], None]
 
 def _mpe2_runner(n: int, steps: int, seed: int) -> Callable[[int], None] | str:
     try:
-        from mpe2 import simple_spread_v3
+        from mpe2 import simple_spread_v4
     except ImportError:
         return "not installed"
-    env = simple_spread_v3.parallel_env(N=n, continuous_actions=True, max_cycles=10**9)
+    env = simple_spread_v4.parallel_env(N=n, continuous_actions=True, max_cycles=10**9)
     env.reset(seed=seed)
     space = env.action_space(env.possible_agents[0])
     rng = np.random.default_rng(seed)
@@ -210,11 +210,11 @@ def main(argv: list[str] | None = None) -> None:
             )
         mp2 = _mpe2_runner(n, W + a.mpe2_steps, a.seed)
         if isinstance(mp2, str):
-            results.append(("MPE2 simple_spread_v3", "1 env", None, mp2))
+            results.append(("MPE2 simple_spread_v4", "1 env", None, mp2))
         else:
             results.append(
                 (
-                    "MPE2 simple_spread_v3",
+                    "MPE2 simple_spread_v4",
                     "1 env",
                     a.mpe2_steps * n / _time(mp2, W, a.mpe2_steps),
                     "",
