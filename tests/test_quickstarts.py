@@ -26,6 +26,7 @@ CASES = [
     ("README.md", "## Quick start"),
     ("docs/env.md", "## Quick start"),
     ("docs/env.md", "## The RL-ready variant (`arena_rl_v0`)"),
+    ("docs/env.md", "## Vectorised env"),
 ]
 
 

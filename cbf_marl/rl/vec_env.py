@@ -61,15 +61,6 @@ class _ResetInfosApart:
         return getattr(self.env, name)
 
 
-def slot_indices(indices: Any, num_envs: int) -> list[int]:
-    """SB3's ``indices`` argument (None: all, an int, or a sequence) as a list of slots."""
-    if indices is None:
-        return list(range(num_envs))
-    if isinstance(indices, int):
-        return [indices]
-    return list(indices)
-
-
 class SuperSuitVecEnv(VecEnv):
     """An SB3 VecEnv over SuperSuit's vector env of PettingZoo agents (module docstring).
 
