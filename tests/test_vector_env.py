@@ -300,3 +300,19 @@ def test_train_config_vec_env_choice():
     assert isinstance(make_vec_env(cfg, monitor=False), SuperSuitVecEnv)
     arena = make_vec_env(TrainConfig(shield="pcca", n_envs=2), monitor=False)
     assert isinstance(arena, ArenaVecEnv) and arena.num_envs == 10
+
+
+def test_training_through_the_vector_env_is_supersuits_training_bit_for_bit():
+    sb3 = pytest.importorskip("stable_baselines3")
+    from cbf_marl.rl.training import TrainConfig, make_vec_env
+
+    params = {}
+    for vec_env in ("arena", "supersuit"):
+        cfg = TrainConfig(shield="pcca", n_envs=2, max_cycles=12, spec=RL_SPEC, vec_env=vec_env)
+        venv = make_vec_env(cfg)
+        model = sb3.PPO(
+            "MlpPolicy", venv, n_steps=16, batch_size=80, n_epochs=2, seed=3, device="cpu"
+        )
+        model.learn(480)  # 3 rollouts, episodes ended by max_cycles (bootstrapped) in each
+        params[vec_env] = [p.detach().numpy().copy() for p in model.policy.parameters()]
+    assert all(np.array_equal(a, b) for a, b in zip(*params.values(), strict=True))
