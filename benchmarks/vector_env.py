@@ -8,7 +8,8 @@ Usage (from the repository root)::
 Every row steps random actions drawn uniformly in the action box (drawn before the clock
 starts) for ``--steps`` vector steps after ``--warmup`` untimed ones, one process, one thread
 (``OMP_NUM_THREADS=1``, threadpoolctl's BLAS limit, ``torch.set_num_threads(1)``), and prints
-agent-steps/s (``steps * B * N / seconds``; autoresets included where an episode ends):
+agent-steps/s (``steps * B * N / seconds``, wall seconds, with ``--cpu`` process CPU seconds;
+autoresets included where an episode ends):
 
 * ``arena_v0.vector_env(B)``: plain, and behind the PCCA, Centralized and DF shields;
 * ``arena_rl_v0.vector_env(B, shield="pcca")``: the RL face (features, normalised actions);
@@ -118,13 +119,18 @@ def _mpe2_runner(n: int, steps: int, seed: int) -> Callable[[int], None] | str:
     return run
 
 
+#: the clock of the one-process rows (``--cpu``: process CPU time, robust to a busy machine)
+_CLOCK: list[Callable[[], float]] = [time.perf_counter]
+
+
 def _time(run: Callable[[int], None], warmup: int, steps: int) -> float:
     for k in range(warmup):
         run(k)
-    t0 = time.perf_counter()
+    clock = _CLOCK[0]
+    t0 = clock()
     for k in range(warmup, warmup + steps):
         run(k)
-    return time.perf_counter() - t0
+    return clock() - t0
 
 
 def _worker(args: tuple) -> float:  # noqa: ANN001
@@ -179,8 +185,14 @@ def main(argv: list[str] | None = None) -> None:
         help="comma list of the shields' QP paths (loop: per QP, the single env's floats; "
         "pdas: all QPs at once, cbf_marl.qp_batch); each shielded row once per path",
     )
+    p.add_argument(
+        "--cpu",
+        action="store_true",
+        help="time the one-process rows in process CPU time instead of wall time",
+    )
     a = p.parse_args(argv)
     solvers = a.batch_solver.split(",")
+    _CLOCK[0] = time.process_time if a.cpu else time.perf_counter
     B, n, T, W = a.num_envs, a.n_agents, a.steps, a.warmup
     want = None if a.rows == "all" else {s.strip() for s in a.rows.split(",")}
     try:
@@ -223,7 +235,8 @@ def main(argv: list[str] | None = None) -> None:
     vmas_rate = next((r for lbl, _, r, _ in results if lbl.startswith("VMAS")), None)
     load = os.getloadavg()
     print(
-        f"N = {n} agents, random actions in the box, one process, one thread; "
+        f"N = {n} agents, random actions in the box, one process, one thread, "
+        f"{'CPU' if a.cpu else 'wall'} time; "
         f"{T} timed steps after {W}; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}\n"
     )
     print("| env | batch | agent-steps/s | / VMAS |")
