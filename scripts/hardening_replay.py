@@ -43,7 +43,7 @@ def cli(*args: str) -> list[str]:
 def first_line(text: str) -> str:
     lines = [ln for ln in text.strip().splitlines() if ln.strip()]
     errs = [ln for ln in lines if ": error:" in ln or "Error" in ln or "Traceback" in ln]
-    return (errs or lines or [""])[0][:150]
+    return (errs or lines or [""])[0]
 
 
 def run(cmd: list[str], cwd: Path, timeout: float = 300, env: dict | None = None,
@@ -60,8 +60,13 @@ def run(cmd: list[str], cwd: Path, timeout: float = 300, env: dict | None = None
         return "timeout", time.monotonic() - t0, out, err
 
 
+_TMP: list[str] = []  # the temporary folder, shown as $TMP
+
+
 def report(item: str, case: str, rc: str, secs: float, line: str) -> None:
-    print(f"{item:>3} | {case:<44} | exit {rc:>7} | {secs:6.1f} s | {line}", flush=True)
+    for t in _TMP:
+        line = line.replace(t, "$TMP")
+    print(f"{item:>3} | {case:<44} | exit {rc:>7} | {secs:6.1f} s | {line[:170]}", flush=True)
 
 
 def py(code: str) -> list[str]:
@@ -81,14 +86,14 @@ def cache_items(tmp: Path) -> None:
     ref = (base / "table1.csv").read_bytes()
 
     def case(item: str, name: str, mutate) -> None:
-        o = tmp / f"O_{name}"
+        o = tmp / f"O_{len(list(tmp.iterdir()))}"
         subprocess.run(["cp", "-r", str(base), str(o)], check=True)
         entry = o / "cache" / "table1" / "df" / "trial_00004.json"
         mutate(entry)
         rc, s, out, err = run(T(o), tmp)
         same = (o / "table1.csv").exists() and (o / "table1.csv").read_bytes() == ref
         warn = [ln for ln in err.splitlines() if "trial_00004" in ln]
-        line = (warn[0] if warn else first_line(err))[:110]
+        line = warn[0] if warn else first_line(err)
         report(item, name, rc, s, f"table1.csv {'unchanged' if same else 'CHANGED'}; {line}")
 
     def tamper(field, value):
@@ -128,7 +133,8 @@ def output_items(tmp: Path) -> None:
         report("3", name, rc, s, first_line(err))
 
 
-def _descendants(pid: int) -> set[int]:
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (Linux /proc): children, grandchildren, ..."""
     out: set[int] = set()
     frontier = {pid}
     while frontier:
@@ -145,7 +151,8 @@ def _descendants(pid: int) -> set[int]:
     return out
 
 
-def _alive(pid: int) -> bool:
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (exists and is no zombie)."""
     try:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except (OSError, IndexError):
@@ -165,23 +172,23 @@ def signal_items(tmp: Path) -> None:
                                  cwd=tmp, env=ENV, stdout=subprocess.DEVNULL, stderr=err)
             kids: set[int] = set()
             while time.monotonic() - t0 < 120 and p.poll() is None:
-                kids = _descendants(p.pid)
+                kids = descendants(p.pid)
                 if len(list(out.glob("cache/*/*/*.json"))) >= 5 and len(kids) >= 2:
                     break
                 time.sleep(0.2)
             p.send_signal(sig)
             rc = p.wait(60)
         deadline = time.monotonic() + 10
-        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
             time.sleep(0.2)
-        left = [k for k in kids if _alive(k)]
+        left = [k for k in kids if alive(k)]
         for k in left:
             with contextlib.suppress(OSError):
                 os.kill(k, signal.SIGKILL)
         kept = len(list(out.glob("cache/*/*/*.json")))
         last = first_line(err_path.read_text().splitlines()[-1] if err_path.read_text() else "")
         report("4", f"table --jobs 2, {sig.name} mid-run", str(rc), time.monotonic() - t0,
-               f"{len(left)} of {len(kids)} children left; {kept} entries kept; {last}"[:150])
+               f"{len(left)} of {len(kids)} children left; {kept} entries kept; {last}")
     # train: killed after its first checkpoint, then --resume
     out = tmp / "train"
     args = ["train", "--timesteps", "3840", "--n-envs", "2", "--max-cycles", "40",
@@ -334,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown items {unknown}; known: 1-12")
     print(f"item | {'case':<44} | exit code | time     | first line / what was checked")
     with workdir() as tmp:
+        _TMP[:] = [str(tmp)]
         for key in wanted:
             ITEMS[key](tmp)
     return 0

@@ -179,29 +179,15 @@ def test_bad_output_paths_fail_before_any_work(k, tmp_path, capsys, monkeypatch)
 
 
 # ----- item 4: SIGTERM / SIGHUP / SIGKILL of a running table ------------------------------------
-def _descendants(pid: int) -> set[int]:
-    out: set[int] = set()
-    frontier = {pid}
-    while frontier:
-        nxt = set()
-        for st in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                ppid = int(st.read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            if ppid in frontier:
-                nxt.add(int(st.parent.name))
-        out |= nxt
-        frontier = nxt
-    return out
+def _replay():
+    """scripts/hardening_replay.py as a module (its process helpers)."""
+    import importlib.util
 
-
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state != "Z"
+    spec = importlib.util.spec_from_file_location("hardening_replay",
+                                                  ROOT / "scripts" / "hardening_replay.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
@@ -212,6 +198,8 @@ def test_signalled_table_leaves_no_process_and_keeps_finished_trials(signame, tm
     """A real ``cbf-marl table --jobs 2`` signalled mid-run: every worker and resource tracker
     is gone within 10 s (SIGKILL: the workers' parent watchdog), the finished trials stay in
     the cache, and SIGTERM/SIGHUP exit with 128 + signum and one line."""
+    replay = _replay()
+    _descendants, _alive = replay.descendants, replay.alive
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     err = (tmp_path / "stderr").open("w")

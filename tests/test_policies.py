@@ -126,6 +126,22 @@ def test_proposition1_feasible_in_cstar(seed, n, vscale):
         assert np.all(res.status <= QP), policy
 
 
+def daqp_and_clarabel(policy, s, u0):
+    """The FilterResults of ``policy`` with DAQP and with clarabel at state ``s``, nominal u0."""
+    n = u0.shape[0]
+    filters = []
+    for solver in ("daqp", "clarabel"):
+        f = make_policy(policy, solver=solver)
+        f.reset(n)
+        f(s._replace(step=0), u0 * 0.5)  # PCCA: a first sample, so w_hat is arbitrary next
+        filters.append(f)
+    if policy.startswith("pcca"):  # compare one QP on identical inputs: same PCCA memory
+        for a_d, a_c in zip(filters[0].agents, filters[1].agents, strict=True):
+            a_c.u_star[:] = a_d.u_star
+            a_c.w_hat[:] = a_d.w_hat
+    return [f(s, u0) for f in filters]
+
+
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
 @given(seed=st.integers(0, 10**6), n=st.integers(2, 5))
 @example(seed=381625, n=2)  # clarabel stops with InsufficientProgress; answers differ by 1.2e-4
@@ -137,17 +153,7 @@ def test_daqp_agrees_with_clarabel(seed, n):
     assume(s is not None)
     u0 = np.random.default_rng(seed).normal(0, 6, (n, 2))
     for policy in POLICIES:
-        filters = []
-        for solver in ("daqp", "clarabel"):
-            f = make_policy(policy, solver=solver)
-            f.reset(n)
-            f(s._replace(step=0), u0 * 0.5)  # PCCA: a first sample, so w_hat is arbitrary next
-            filters.append(f)
-        if policy.startswith("pcca"):  # compare one QP on identical inputs: same PCCA memory
-            for a_d, a_c in zip(filters[0].agents, filters[1].agents, strict=True):
-                a_c.u_star[:] = a_d.u_star
-                a_c.w_hat[:] = a_d.w_hat
-        out = [f(s, u0) for f in filters]
+        out = daqp_and_clarabel(policy, s, u0)
         same = out[0].status == out[1].status
         np.testing.assert_allclose(
             out[0].u[same], out[1].u[same], atol=1e-6, rtol=0, err_msg=policy
@@ -177,19 +183,9 @@ def test_daqp_clarabel_status_agreement_rate():
         valid += 1
         u0 = np.random.default_rng(seed).normal(0, 6, (n, 2))
         for policy in POLICIES:
-            filters = []
-            for solver in ("daqp", "clarabel"):
-                f = make_policy(policy, solver=solver)
-                f.reset(n)
-                f(s._replace(step=0), u0 * 0.5)
-                filters.append(f)
-            if policy.startswith("pcca"):
-                for a_d, a_c in zip(filters[0].agents, filters[1].agents, strict=True):
-                    a_c.u_star[:] = a_d.u_star
-                    a_c.w_hat[:] = a_d.w_hat
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # clarabel's InsufficientProgress, sparse hints
-                out = [f(s, u0) for f in filters]
+                out = daqp_and_clarabel(policy, s, u0)
             ok = out[0].status == out[1].status
             gap = np.abs(out[0].u - out[1].u).max(axis=1)
             same += int(ok.sum())
