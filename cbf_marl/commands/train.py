@@ -208,15 +208,14 @@ def _rewards(items: list[str]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace) -> int:
+    out = args.out
+    if out is None:
+        out = f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
+    check_output_dir(out, "--out")  # before torch is imported and the model built
     try:  # torch and stable-baselines3 (the rl extra)
         from cbf_marl.rl.training import DEFAULT_REWARDS, TrainConfig, train
     except ImportError as exc:
         raise ValueError(f"training needs the rl extra: pip install -e '.[rl]' ({exc})") from None
-
-    out = args.out
-    if out is None:
-        out = f"runs/rl_{args.shield.replace(',', '+')}_s{args.seed}"
-    check_output_dir(out, "--out")  # before the model is built
     if args.residual_contact is not None and not args.residual:
         raise ValueError("--residual-contact needs --residual (it gates the residual)")
     if (args.residual_contact_lqr or args.residual_contact_test_only) and (
