@@ -2,8 +2,9 @@
 
 Each reproduction runs the real ``cbf-marl`` command (or a few lines of Python) in a fresh
 subprocess, in a temporary folder, with a time limit; the line printed is the item, the case,
-the exit code (or "killed" for a signal), the seconds it took, and the first line of the error
-(or the check that was made). ``T`` is the issue's ``table --trials 60 --tables 1 --out O``.
+the exit code (negative: killed by that signal), the seconds it took, and the first line of the
+error (a library call: the exception it raised, exit 1) or the check that was made. ``T`` is
+the issue's ``table --trials 60 --tables 1 --out O``.
 
 Usage (from the repository root; about 3-6 minutes on 2 cores)::
 
@@ -42,7 +43,9 @@ def cli(*args: str) -> list[str]:
 
 def first_line(text: str) -> str:
     lines = [ln for ln in text.strip().splitlines() if ln.strip()]
-    errs = [ln for ln in lines if ": error:" in ln or "Error" in ln or "Traceback" in ln]
+    if lines and lines[0].startswith("Traceback"):  # a library call: the exception line
+        return "raised " + lines[-1]
+    errs = [ln for ln in lines if ": error:" in ln or "Error" in ln]
     return (errs or lines or [""])[0]
 
 
@@ -186,7 +189,9 @@ def signal_items(tmp: Path) -> None:
             with contextlib.suppress(OSError):
                 os.kill(k, signal.SIGKILL)
         kept = len(list(out.glob("cache/*/*/*.json")))
-        last = first_line(err_path.read_text().splitlines()[-1] if err_path.read_text() else "")
+        text = err_path.read_text().strip()
+        last = "(SIGKILL: no message possible)" if sig == signal.SIGKILL else (
+            text.splitlines()[-1] if text else "")
         report("4", f"table --jobs 2, {sig.name} mid-run", str(rc), time.monotonic() - t0,
                f"{len(left)} of {len(kids)} children left; {kept} entries kept; {last}")
     # train: killed after its first checkpoint, then --resume
