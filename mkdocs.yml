@@ -56,4 +56,9 @@ nav:
           - Seed 11: results/rl_front_gated_seed11.md
       - Safe-RL comparison: results/safe_rl.md
       - Scene tables: results/scenes.md
+      - Scene tables per nominal (N = 8): results/scene_tables_n8.md
+      - Liveness targets:
+          - N = 8: results/scene_targets_n8.md
+          - N = 16: results/scene_targets_n16.md
+          - N = 24: results/scene_targets_n24.md
       - MARL baselines (TorchRL, BenchMARL): results/baselines.md
