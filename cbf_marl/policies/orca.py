@@ -211,13 +211,14 @@ class ORCANominal:
     def orca_velocity(self, p: FloatArray, v: FloatArray, v_pref: FloatArray) -> FloatArray:
         """RVO2's new velocities (n, 2) for positions p, velocities v and preferred v_pref."""
         sim = self._sim
-        n = p.shape[0]
-        for i in range(n):
-            sim.setAgentPosition(i, (float(p[i, 0]), float(p[i, 1])))
-            sim.setAgentVelocity(i, (float(v[i, 0]), float(v[i, 1])))
-            sim.setAgentPrefVelocity(i, (float(v_pref[i, 0]), float(v_pref[i, 1])))
+        # plain floats: RVO2 takes tuples, and numpy scalar indexing would cost more than doStep
+        for i, (pi, vi, wi) in enumerate(zip(p.tolist(), v.tolist(), v_pref.tolist(),
+                                             strict=True)):
+            sim.setAgentPosition(i, tuple(pi))
+            sim.setAgentVelocity(i, tuple(vi))
+            sim.setAgentPrefVelocity(i, tuple(wi))
         sim.doStep()
-        return np.array([sim.getAgentVelocity(i) for i in range(n)], dtype=np.float64)
+        return np.array([sim.getAgentVelocity(i) for i in range(p.shape[0])], dtype=np.float64)
 
     def __call__(
         self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None
