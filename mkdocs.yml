@@ -33,6 +33,7 @@ nav:
       - Monte Carlo (Tables I and II): montecarlo.md
       - Deviations from the paper: deviations.md
       - Learned nominal (RL): rl.md
+      - Nominal controllers (two-weight LQR, ORCA): nominals.md
       - Scenes and deadlock resolution: scenes.md
       - Beyond the paper: beyond.md
       - Scale and speed: scale.md
@@ -54,6 +55,19 @@ nav:
           - Seed 9: results/rl_front_gated_seed9.md
           - Seed 10: results/rl_front_gated_seed10.md
           - Seed 11: results/rl_front_gated_seed11.md
+      - The two-weight LQR front: results/rl_front_2w.md
+      - Two-weight front, per seed:
+          - Seed 8: results/rl_front_2w_seed8.md
+          - Seed 9: results/rl_front_2w_seed9.md
+          - Seed 10: results/rl_front_2w_seed10.md
+          - Seed 11: results/rl_front_2w_seed11.md
+          - Seed 12 (tuning): results/rl_front_2w_seed12.md
+      - Gated two-weight front, per seed:
+          - Seed 8: results/rl_front_2w_gated_seed8.md
+          - Seed 9: results/rl_front_2w_gated_seed9.md
+          - Seed 10: results/rl_front_2w_gated_seed10.md
+          - Seed 11: results/rl_front_2w_gated_seed11.md
+          - Seed 12 (tuning): results/rl_front_2w_gated_seed12.md
       - Safe-RL comparison: results/safe_rl.md
       - Scene tables: results/scenes.md
       - Scene tables per nominal (N = 8): results/scene_tables_n8.md

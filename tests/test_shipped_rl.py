@@ -1,10 +1,12 @@
-"""The shipped learned nominal (``rl:shipped``) on fixed unseen trials: success, speed, safety.
+"""The shipped learned nominal (``rl:shipped``) on fixed trials: success, speed, safety.
 
 Paper-scale (full 100 s horizon, two filters, the model and three LQR gains):
 ``python -m pytest -m slow``. The shipped model is a residual PPO trained on LQR(q = 2) and
 deployed on LQR(q = 7) with the contact and park gates (docs/rl.md, "The shipped model"); on
-``sample_trials(10, seed=1)`` (not used in training or tuning) it measured 10/10 converged,
-5.23 s / 5.25 s mean under Centralized / PCCA, h_min +0.062 / +0.002 and episode cost 0; the
+``sample_trials(10, seed=1)`` (not used in training, but seed 1 was evaluated while the
+deployed interface was chosen, so it is not a clean seed; docs/rl.md, "Seeds") it measured
+10/10 converged, 5.23 s / 5.25 s mean under Centralized / PCCA, h_min +0.062 / +0.002 and
+episode cost 0; the
 paper's LQR (q = 0.2) 11.51 s / 11.46 s, h_min -0.010 / +0.015; the front's fastest gain
 LQR(q = 20) 6.84 s / 6.78 s, h_min -0.063 / -0.907.
 """
@@ -39,7 +41,7 @@ def test_shipped_model_is_faster_than_every_gain_and_safer_than_the_fastest(shie
     rl = evaluate_nominal("rl:shipped", shield, trials, params)
     paper = evaluate_nominal("lqr", shield, trials, params)  # q = 0.2, the front's safest gain
     fastest = evaluate_nominal("lqr", shield, trials, replace(params, lqr_q=20.0))
-    assert rl["success_rate"] == 1.0  # 100/100 on every unseen seed of 100 trials
+    assert rl["success_rate"] == 1.0  # 100/100 on every evaluation seed of 100 trials
     assert rl["converge_time_mean"] < paper["converge_time_mean"] - 3.0
     assert rl["converge_time_mean"] < fastest["converge_time_mean"] - 1.0
     assert rl["h_min"] > fastest["h_min"]

@@ -22,6 +22,7 @@ from cbf_marl.rl.features import RLSpec, contact_gate, lqr_axis_gains
 from cbf_marl.scenarios import sample_trials
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+sys.path.insert(0, str(SCRIPTS))  # rl_front.py imports rl_respec
 CASES = [(0.2, 0.2, 1.0), (20.0, 1.0, 1.0), (50.0, 1.0, 1.0), (2.0, 0.2, 1.0), (5.0, 5.0, 2.0),
          (100.0, 0.2, 0.5), (0.2, 5.0, 1.0)]
 
@@ -119,7 +120,6 @@ def test_gated_lqr_equals_the_respecified_models_interface(tmp_path):
     """What ``rl_front.py --two-weight --gated-front`` runs (GatedLQR) is the shipped model's
     interface with residual_q = qp, residual_qv = qv and its residual switched off."""
     pytest.importorskip("stable_baselines3")
-    sys.path.insert(0, str(SCRIPTS))
     from rl_respec import respec
 
     from cbf_marl.policies.rl import RLNominal
@@ -154,3 +154,26 @@ def test_the_grid_points_and_the_bar_over_labels():
     assert not v["meets_bar"]
     with pytest.raises(SystemExit, match="positive number or qp"):
         mod["parse_grid"]("1,x", allow_qp=True)
+
+
+def test_the_summary_states_each_seeds_reference_and_verdict(tmp_path):
+    import json
+
+    mod = runpy.run_path(str(SCRIPTS / "rl_front.py"), run_name="imported_by_test")
+    verdict = mod["verdict"]
+    front = {"20/1": {f: {"success": 100, "t_mean": 5.7, "h_min": -0.058}
+                      for f in ("pcca", "centralized")},
+             "0.2/0.2": {f: {"success": 100, "t_mean": 12.9, "h_min": -0.03}
+                         for f in ("pcca", "centralized")}}
+    model = {f: {"success": 100, "t_mean": 6.06, "h_min": -0.102} for f in ("pcca", "centralized")}
+    rec = {"command": "x", "trials": 100, "seed": 13, "gated": True, "nominal": "lqr",
+           "front": front, "model": {"spec": "shipped", **model},
+           "verdict": {f: verdict(model[f], {k: front[k][f] for k in front}, 100)
+                       for f in ("pcca", "centralized")}}
+    (tmp_path / "rl_front_2w_gated_seed13.json").write_text(json.dumps(rec))
+    text = mod["two_weight_summary"](tmp_path, [13], {12})
+    row = next(line for line in text.splitlines() if line.startswith("| 13 | clean | PCCA"))
+    assert "6.06 / -0.102" in row and "20/1 (5.70 / -0.058) | -0.36 | **no**" in row
+    assert "| – | – | – |" in row  # no plain record for this seed
+    page = mod["render_two_weight"](rec)
+    assert "| 20 | 5.70 / -0.058 |" in page and "| PCCA | 100/100 | 6.06 | -0.102 | 20/1 |" in page
