@@ -202,8 +202,10 @@ def signal_items(tmp: Path) -> None:
     t0 = time.monotonic()
     p = subprocess.Popen(cli(*args), cwd=tmp, env=ENV, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
-    while not list(out.glob("checkpoints/*.zip")) and p.poll() is None \
-            and time.monotonic() - t0 < 300:
+    from cbf_marl.rl.training import _complete_checkpoint  # the rl extra
+
+    while not any(_complete_checkpoint(c) for c in out.glob("checkpoints/*.zip")) \
+            and p.poll() is None and time.monotonic() - t0 < 300:
         time.sleep(0.1)
     p.kill()
     p.wait(30)

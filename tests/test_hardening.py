@@ -250,14 +250,15 @@ TRAIN = ["train", "--timesteps", "3840", "--n-envs", "2", "--max-cycles", "40", 
 
 def test_killed_training_resumes_from_its_last_checkpoint(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
+    from cbf_marl.rl.training import _complete_checkpoint
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "cbf_marl.cli", *TRAIN, "--out", str(out)],
                             env=dict(os.environ, PYTHONPATH=str(ROOT)),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         t0 = time.monotonic()
-        while not list(out.glob("checkpoints/*.zip")) and time.monotonic() - t0 < 300:
-            assert proc.poll() is None
+        while not any(_complete_checkpoint(c) for c in out.glob("checkpoints/*.zip")):
+            assert proc.poll() is None and time.monotonic() - t0 < 300
             time.sleep(0.1)
         proc.kill()  # SIGKILL: nothing can be saved on the way out
         proc.wait(30)
@@ -265,12 +266,18 @@ def test_killed_training_resumes_from_its_last_checkpoint(tmp_path, capsys):
         if proc.poll() is None:
             proc.kill()
     assert not (out / "model.zip").exists()
-    first = sorted(c.name for c in out.glob("checkpoints/*.zip"))
+    done = sorted(out.glob("checkpoints/*.zip"), key=lambda c: int(c.name.split("_")[1]))
+    # the kill may tear the checkpoint being written: make sure the newest one is torn
+    torn = out / "checkpoints" / "model_2561_steps.zip"
+    torn.write_bytes(done[0].read_bytes()[:300])
+    done = [c for c in done if _complete_checkpoint(c)]
+    first = [c.name for c in done]
     assert first and "model_3840_steps.zip" not in first
     # another configuration is refused, in one line
     assert main([*TRAIN, "--seed", "7", "--out", str(out), "--resume"]) == 2
     assert "seed differ" in _one_line(capsys)
-    assert main([*TRAIN, "--out", str(out), "--resume"]) == 0
+    with pytest.warns(RuntimeWarning, match="model_2561_steps.zip is incomplete"):
+        assert main([*TRAIN, "--out", str(out), "--resume"]) == 0
     said = capsys.readouterr().out
     assert f"resumed from {first[-1]}" in said
     cfg = json.loads((out / "train_config.json").read_text())

@@ -32,6 +32,8 @@ import math
 import platform
 import sys
 import time
+import warnings
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -441,18 +443,33 @@ class TrainResult:
 RESUME_FILE = "resume_config.json"
 
 
+def _complete_checkpoint(path: Path) -> bool:
+    """Whether ``path`` is a whole SB3 save (a zip with its ``data`` and ``policy.pth``): a run
+    killed while SB3 wrote a checkpoint leaves a torn file."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+            return {"data", "policy.pth"} <= names and z.testzip() is None
+    except (OSError, zipfile.BadZipFile, EOFError):
+        return False
+
+
 def latest_checkpoint(out_dir: str | Path) -> Path | None:
-    """The checkpoint of ``out_dir`` with the most timesteps (``checkpoints/model_T_steps.zip``),
-    or None."""
-    best: tuple[int, Path] | None = None
+    """The complete checkpoint of ``out_dir`` with the most timesteps
+    (``checkpoints/model_T_steps.zip``), or None; a torn newer one (the run was killed while
+    writing it) is skipped with a warning."""
+    found: list[tuple[int, Path]] = []
     for f in (Path(out_dir) / "checkpoints").glob("model_*_steps.zip"):
         try:
-            t = int(f.name[len("model_") : -len("_steps.zip")])
+            found.append((int(f.name[len("model_") : -len("_steps.zip")]), f))
         except ValueError:
             continue
-        if best is None or t > best[0]:
-            best = (t, f)
-    return None if best is None else best[1]
+    for _, f in sorted(found, reverse=True):
+        if _complete_checkpoint(f):
+            return f
+        warnings.warn(f"checkpoint {f} is incomplete (the run was killed while writing it); "
+                      "resuming from an earlier one", RuntimeWarning, stacklevel=2)
+    return None
 
 
 def _check_resumable(config: TrainConfig, out_dir: Path) -> Path | None:
