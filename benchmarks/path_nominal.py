@@ -23,8 +23,7 @@ import timeit
 import numpy as np
 
 from cbf_marl.montecarlo import run_trial
-from cbf_marl.policies.nominal import LQR, reset_nominal
-from cbf_marl.policies.path import PathNominal
+from cbf_marl.policies.nominal import LQR, PathNominal, reset_nominal
 from cbf_marl.scenes import scene_trials
 
 

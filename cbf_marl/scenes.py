@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbf_marl.params import ArenaParams, scaled_params
+from cbf_marl.policies.path import segments_clear
 from cbf_marl.scenarios import Scenario, fig4_df_crossing, fig5_dr_stationary
 
 FloatArray = NDArray[np.float64]
@@ -265,8 +266,6 @@ def random_obstacles(
     if blocked:
         if len(obstacles) == 0:
             raise ValueError(f"{name}: blocked=True needs n_obstacles >= 1")
-        from cbf_marl.policies.path import segments_clear  # the planner's segment test
-
         radii = obstacles[:, 2] + r0
         for i in range(n):
 

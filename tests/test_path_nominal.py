@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 
 from cbf_marl.montecarlo import run_trial
 from cbf_marl.params import scaled_params
-from cbf_marl.policies.nominal import LQR, make_nominal, reset_nominal
-from cbf_marl.policies.path import DEFAULT_MARGIN, PathNominal, Roadmap, path_length
+from cbf_marl.policies.nominal import LQR, PathNominal, make_nominal, reset_nominal
+from cbf_marl.policies.path import DEFAULT_MARGIN, Roadmap, path_length
 from cbf_marl.scenarios import Scenario, sample_trials
 
 

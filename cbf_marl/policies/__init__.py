@@ -18,7 +18,7 @@ from cbf_marl.policies.base import (
     SafetyFilter,
     Sensing,
 )
-from cbf_marl.policies.deadlock import make_deadlock_resolution
+from cbf_marl.policies.bottleneck import make_deadlock_resolution
 from cbf_marl.policies.mixed import Mixed
 from cbf_marl.policies.passthrough import Passthrough
 from cbf_marl.policies.registry import (

@@ -58,7 +58,7 @@ unchanged (the same array object): the filter is exactly the one without the pro
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse
@@ -66,7 +66,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import connected_components
 
 from cbf_marl.params import ArenaParams
-from cbf_marl.policies.deadlock import DeadlockResolution
+from cbf_marl.policies.deadlock import DeadlockResolution, deadlock_enabled
 from cbf_marl.policies.nominal import lqr_gain
 
 FloatArray = NDArray[np.float64]
@@ -305,3 +305,41 @@ class BottleneckProtocol:
         beta = self.beta[active, None]
         out[active] = (1.0 - beta) * u_nom[active] + beta * u_wait
         return out, active
+
+
+def make_deadlock_resolution(
+    option: object, dt: float, params: ArenaParams | None = None
+) -> DeadlockResolution | BottleneckProtocol | None:
+    """The ``deadlock_resolution`` filter option: False/None (the paper), True (turn taking at
+    the map's bottlenecks and the right-hand rule elsewhere,
+    :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol`), ``"right_hand"`` (the
+    right-hand rule alone, as before issue 21), or a dict of :class:`DeadlockResolution` fields
+    (``angle`` in degrees; the right-hand rule) or, with ``"rule": "turns"``, of
+    :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol` fields."""
+    if not deadlock_enabled(option):
+        return None
+    if option is True or option == "turns":
+        prm = replace(params or ArenaParams(), dt=dt)
+        return BottleneckProtocol(prm, right_hand=DeadlockResolution(dt))
+    if option == "right_hand":
+        return DeadlockResolution(dt)
+    if isinstance(option, dict):
+        kw = dict(option)
+        rule = kw.pop("rule", "right_hand")
+        try:
+            if rule == "turns":
+                prm = replace(params or ArenaParams(), dt=dt)
+                return BottleneckProtocol(prm, right_hand=DeadlockResolution(dt), **kw)
+            if rule != "right_hand":
+                raise ValueError(
+                    f"deadlock_resolution: rule must be 'turns' or 'right_hand', got {rule!r}"
+                )
+            if "angle" in kw:
+                kw["angle"] = math.radians(float(kw["angle"]))
+            return DeadlockResolution(dt, **kw)
+        except TypeError as exc:
+            raise ValueError(f"deadlock_resolution: {exc}") from None
+    raise ValueError(
+        "deadlock_resolution must be True, False, 'turns', 'right_hand' or a dict of options, "
+        f"got {option!r}"
+    )

@@ -35,17 +35,12 @@ unchanged (the same array object): the filter is exactly the paper's.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbf_marl.metrics import GRIDLOCK_SPEED
-from cbf_marl.params import ArenaParams
-
-if TYPE_CHECKING:
-    from cbf_marl.policies.bottleneck import BottleneckProtocol
 
 FloatArray = NDArray[np.float64]
 
@@ -123,43 +118,3 @@ def deadlock_enabled(option: object) -> bool:
     """Whether the ``deadlock_resolution`` option turns resolution on, exactly as
     :func:`make_deadlock_resolution` reads it: anything but None/False (``{}`` too: defaults)."""
     return option is not None and option is not False
-
-
-def make_deadlock_resolution(
-    option: object, dt: float, params: ArenaParams | None = None
-) -> DeadlockResolution | BottleneckProtocol | None:
-    """The ``deadlock_resolution`` filter option: False/None (the paper), True (turn taking at
-    the map's bottlenecks and the right-hand rule elsewhere,
-    :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol`), ``"right_hand"`` (the
-    right-hand rule alone, as before issue 21), or a dict of :class:`DeadlockResolution` fields
-    (``angle`` in degrees; the right-hand rule) or, with ``"rule": "turns"``, of
-    :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol` fields."""
-    from cbf_marl.policies.bottleneck import BottleneckProtocol  # it uses DeadlockResolution
-
-    if not deadlock_enabled(option):
-        return None
-    if option is True or option == "turns":
-        prm = replace(params or ArenaParams(), dt=dt)
-        return BottleneckProtocol(prm, right_hand=DeadlockResolution(dt))
-    if option == "right_hand":
-        return DeadlockResolution(dt)
-    if isinstance(option, dict):
-        kw = dict(option)
-        rule = kw.pop("rule", "right_hand")
-        try:
-            if rule == "turns":
-                prm = replace(params or ArenaParams(), dt=dt)
-                return BottleneckProtocol(prm, right_hand=DeadlockResolution(dt), **kw)
-            if rule != "right_hand":
-                raise ValueError(
-                    f"deadlock_resolution: rule must be 'turns' or 'right_hand', got {rule!r}"
-                )
-            if "angle" in kw:
-                kw["angle"] = math.radians(float(kw["angle"]))
-            return DeadlockResolution(dt, **kw)
-        except TypeError as exc:
-            raise ValueError(f"deadlock_resolution: {exc}") from None
-    raise ValueError(
-        "deadlock_resolution must be True, False, 'turns', 'right_hand' or a dict of options, "
-        f"got {option!r}"
-    )

@@ -7,6 +7,7 @@ agent knows (its own state and goal for LQR; its own observation for a learned p
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from typing import Protocol, runtime_checkable
 
@@ -17,6 +18,7 @@ from numpy.typing import NDArray
 from cbf_marl.dynamics import continuous_matrices, discrete_matrices
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.orca import ORCAConfig, ORCANominal
+from cbf_marl.policies.path import DEFAULT_MARGIN, DEFAULT_MAX_SPEED, DEFAULT_SIDES, Roadmap
 from cbf_marl.policies.rl import RLNominal
 from cbf_marl.rl.features import RLSpec, contact_gate
 
@@ -197,6 +199,202 @@ NOMINAL_SPECS = (
 )
 
 
+class PathNominal(LQR):
+    """The LQR along each agent's shortest path around the inflated obstacles
+    (:mod:`cbf_marl.policies.path`: the roadmap and the tracking rule); without obstacles
+    exactly :class:`LQR`.
+
+    Args:
+        params: arena and LQR parameters.
+        margin: clearance added to r0 + rho_k for planning (default 0.3).
+        n_sides: polygon vertices per obstacle (default 16).
+        switch: how far before a corner (along the next leg) it counts as passed
+            (default r0 / 2).
+        check_every: samples between the corner checks (default 2).
+        max_speed: with obstacles, the saturated LQR's speed bound v_max (the position error
+            clipped to e_max = (k_v / k_p) v_max, :class:`~cbf_marl.policies.nominal.LQR`;
+            default :data:`DEFAULT_MAX_SPEED`; ``params.lqr_max_speed`` when that is finite;
+            inf: none). Without obstacles it is not used: the paper's LQR.
+    """
+
+    def __init__(
+        self,
+        params: ArenaParams | None = None,
+        margin: float = DEFAULT_MARGIN,
+        n_sides: int = DEFAULT_SIDES,
+        switch: float | None = None,
+        check_every: int = 2,
+        max_speed: float | None = None,
+    ) -> None:
+        super().__init__(params)
+        prm_vmax = self.params.lqr_max_speed
+        vmax = (prm_vmax if math.isfinite(prm_vmax) else DEFAULT_MAX_SPEED) if max_speed is None \
+            else float(max_speed)
+        if not vmax > 0:
+            raise ValueError(f"path nominal: max_speed must be > 0, got {max_speed!r}")
+        self.max_speed = vmax
+        self._lqr_max_error = self.max_error  # the LQR's own (inf: the paper's)
+        kp, kv = float(self.K[0, 0]), float(self.K[0, 2])
+        self._path_max_error = kv / kp * vmax
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"path nominal: margin must be a number >= 0, got {margin!r}")
+        if isinstance(n_sides, bool) or not isinstance(n_sides, int) or n_sides < 6:
+            raise ValueError(f"path nominal: n_sides must be an integer >= 6, got {n_sides!r}")
+        if isinstance(check_every, bool) or not isinstance(check_every, int) or check_every < 1:
+            raise ValueError(
+                f"path nominal: check_every must be an integer >= 1, got {check_every!r}"
+            )
+        self.margin = float(margin)
+        self.n_sides = n_sides
+        self.switch = 0.5 * self.params.agent_radius if switch is None else float(switch)
+        if not (math.isfinite(self.switch) and self.switch > 0):
+            raise ValueError(f"path nominal: switch must be a number > 0, got {switch!r}")
+        self.check_every = check_every
+        self.obstacles: FloatArray = np.zeros((0, 3))
+        self.roadmap: Roadmap | None = None
+        self._planned = False
+        self._stale: list[int] = []
+        #: agent replans after the first plan (diagnostics) and plans that found no path
+        self.n_replans = 0
+        self.n_unplanned = 0
+
+    def set_obstacles(self, obstacles: FloatArray) -> None:
+        """The static map (public); the roadmap is rebuilt only when it changes."""
+        obst = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        if np.array_equal(obst, self.obstacles) and (self.roadmap is not None or not len(obst)):
+            return
+        self.obstacles = obst
+        self.roadmap = Roadmap(obst, self.params, self.margin, self.n_sides) if len(obst) else None
+        # with obstacles the speed bound; without, the LQR's own saturation (the paper's: none)
+        self.max_error = self._lqr_max_error if self.roadmap is None else self._path_max_error
+
+    def reset(self, goals: FloatArray) -> None:
+        super().reset(goals)
+        self._planned = False  # planned at the first call, from the agents' positions
+        self._stale = []
+        self.n_replans = 0
+        self.n_unplanned = 0
+
+    def set_goal(self, i: int, goal: FloatArray) -> None:
+        """A new goal for agent i (replanned at the next call)."""
+        if self.goals is None:
+            raise RuntimeError("PathNominal.reset(goals) must be called before set_goal")
+        self.goals[i] = goal
+        if self._planned:
+            self._stale.append(i)
+
+    def waypoints(self, i: int) -> FloatArray:
+        """Agent i's remaining corners and goal, shape (K, 2) (after the first call)."""
+        return self._wp[i][self._idx[i]:].copy()
+
+    def _plan(self, i: int, p_i: FloatArray) -> None:
+        assert self.roadmap is not None and self.goals is not None
+        wp = self.roadmap.plan(p_i, self.goals[i])
+        if wp is None:  # no path on the roadmap: straight at the goal (the LQR), recorded
+            self.n_unplanned += 1
+            wp = self.goals[i][None].copy()
+        self._wp[i] = wp
+        legs = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+        self._rem_after[i] = np.concatenate([np.cumsum(legs[::-1])[::-1], [0.0]])
+        self._idx[i] = 0
+        self._set_target(i, p_i)
+
+    def _set_target(self, i: int, p_i: FloatArray) -> None:
+        k, wp = self._idx[i], self._wp[i]
+        T = wp[k]
+        self._target[i] = T
+        if k == len(wp) - 1:  # the last leg: the goal itself (the LQR)
+            self._vgoal[i] = T
+            self._tangent[i] = 0.0
+            self._c[i] = np.inf
+            self._leg2[i] = np.inf
+            self._direct[i] = True
+            return
+        self._direct[i] = False
+        to_T = T - p_i
+        dist = float(np.linalg.norm(to_T))
+        n_i = to_T / dist if dist > 1e-9 else (wp[k + 1] - T) / np.linalg.norm(wp[k + 1] - T)
+        self._vgoal[i] = T + self._rem_after[i][k] * n_i  # G_i = T_i + L_i n_i
+        t_i = (wp[k + 1] - T) / max(float(np.linalg.norm(wp[k + 1] - T)), 1e-12)
+        self._tangent[i] = t_i
+        self._c[i] = float(T @ t_i) - self.switch  # passed: p_i . t_i > T_i . t_i - switch
+        self._leg2[i] = (dist + self.params.agent_radius) ** 2
+
+    def _plan_all(self, p: FloatArray) -> None:
+        assert self.goals is not None
+        n = len(self.goals)
+        self._wp: list[FloatArray] = [self.goals[i][None] for i in range(n)]
+        self._rem_after: list[FloatArray] = [np.zeros(1)] * n
+        self._idx = [0] * n
+        self._target = self.goals.copy()
+        self._vgoal = self.goals.copy()
+        self._tangent = np.zeros((n, 2))
+        self._c = np.full(n, np.inf)
+        self._leg2 = np.full(n, np.inf)
+        self._direct = np.ones(n, dtype=bool)
+        for i in range(n):
+            self._plan(i, p[i])
+        #: whether any agent has a corner ahead (else the checks are skipped)
+        self._turning = not self._direct.all()
+        self._planned = True
+        self._k = 0
+
+    def __call__(
+        self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None
+    ) -> FloatArray:
+        if self.roadmap is None:  # no obstacles: the paper's LQR, the very same expression
+            return super().__call__(p, v, a_prev)
+        if self.goals is None:
+            raise RuntimeError("PathNominal.reset(goals) must be called before use")
+        if not self._planned:
+            self._plan_all(p)
+        while self._stale:
+            self.n_replans += 1
+            i = self._stale.pop()
+            self._plan(i, p[i])
+            self._turning = not self._direct.all()
+        self._k += 1
+        if self._k % self.check_every == 0:
+            self._check(p)
+        return self._control(p - self._vgoal, v)
+
+    def _check(self, p: FloatArray) -> None:
+        """Corners passed: next corner; pushed back or blocked: replan (module docstring)."""
+        if self._turning:
+            passed = np.add.reduce(p * self._tangent, axis=1) > self._c
+            d = p - self._target
+            off = np.add.reduce(d * d, axis=1) > self._leg2
+        elif self._k % (10 * self.check_every):
+            return
+        else:
+            passed = off = np.zeros(len(p), dtype=bool)
+        if self._k % (10 * self.check_every) == 0:  # pushed behind an obstacle (any leg)?
+            assert self.roadmap is not None
+            off = off | ~self.roadmap.clear(p, self._target)
+        if not (passed.any() or off.any()):
+            return
+        for i in np.flatnonzero(off):
+            self.n_replans += 1
+            self._plan(int(i), p[i])
+        for i in np.flatnonzero(passed & ~off):
+            self._idx[i] += 1
+            self._set_target(int(i), p[i])
+        self._turning = not self._direct.all()
+
+    def _control(self, err: FloatArray, v: FloatArray) -> FloatArray:
+        """The LQR's u_0i = -K [e_i; v_i] (:meth:`LQR._control`), its saturation without
+        ``np.linalg.norm`` (the same clip: e_i e_max / max(|e_i|, e_max))."""
+        if self.max_error < np.inf and self.roadmap is not None:
+            e_max = self.max_error
+            e2 = np.add.reduce(err * err, axis=1)
+            err = err * (e_max / np.sqrt(np.maximum(e2, e_max * e_max)))[:, None]
+            if self._scalar is not None:
+                kp, kv = self._scalar
+                return -kp * err - kv * v
+            return -err @ self._kp.T - v @ self._kv.T
+        return super()._control(err, v)
+
+
 def make_nominal(
     spec: str | NominalController, params: ArenaParams | None = None
 ) -> NominalController:
@@ -223,8 +421,6 @@ def make_nominal(
     if spec == "lqr:discrete":
         return LQR(params, discrete=True)
     if spec == "path":
-        from cbf_marl.policies.path import PathNominal  # it subclasses LQR
-
         return PathNominal(params)
     if spec.startswith("lqr:contact_gate="):
         return GatedLQR.from_spec(spec[4:], params)
