@@ -6,7 +6,9 @@ Usage (from the repository root)::
     python benchmarks/vector_env.py --workers 2     # also two processes at once, the ratio
 
 Every row steps random actions drawn uniformly in the action box (drawn before the clock
-starts) for ``--steps`` vector steps after ``--warmup`` untimed ones, one process, one thread
+starts) for ``--steps`` vector steps after ``--warmup`` untimed ones, ``--repeats`` rounds
+over all rows in turn (so that a burst of load on a shared machine hits every row alike; each
+row's best round is reported), one process, one thread
 (``OMP_NUM_THREADS=1``, threadpoolctl's BLAS limit, ``torch.set_num_threads(1)``), and prints
 agent-steps/s (``steps * B * N / seconds``, wall seconds, with ``--cpu`` process CPU seconds;
 autoresets included where an episode ends):
@@ -169,6 +171,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--mpe2-steps", type=int, default=2000, help="timed steps of MPE2's one env")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
+        "--repeats",
+        type=int,
+        default=3,
+        help="rounds over all rows in turn; each row's best round is reported (default 3)",
+    )
+    p.add_argument(
         "--workers",
         type=int,
         default=1,
@@ -201,7 +209,8 @@ def main(argv: list[str] | None = None) -> None:
         torch.set_num_threads(1)
     except ImportError:  # pragma: no cover - torch is in the rl extra
         pass
-    results: list[tuple[str, str, float | None, str]] = []
+    R = a.repeats
+    rows: list[tuple[str, str, Callable[[int], None] | str, int, int]] = []
     with threadpool_limits(1):
         for label0, (kind, shield) in ARENA_ROWS.items():
             key = "rl" if kind == "rl" else (shield or "plain")
@@ -209,35 +218,43 @@ def main(argv: list[str] | None = None) -> None:
                 continue
             for bs in solvers if shield else solvers[:1]:
                 label = label0 if not shield or len(solvers) == 1 else f"{label0} ({bs})"
-                run = _arena_runner(kind, shield, B, n, W + T, a.seed, bs)
-                rate = T * B * n / _time(run, W, T)
-                results.append((label, f"B = {B}", rate, ""))
-                print(f"{label}: {rate:,.0f} agent-steps/s", file=sys.stderr)
-        vm = _vmas_runner(B, n, W + T, a.seed)
-        if isinstance(vm, str):
-            results.append(("VMAS navigation (CPU)", f"num_envs = {B}", None, vm))
-        else:
-            results.append(
-                ("VMAS navigation (CPU)", f"num_envs = {B}", T * B * n / _time(vm, W, T), "")
-            )
-        mp2 = _mpe2_runner(n, W + a.mpe2_steps, a.seed)
-        if isinstance(mp2, str):
-            results.append(("MPE2 simple_spread_v4", "1 env", None, mp2))
-        else:
-            results.append(
-                (
-                    "MPE2 simple_spread_v4",
-                    "1 env",
-                    a.mpe2_steps * n / _time(mp2, W, a.mpe2_steps),
-                    "",
-                )
-            )
+                run = _arena_runner(kind, shield, B, n, W + R * T, a.seed, bs)
+                rows.append((label, f"B = {B}", run, T, B * n))
+        vm = _vmas_runner(B, n, W + R * T, a.seed)
+        rows.append(("VMAS navigation (CPU)", f"num_envs = {B}", vm, T, B * n))
+        mp2 = _mpe2_runner(n, W + R * a.mpe2_steps, a.seed)
+        rows.append(("MPE2 simple_spread_v4", "1 env", mp2, a.mpe2_steps, n))
+        # every row warmed up, then R rounds over all rows in turn; each row's best round
+        best: dict[str, float] = {}
+        for _label, _, run, _, _ in rows:
+            if not isinstance(run, str):
+                _time(run, 0, W)
+        for r in range(R):
+            for label, _, run, steps, agents in rows:
+                if isinstance(run, str):
+                    continue
+                clock = _CLOCK[0]
+                t0 = clock()
+                for k in range(W + r * steps, W + (r + 1) * steps):
+                    run(k)
+                rate = steps * agents / (clock() - t0)
+                best[label] = max(best.get(label, 0.0), rate)
+                print(f"round {r + 1}: {label}: {rate:,.0f} agent-steps/s", file=sys.stderr)
+    results: list[tuple[str, str, float | None, str]] = [
+        (
+            label,
+            batch,
+            None if isinstance(run, str) else best[label],
+            run if isinstance(run, str) else "",
+        )
+        for label, batch, run, _, _ in rows
+    ]
     vmas_rate = next((r for lbl, _, r, _ in results if lbl.startswith("VMAS")), None)
     load = os.getloadavg()
     print(
         f"N = {n} agents, random actions in the box, one process, one thread, "
-        f"{'CPU' if a.cpu else 'wall'} time; "
-        f"{T} timed steps after {W}; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}\n"
+        f"{'CPU' if a.cpu else 'wall'} time; best of {R} rounds of {T} timed steps (rows in "
+        f"turn) after {W}; load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}\n"
     )
     print("| env | batch | agent-steps/s | / VMAS |")
     print("|---|---|---|---|")
