@@ -117,6 +117,27 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "trained with the flags above and evaluated and deployed with this (repeatable; a "
         "number, true, false or none)",
     )
+    g.add_argument(
+        "--base-nominal",
+        choices=("lqr", "path"),
+        default="lqr",
+        help="the nominal the residual is added to: the LQR of --residual-q (default) or "
+        "'path', the arena's LQR along the shortest path around the obstacles",
+    )
+    p.add_argument(
+        "--scene",
+        default=None,
+        metavar="NAMES",
+        help="train on benchmark scenes drawn in turn, one per episode (comma list, e.g. "
+        "doorway,obstacles,crossing; default: the random open-arena scenarios)",
+    )
+    p.add_argument(
+        "--k-obstacles",
+        type=int,
+        default=0,
+        metavar="K",
+        help="the K nearest obstacles in the observation (the map; default 0)",
+    )
     p.add_argument(
         "--accel-scale",
         type=float,
@@ -226,8 +247,12 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.residual_park is not None and not args.residual:
         raise ValueError("--residual-park needs --residual (it gates the residual)")
+    if args.base_nominal != "lqr" and not args.residual:
+        raise ValueError("--base-nominal path needs --residual (the residual's base)")
     if args.residual:
         spec = RLSpec(
+            k_obstacles=args.k_obstacles,
+            residual_base=args.base_nominal,
             accel_scale=args.residual_scale,
             residual_q=args.residual_q,
             residual_gate=args.residual_gate,
@@ -237,7 +262,9 @@ def run(args: argparse.Namespace) -> int:
             residual_park_speed=args.residual_park_speed,
         )
     else:
-        spec = RLSpec() if args.accel_scale is None else RLSpec(accel_scale=args.accel_scale)
+        spec = RLSpec(k_obstacles=args.k_obstacles) if args.accel_scale is None else RLSpec(
+            accel_scale=args.accel_scale, k_obstacles=args.k_obstacles
+        )
     hp = {}
     if args.log_std_init is not None:
         base = ALGOS[args.algo].hyperparameters if args.algo in ALGOS else {}
@@ -266,6 +293,7 @@ def run(args: argparse.Namespace) -> int:
         contact_gate_in_training=not args.residual_contact_test_only,
         deploy=parse_spec_fields(args.deploy_spec, "--deploy-spec"),
         vec_env=args.vec_env,
+        scenes=tuple(s.strip() for s in (args.scene or "").split(",") if s.strip()),
     )
     res = train(config, out, progress=not args.no_progress, resume=args.resume)
     if res.record.get("resumed_from"):

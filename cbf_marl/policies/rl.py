@@ -154,6 +154,14 @@ class RLNominal:
         self.spec = read_spec(self.path)
         self.goals: FloatArray | None = None
         self._policy: Any = None
+        #: the static map (``set_obstacles``; observed with ``spec.k_obstacles``)
+        self.obstacles: FloatArray = np.zeros((0, 3))
+        #: the residual's base when it is the path nominal (``spec.residual_base``)
+        self.base: Any = None
+        if self.spec.residual_base == "path":
+            from cbf_marl.policies.path import PathNominal  # a cycle at import time otherwise
+
+            self.base = PathNominal(self.params)
         try:  # the optional rl extra: fail now, not in the first trial step, when it is missing
             import stable_baselines3  # noqa: F401
             import torch  # noqa: F401
@@ -168,8 +176,16 @@ class RLNominal:
     def __repr__(self) -> str:
         return f"RLNominal({str(self.path)!r})"
 
+    def set_obstacles(self, obstacles: FloatArray) -> None:
+        """The trial's static obstacles (M, 3), before ``reset`` (``reset_nominal``)."""
+        self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
+        if self.base is not None:
+            self.base.set_obstacles(self.obstacles)
+
     def reset(self, goals: FloatArray) -> None:
         self.goals = np.array(goals, dtype=float)
+        if self.base is not None:
+            self.base.reset(self.goals)
 
     def __call__(
         self, p: FloatArray, v: FloatArray, a_prev: FloatArray | None = None
@@ -180,9 +196,11 @@ class RLNominal:
             self._policy, _ = load_policy(self.path)
         if a_prev is None:
             a_prev = np.zeros_like(p)
-        obs = rl_features(p, v, self.goals, a_prev, self.params, self.spec)
+        obs = rl_features(p, v, self.goals, a_prev, self.params, self.spec, self.obstacles)
         actions = predict_deterministic(self._policy, obs)
-        return nominal_accel(actions, p, v, self.goals, self.spec, self.params)  # residual: + LQR
+        u_base = None if self.base is None else self.base(p, v, a_prev)
+        # residual: + the LQR's (or the path nominal's) u_0
+        return nominal_accel(actions, p, v, self.goals, self.spec, self.params, u_base)
 
 
 def predict_deterministic(policy: Any, obs: NDArray[np.float32]) -> NDArray[np.float32]:

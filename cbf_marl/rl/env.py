@@ -73,6 +73,7 @@ Example::
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -83,6 +84,8 @@ from pettingzoo import ParallelEnv
 from cbf_marl.envs.arena import ArenaEnv
 from cbf_marl.envs.infos import RL_INFO_KEYS
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.nominal import reset_nominal
+from cbf_marl.policies.path import PathNominal
 from cbf_marl.rl.features import (
     RLSpec,
     count_clipped,
@@ -93,6 +96,7 @@ from cbf_marl.rl.features import (
 )
 from cbf_marl.rl.rewards import ARENA_REWARD_KEYS, ARENA_RL_REWARDS
 from cbf_marl.scenarios import Scenario
+from cbf_marl.scenes import SCENES, named_scenario
 from cbf_marl.shield import SafetyShield
 
 __all__ = [
@@ -164,6 +168,18 @@ def task_rewards(
 DEFAULT_SHIELD = "none"
 
 
+def parse_scenes(scenes: str | Sequence[str] | None) -> tuple[str, ...]:
+    """Scene names of ``scenes=`` / ``--scene`` (a comma string or a sequence), checked."""
+    if scenes is None:
+        return ()
+    names = scenes.split(",") if isinstance(scenes, str) else list(scenes)
+    out = tuple(str(x).strip() for x in names if str(x).strip())
+    for name in out:
+        if name not in SCENES:
+            raise ValueError(f"unknown scene {name!r}; known scenes: {', '.join(SCENES)}")
+    return out
+
+
 class SharedPolicyEnv(ParallelEnv):
     """The shielded arena with the shared policy's observations and actions (module docstring).
 
@@ -178,6 +194,11 @@ class SharedPolicyEnv(ParallelEnv):
         max_cycles: episode length in steps (default 400 = 20 s).
         render_mode: passed to the arena.
         scenario: a fixed scenario for every episode (default: random ones).
+        scenes: benchmark scenes (:data:`cbf_marl.scenes.SCENES` names, a comma string or a
+            sequence) drawn instead: episode k is ``named_scenario(scenes[k % len], N,
+            params, seed=s_k)`` with s_k from the env's own generator (seeded by
+            ``reset(seed)``, which also sets k = seed, as for the shields: arena k of a vector
+            env starts at scene k), a mix of layouts; the obstacles are the scene's.
         policy_options: options of the shield's policy (e.g. ``{"lowpass_tau": 0.1}``).
         reward_success: weight of the team success term (module docstring).
         reward_intervention: weight of the shield-intervention term (module docstring).
@@ -227,6 +248,7 @@ class SharedPolicyEnv(ParallelEnv):
         reset_infos: bool = True,
         arena_radius: float | None = None,
         max_accel: float | None = None,
+        scenes: str | Sequence[str] | None = None,
         **reward_weights: float,
     ) -> None:
         self.spec = spec or RLSpec()
@@ -296,6 +318,16 @@ class SharedPolicyEnv(ParallelEnv):
         self.action_clipped = np.zeros(n, dtype=np.int64)
         self.live = np.zeros(n, dtype=bool)
         self._hold_gains = lqr_axis_gains(self.params.lqr_q)
+        self.scenes = parse_scenes(scenes)
+        if self.scenes and scenario is not None:
+            raise ValueError("scenes and scenario exclude each other")
+        for name in self.scenes:  # the scene must fit this arena: fail now, not at reset
+            named_scenario(name, n, self.params, seed=0)
+        self._scene_rng = np.random.default_rng(0)
+        #: the residual's base nominal when it is the path nominal (spec.residual_base)
+        self.base: PathNominal | None = (
+            PathNominal(self.params) if self.spec.residual_base == "path" else None
+        )
         c = np.float32(self.spec.clip)
         self.observation_spaces = {
             a: spaces.Box(-c, c, (self.spec.dim,), np.float32) for a in self.possible_agents
@@ -323,7 +355,7 @@ class SharedPolicyEnv(ParallelEnv):
     def features(self) -> NDArray[np.float32]:
         """Every agent's observation at the current state, shape (N, spec.dim)."""
         a = self.arena
-        return rl_features(a.p, a.v, a.goals, a.a_prev, a.params, self.spec)
+        return rl_features(a.p, a.v, a.goals, a.a_prev, a.params, self.spec, a.scenario.obstacles)
 
     def _obs_dict(self, names: list[str]) -> dict[str, NDArray[np.float32]]:
         f = self.features()
@@ -342,7 +374,16 @@ class SharedPolicyEnv(ParallelEnv):
         k = self._episode % len(self.shields)
         self.shield, self.shield_name = self.shields[k], self.shield_names[k]
         self._episode += 1
+        if self.scenes and not (options and options.get("scenario") is not None):
+            if seed is not None:
+                self._scene_rng = np.random.default_rng(seed)
+            name = self.scenes[(self._episode - 1) % len(self.scenes)]
+            sc = named_scenario(name, len(self.possible_agents), self.params,
+                                seed=int(self._scene_rng.integers(2**31)))
+            options = {**(options or {}), "scenario": sc}
         _, infos = self.shield.reset(seed=seed, options=options)
+        if self.base is not None:
+            reset_nominal(self.base, self.arena.goals, self.arena.scenario.obstacles)
         self.agents = list(self.arena.agents)
         self.live = np.ones(len(self.possible_agents), dtype=bool)
         self.action_clipped = np.zeros(len(self.possible_agents), dtype=np.int64)
@@ -377,7 +418,8 @@ class SharedPolicyEnv(ParallelEnv):
         names = self.possible_agents
         act = self._actions_array(actions)
         self.action_clipped = self.action_clipped + count_clipped(act) * self.live
-        u_nom = nominal_accel(act, a.p, a.v, a.goals, self.spec, a.params)
+        u_base = None if self.base is None else self.base(a.p, a.v, a.a_prev)
+        u_nom = nominal_accel(act, a.p, a.v, a.goals, self.spec, a.params, u_base)
         if not self.live.all():  # terminated agents hold their goal with the arena's LQR
             kp, kv = self._hold_gains
             hold = kp * (a.goals - a.p) - kv * a.v

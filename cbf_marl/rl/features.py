@@ -86,6 +86,14 @@ class RLSpec:
             by its own residual (:func:`park_gate`; at v_i = 0 the LQR's pull k_p e_i is the
             only radial term, so no rest point but the goal lies within the radius).
         residual_park_speed: the park gate's speed scale (m/s).
+        k_obstacles: how many nearest static obstacles the policy observes (the map in the
+            observation; 0: none, the observation of every earlier model). Per obstacle k,
+            after the neighbours: (c_k - p_i) / pos_scale and the gap to its surface,
+            (|c_k - p_i| - rho_k - r0) / pos_scale (padding: zeros and a gap of 2 R0).
+        residual_base: the nominal the residual is added to: ``"lqr"`` (the LQR of
+            ``residual_q``) or ``"path"`` (:class:`cbf_marl.policies.path.PathNominal`, the
+            arena's LQR along the shortest path around the obstacles; ``residual_q`` then only
+            marks the policy as a residual and is not used).
     """
 
     k_neighbors: int = 4
@@ -103,11 +111,21 @@ class RLSpec:
     residual_contact_off: bool = False
     residual_park: float | None = None
     residual_park_speed: float = 0.5
+    k_obstacles: int = 0
+    residual_base: str = "lqr"
 
     def __post_init__(self) -> None:
-        k = self.k_neighbors
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-            raise ValueError(f"k_neighbors must be an integer >= 0, got {k!r}")
+        for name in ("k_neighbors", "k_obstacles"):
+            k = getattr(self, name)
+            if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {k!r}")
+        if self.residual_base not in RESIDUAL_BASES:
+            raise ValueError(
+                f"residual_base must be one of {', '.join(RESIDUAL_BASES)}, "
+                f"got {self.residual_base!r}"
+            )
+        if self.residual_base != "lqr" and self.residual_q is None:
+            raise ValueError("residual_base needs a residual policy (residual_q)")
         eps = self.residual_contact
         if eps is not None:
             if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not eps >= 0:
@@ -127,7 +145,8 @@ class RLSpec:
             raise ValueError("residual_qv needs a residual policy (residual_q)")
         for f in dataclasses.fields(self):
             if f.name in (
-                "k_neighbors", "residual_contact", "residual_contact_lqr", "residual_contact_off"
+                "k_neighbors", "k_obstacles", "residual_base", "residual_contact",
+                "residual_contact_lqr", "residual_contact_off",
             ) or (
                 f.name in ("residual_q", "residual_qv", "residual_park")
                 and getattr(self, f.name) is None
@@ -141,8 +160,8 @@ class RLSpec:
 
     @property
     def dim(self) -> int:
-        """Observation size per agent, 13 + 6 K."""
-        return OWN_DIM + NEIGHBOR_DIM * self.k_neighbors
+        """Observation size per agent, 13 + 6 K (+ 3 k_obstacles)."""
+        return OWN_DIM + NEIGHBOR_DIM * self.k_neighbors + OBSTACLE_DIM * self.k_obstacles
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -168,6 +187,8 @@ def parse_spec_fields(items: list[str], flag: str = "--set") -> dict[str, float 
         key, v = key.strip(), val.strip().lower()
         if not eq:
             raise ValueError(f"{flag} needs FIELD=NUMBER|true|false|none, got {item!r}")
+        if key in ("residual_base",):
+            raise ValueError(f"{flag}: {key} cannot be set here (the base of the training env)")
         if key not in names:
             known = ", ".join(sorted(names))
             raise ValueError(f"{flag}: unknown RLSpec field {key!r}; known: {known}")
@@ -181,6 +202,10 @@ def parse_spec_fields(items: list[str], flag: str = "--set") -> dict[str, float 
 #: features of the agent itself, and per observed neighbour (module docstring)
 OWN_DIM = 13
 NEIGHBOR_DIM = 6
+OBSTACLE_DIM = 3
+
+#: the nominals a residual policy can be added to (RLSpec.residual_base)
+RESIDUAL_BASES = ("lqr", "path")
 
 
 def rl_features(
@@ -190,6 +215,7 @@ def rl_features(
     a_prev: FloatArray,
     params: ArenaParams,
     spec: RLSpec | None = None,
+    obstacles: FloatArray | None = None,
 ) -> NDArray[np.float32]:
     """Every agent's observation for the shared policy (module docstring), shape (N, spec.dim)
     (leading batch axes broadcast: (B, N, 2) arrays give (B, N, spec.dim), the same floats).
@@ -200,6 +226,8 @@ def rl_features(
         a_prev: accelerations applied at the previous sample, shape (N, 2).
         params: the arena (``agent_radius``, ``arena_radius``).
         spec: the interface (default :class:`RLSpec()`).
+        obstacles: the static obstacles (M, 3) rows (c_x, c_y, rho), observed when
+            ``spec.k_obstacles`` > 0 (one map for the whole batch; default none).
     """
     spec = spec or RLSpec()
     p = np.asarray(p, dtype=np.float64)
@@ -240,9 +268,32 @@ def rl_features(
         pad = np.zeros((K - m, NEIGHBOR_DIM))
         pad[:, 5] = (2.0 * params.arena_radius - contact) * ips
         parts.append(np.broadcast_to(pad.reshape(-1), (*lead, n, (K - m) * NEIGHBOR_DIM)))
+    if spec.k_obstacles:
+        parts.append(obstacle_features(p, obstacles, params, spec))
     out = np.concatenate(parts, axis=-1)
     np.clip(out, -spec.clip, spec.clip, out=out)
     return out.astype(np.float32)
+
+
+def obstacle_features(
+    p: FloatArray, obstacles: FloatArray | None, params: ArenaParams, spec: RLSpec
+) -> FloatArray:
+    """The map part of :func:`rl_features`: per agent its ``spec.k_obstacles`` nearest
+    obstacles (:func:`cbf_marl.barriers.nearest_obstacles`) as (c_k - p_i) / pos_scale and
+    (|c_k - p_i| - rho_k - r0) / pos_scale; absent ones (0, 0, 2 R0 / pos_scale). Shape
+    (..., N, 3 k_obstacles)."""
+    from cbf_marl.barriers import nearest_obstacles
+
+    k = spec.k_obstacles
+    lead, n = p.shape[:-2], p.shape[-2]
+    obst = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, float).reshape(-1, 3)
+    near = nearest_obstacles(p.reshape(-1, 2), obst, k).reshape(*lead, n, k, 3)
+    rel = near[..., :2]
+    present = near[..., 2] > 0.0
+    gap = np.sqrt(np.einsum("...j,...j->...", rel, rel)) - near[..., 2] - params.agent_radius
+    gap = np.where(present, gap, 2.0 * params.arena_radius)
+    out = np.concatenate([rel, gap[..., None]], axis=-1) * (1.0 / spec.pos_scale)
+    return out.reshape(*lead, n, OBSTACLE_DIM * k)
 
 
 def rl_state(
@@ -380,6 +431,7 @@ def nominal_accel(
     goals: FloatArray,
     spec: RLSpec,
     params: ArenaParams | None = None,
+    u_base: FloatArray | None = None,
 ) -> FloatArray:
     """The nominal accelerations u_0 (N, 2) of normalized actions (N, 2): the one place that
     turns the policy's output into u_0, for the training env, the vector env (arrays
@@ -392,15 +444,21 @@ def nominal_accel(
     ``spec.residual_contact`` the residual (with ``residual_contact_lqr`` the whole u_0) then
     passes :func:`contact_gate` (``params``: the arena whose r0 defines contact, default
     :class:`ArenaParams()`); with ``spec.residual_park`` the residual first passes
-    :func:`park_gate`.
+    :func:`park_gate`. ``u_base``: the base nominal's u_0 (N, 2) in place of the LQR's (needed
+    with ``spec.residual_base = "path"``: the path nominal keeps state, so its caller runs it).
     """
     u = actions_to_accel(actions, spec)
     if spec.residual_q is None:
         return u
-    kp, kv = lqr_axis_gains(spec.residual_q, spec.residual_qv)
     e = np.asarray(goals, dtype=np.float64) - np.asarray(p, dtype=np.float64)
     gate = np.minimum(np.einsum("...j,...j->...", e, e) / spec.residual_gate**2, 1.0)[..., None]
-    u_lqr = kp * e - kv * np.asarray(v, dtype=np.float64)
+    if u_base is not None:
+        u_lqr = np.asarray(u_base, dtype=np.float64)
+    elif spec.residual_base != "lqr":
+        raise ValueError(f"residual_base {spec.residual_base!r} needs the base's u_0 (u_base)")
+    else:
+        kp, kv = lqr_axis_gains(spec.residual_q, spec.residual_qv)
+        u_lqr = kp * e - kv * np.asarray(v, dtype=np.float64)
     residual = gate * u
     if spec.residual_park is not None:
         residual = park_gate(residual, e, np.asarray(v, dtype=np.float64), spec)

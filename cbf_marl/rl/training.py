@@ -64,7 +64,7 @@ from cbf_marl.rl.callbacks import (
     TqdmCallback,
     rich_available,
 )
-from cbf_marl.rl.env import DEFAULT_MAX_CYCLES, SharedPolicyEnv
+from cbf_marl.rl.env import DEFAULT_MAX_CYCLES, SharedPolicyEnv, parse_scenes
 from cbf_marl.rl.evaluation import evaluate
 from cbf_marl.rl.features import RLSpec
 from cbf_marl.rl.safe import LagrangeMultiplier
@@ -142,7 +142,12 @@ class TrainConfig:
             ``arena_rl_v0.vector_env``; the same episodes as SuperSuit's, faster);
             ``"supersuit"``, PettingZoo envs through SuperSuit
             (:class:`~cbf_marl.rl.vec_env.SuperSuitVecEnv`); ``"auto"``: arena, unless the
-            shield is a comma list (cycled over episodes, which only SuperSuit's path does).
+            shield is a comma list (cycled over episodes, which only SuperSuit's path does),
+            scenes are drawn or the residual's base is the path nominal (SuperSuit's path: the
+            array env has one map for all arenas, and the path nominal is one per arena).
+        scenes: benchmark scenes (``--scene doorway,obstacles``) drawn in turn, one per
+            episode (:class:`~cbf_marl.rl.env.SharedPolicyEnv`'s ``scenes``); () the random
+            open-arena scenarios.
     """
 
     algo: str = "ppo"
@@ -167,6 +172,7 @@ class TrainConfig:
     contact_gate_in_training: bool = True
     deploy: dict[str, Any] = field(default_factory=dict)
     vec_env: str = "auto"
+    scenes: tuple[str, ...] = ()
 
     @property
     def deployed_spec(self) -> RLSpec:
@@ -195,6 +201,14 @@ class TrainConfig:
             raise ValueError(f"vec_env must be one of {', '.join(VEC_ENVS)}, got {self.vec_env!r}")
         if self.vec_env == "arena" and "," in self.shield:
             raise ValueError("vec_env 'arena' takes one shield; a comma list needs 'supersuit'")
+        object.__setattr__(self, "scenes", parse_scenes(self.scenes))
+        if self.vec_env == "arena" and (self.scenes or self.spec.residual_base != "lqr"):
+            raise ValueError(
+                "vec_env 'arena' has no scenes and no path base (one map for all arenas); "
+                "--scene and --base-nominal path need 'supersuit' (or 'auto')"
+            )
+        if "residual_base" in self.deploy or "k_obstacles" in self.deploy:
+            raise ValueError("deploy cannot change residual_base or k_obstacles")
         ce = self.checkpoint_every
         if isinstance(ce, bool) or not isinstance(ce, int) or ce < 0:
             raise ValueError(f"checkpoint_every must be an integer >= 0, got {ce!r}")
@@ -234,7 +248,8 @@ class TrainConfig:
         """``vec_env`` with ``"auto"`` resolved (``"arena"`` or ``"supersuit"``)."""
         if self.vec_env != "auto":
             return self.vec_env
-        return "supersuit" if "," in self.shield else "arena"
+        scenes_or_path = bool(self.scenes) or self.spec.residual_base != "lqr"
+        return "supersuit" if "," in self.shield or scenes_or_path else "arena"
 
     @property
     def algo_hyperparameters(self) -> dict[str, Any]:
@@ -273,7 +288,13 @@ class TrainConfig:
             parts.append(f"--checkpoint-every {self.checkpoint_every}")
         if self.vec_env != default.vec_env:
             parts.append(f"--vec-env {self.vec_env}")
+        if self.scenes:
+            parts.append(f"--scene {','.join(self.scenes)}")
         sp = self.spec
+        if sp.k_obstacles:
+            parts.append(f"--k-obstacles {sp.k_obstacles}")
+        if sp.residual_base != "lqr":
+            parts.append(f"--base-nominal {sp.residual_base}")
         if sp.residual_q is not None:
             parts.append(f"--residual --residual-q {sp.residual_q:g}")
             parts.append(f"--residual-scale {sp.accel_scale:g}")
@@ -342,6 +363,7 @@ def env_kwargs(config: TrainConfig, params: ArenaParams | None = None) -> dict[s
         "max_cycles": config.max_cycles,
         "reward_cost": -config.cost_penalty,
         "max_accel": config.max_accel,
+        **({"scenes": config.scenes} if config.scenes else {}),
         **weights,
     }
 
