@@ -76,3 +76,4 @@ nav:
           - N = 16: results/scene_targets_n16.md
           - N = 24: results/scene_targets_n24.md
       - MARL baselines (TorchRL, BenchMARL): results/baselines.md
+      - SB3 PPO defaults on arena_rl_v0: results/sb3_default_ppo.md

@@ -101,22 +101,28 @@ def page(record: dict[str, Any]) -> str:
             "(5 agents, no shield, 400-step episodes, the rewards of docs/env.md), "
             f"`ss.concat_vec_envs_v1(venv, {record['n_arenas']}, "
             'base_class="stable_baselines3")`, '
-            f"`PPO(\"MlpPolicy\", venv)` with SB3's default hyperparameters, "
+            f'`PPO("MlpPolicy", venv)` with SB3\'s default hyperparameters, '
             f"{record['timesteps']} agent-steps (training seed {record['seed']}), then "
             f"{record['results'][0]['episodes']} deterministic episodes on the unseen seeds "
             f"{first}-{last} of `arena_rl_v0.parallel_env(shield=...)` per row (the same "
             "policy; `pcca`: behind the PCCA filter). Converged: within 0.1 m of the goal at "
-            "under 0.1 m/s (`infos[agent][\"converged\"]`) at the episode's end; h_min: the "
+            'under 0.1 m/s (`infos[agent]["converged"]`) at the episode\'s end; h_min: the '
             "minimum over the episodes of |xi_ij|^2 - (2 r0)^2; episode cost: the safety cost "
             "summed over agents and steps.",
             "",
             *rows,
             "",
-            f"Training {record['train_wall_s']:.0f} s, evaluation {record['eval_wall_s']:.0f} s "
+            (
+                "Evaluation"
+                if record["train_wall_s"] is None
+                else f"Training {record['train_wall_s']:.0f} s, evaluation"
+            )
+            + f" {record['eval_wall_s']:.0f} s "
             f"wall on the shared 2-core machine (load {record.get('load', '?')}), Python "
             f"{record['python']}, SB3 {record.get('sb3', '?')}, SuperSuit "
             f"{record.get('supersuit', '?')}.",
             "",
+            *([record["note"], ""] if record.get("note") else []),
             "```",
             record["command"],
             "```",
@@ -128,7 +134,12 @@ def page(record: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--timesteps", type=int, default=1_000_000, help="agent-steps of training")
-    ap.add_argument("--n-arenas", type=int, default=8, help="k of concat_vec_envs_v1 (default 8)")
+    ap.add_argument(
+        "--n-arenas",
+        type=int,
+        default=8,
+        help="k of concat_vec_envs_v1 (default 8; with --eval-model: the training run's, recorded)",
+    )
     ap.add_argument("--seed", type=int, default=0, help="training seed (torch, numpy, arenas)")
     ap.add_argument("--train-shield", default=None, help="shield of training (default: env's)")
     ap.add_argument("--eval-shields", default="none,pcca", help="comma list (default none,pcca)")
@@ -144,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         "--checkpoint-every", type=int, default=0, help="save DIR/model_T_steps.zip (with --save)"
     )
     ap.add_argument("--eval-model", default=None, help="evaluate this saved model, no training")
+    ap.add_argument("--note", default="", help="a sentence for the page (e.g. the training run)")
     ap.add_argument("--render", default=None, help="only write --md from this saved --out JSON")
     args = ap.parse_args(argv)
     if args.render:
@@ -205,15 +217,17 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "train_shield": train_kw.get("shield", "default"),
         "env_kw": env_kw,
-        "train_wall_s": round(train_wall, 1),
+        "train_wall_s": None if args.eval_model else round(train_wall, 1),
         "eval_wall_s": round(eval_wall, 1),
         "python": platform.python_version(),
         "sb3": stable_baselines3.__version__,
         "supersuit": getattr(ss, "__version__", "?"),
         "load": " ".join(f"{x:.1f}" for x in os.getloadavg()),
         "results": results,
+        "note": args.note,
     }
-    print(f"trained {args.timesteps} agent-steps in {train_wall:.0f} s ({cmd})")
+    what = "loaded" if args.eval_model else "trained"
+    print(f"{what} {args.timesteps} agent-steps in {train_wall:.0f} s ({cmd})")
     for r in results:
         print(
             f"shield={r['shield']:<12} agents converged at the end"
