@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 from cbf_marl.params import scaled_params
-from cbf_marl.policies.nominal import reset_nominal
-from cbf_marl.policies.path import PathNominal
+from cbf_marl.policies.nominal import PathNominal, reset_nominal
 from cbf_marl.rl.env import SharedPolicyEnv, parse_scenes
 from cbf_marl.rl.features import RLSpec, nominal_accel, obstacle_features, rl_features
 from cbf_marl.scenes import named_scenario

@@ -19,7 +19,7 @@ from cbf_marl.dynamics import continuous_matrices, discrete_matrices
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.orca import ORCAConfig, ORCANominal
 from cbf_marl.policies.path import DEFAULT_MARGIN, DEFAULT_MAX_SPEED, DEFAULT_SIDES, Roadmap
-from cbf_marl.policies.rl import RLNominal
+from cbf_marl.policies.rl import RLNominal, read_spec, resolve_model_path
 from cbf_marl.rl.features import RLSpec, contact_gate
 
 FloatArray = NDArray[np.float64]
@@ -431,5 +431,7 @@ def make_nominal(
         if not path:
             raise ValueError("nominal 'rl:PATH' needs a model path after 'rl:'")
 
+        if read_spec(resolve_model_path(path)).residual_base == "path":  # its base nominal
+            return RLNominal(path, params, base=PathNominal(params))
         return RLNominal(path, params)
     raise ValueError(f"nominal must be one of {known}; got {spec!r}")

@@ -143,12 +143,16 @@ class RLNominal:
     Args:
         path: a model zip, a ``cbf-marl train`` output directory, or ``"shipped"``.
         params: the arena (the features use its radii).
+        base: the residual's base nominal when ``spec.residual_base`` is ``"path"`` (a
+            :class:`~cbf_marl.policies.nominal.PathNominal`; ``make_nominal`` passes it).
 
     Raises:
         FileNotFoundError: no such model. ImportError: the rl extra is not installed.
     """
 
-    def __init__(self, path: str | os.PathLike[str], params: ArenaParams | None = None) -> None:
+    def __init__(
+        self, path: str | os.PathLike[str], params: ArenaParams | None = None, base: Any = None
+    ) -> None:
         self.path = resolve_model_path(path)
         self.params = params or ArenaParams()
         self.spec = read_spec(self.path)
@@ -157,11 +161,12 @@ class RLNominal:
         #: the static map (``set_obstacles``; observed with ``spec.k_obstacles``)
         self.obstacles: FloatArray = np.zeros((0, 3))
         #: the residual's base when it is the path nominal (``spec.residual_base``)
-        self.base: Any = None
-        if self.spec.residual_base == "path":
-            from cbf_marl.policies.path import PathNominal  # a cycle at import time otherwise
-
-            self.base = PathNominal(self.params)
+        self.base: Any = base
+        if (self.spec.residual_base == "path") != (base is not None):
+            raise ValueError(
+                f"{self.path}: residual_base {self.spec.residual_base!r} needs base= the path "
+                "nominal (make_nominal passes PathNominal(params)), and only then"
+            )
         try:  # the optional rl extra: fail now, not in the first trial step, when it is missing
             import stable_baselines3  # noqa: F401
             import torch  # noqa: F401

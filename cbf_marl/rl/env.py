@@ -84,8 +84,7 @@ from pettingzoo import ParallelEnv
 from cbf_marl.envs.arena import ArenaEnv
 from cbf_marl.envs.infos import RL_INFO_KEYS
 from cbf_marl.params import ArenaParams
-from cbf_marl.policies.nominal import reset_nominal
-from cbf_marl.policies.path import PathNominal
+from cbf_marl.policies.nominal import PathNominal, reset_nominal
 from cbf_marl.rl.features import (
     RLSpec,
     count_clipped,

@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbf_marl.barriers import nearest_obstacles
 from cbf_marl.params import ArenaParams
 
 FloatArray = NDArray[np.float64]
@@ -282,8 +283,6 @@ def obstacle_features(
     obstacles (:func:`cbf_marl.barriers.nearest_obstacles`) as (c_k - p_i) / pos_scale and
     (|c_k - p_i| - rho_k - r0) / pos_scale; absent ones (0, 0, 2 R0 / pos_scale). Shape
     (..., N, 3 k_obstacles)."""
-    from cbf_marl.barriers import nearest_obstacles
-
     k = spec.k_obstacles
     lead, n = p.shape[:-2], p.shape[-2]
     obst = np.zeros((0, 3)) if obstacles is None else np.asarray(obstacles, float).reshape(-1, 3)
