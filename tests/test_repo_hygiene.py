@@ -149,7 +149,9 @@ def test_links_lead_somewhere(doc):
 
 
 def test_train_config_records_the_program_by_name_only():
-    training = pytest.importorskip("cbf_marl.rl.training")  # the rl extra
+    pytest.importorskip("stable_baselines3")  # the rl extra; a broken import still fails
+    from cbf_marl.rl import training
+
     argv = ["/op" "t/venv/bin/cbf-marl", "train", "--out", "runs/x"]
     assert training.recorded_argv(argv) == ["cbf-marl", "train", "--out", "runs/x"]
     assert training.recorded_argv([]) == []
