@@ -9,7 +9,12 @@ A nominal entry is ``NOMINAL`` (``lqr``, ``path``, ``orca``, ``rl:PATH``: any ``
 at the map's bottlenecks and the right-hand rule elsewhere). Each (scene, entry) pair is one
 cached ``cbf-marl table --scene S --n-agents N --nominal NOMINAL --policies P --tables 1`` run
 (``--policy-option deadlock_resolution=True`` for ``+turns``) in OUT/nN/S/ENTRY, so a rerun with
-more entries (``orca``) or more trials only simulates what is missing.
+more entries (``orca``) or more trials only simulates what is missing. An ``orca`` entry also
+runs policy ``none`` (ORCA alone, unfiltered on the double integrator, with its h_min): ORCA is
+a collision-avoidance method of its own (docs/nominals.md), unlike the other nominals.
+
+    python scripts/scene_tables.py --n-agents 8 --trials 3 --nominals orca \\
+        --out-md docs/results/scene_tables_n8_orca.md
 """
 
 from __future__ import annotations
@@ -80,12 +85,15 @@ def main(argv: list[str] | None = None) -> int:
             continue
         for entry in entries:
             nominal, opts = parse_entry(entry)
+            rows = policies
+            if nominal.split(":")[0] == "orca" and "none" not in rows:
+                rows = (*policies, "none")  # ORCA alone, as a peer of the filters
             cfg = TableConfig(trials=args.trials, seed=args.seed, n_agents=n, tables=(1,),
-                              params=params, scene=scene, nominal=nominal, policies=policies,
-                              policy_options={p: opts for p in policies})
+                              params=params, scene=scene, nominal=nominal, policies=rows,
+                              policy_options={p: opts for p in rows if p != "none"})
             run = run_tables(cfg, Path(args.out) / f"n{n}" / scene / entry.replace("+", "_"),
                              n_jobs=args.jobs, progress=False)
-            for p in policies:
+            for p in rows:
                 row, live = run.rows[1][p], run.liveness[1][p]
                 active = sum(r.get("n_deadlock_active", 0) for r in run.records
                              if r["policy"] == p)
@@ -96,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"{fmt(row['h_min'], 3)} | {fmt(row.get('h_obs_min'), 3)} | "
                     f"{row['n_infeasible']} | {active if opts else '–'} |"
                 )
-            print("\n".join(lines[-len(policies):]), flush=True)
+            print("\n".join(lines[-len(rows):]), flush=True)
     text = "\n".join(lines) + "\n"
     if args.out_md:
         Path(args.out_md).parent.mkdir(parents=True, exist_ok=True)
