@@ -42,3 +42,22 @@ def fmt(x: Any, digits: int = 3) -> str:
     if x != 0 and abs(x) < 0.5 * 10**-digits:
         return f"{x:.1e}"
     return f"{x:.{digits}f}"
+
+
+def finish_front_axes(ax: Any, title: str) -> None:
+    """The axes of a t_mean-against-h_min front plot (rl_front.py, safe_rl_table.py)."""
+    ax.set_title(title)
+    ax.set_xlabel("h_min (worst overlap over the trials; right is safer)")
+    ax.set_ylabel("mean convergence time (s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+
+
+def save_figure(fig: Any, path: Path) -> None:
+    """Lay out, write (110 dpi, parent folders made) and close a matplotlib figure."""
+    import matplotlib.pyplot as plt  # optional dependency (plots only)
+
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -36,6 +36,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from _docs import finish_front_axes, save_figure
 from rl_respec import respec
 
 from cbf_marl.montecarlo import TableConfig, run_tables
@@ -160,15 +161,8 @@ def plot_two_weight(record: dict, path: Path) -> None:
         m = record.get("model")
         if m is not None and m[f]["t_mean"] is not None:
             ax.plot(m[f]["h_min"], m[f]["t_mean"], "r*", ms=12, label=f"rl:{m['spec']}")
-        ax.set_title(f"behind {LABEL[f]}, seed {record['seed']}")
-        ax.set_xlabel("h_min (worst overlap over the trials; right is safer)")
-        ax.set_ylabel("mean convergence time (s)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        finish_front_axes(ax, f"behind {LABEL[f]}, seed {record['seed']}")
+    save_figure(fig, path)
 
 
 def verdict(model: dict, front: dict, trials: int) -> dict:

@@ -26,6 +26,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from _docs import finish_front_axes, save_figure
 
 from cbf_marl.params import ArenaParams
 from cbf_marl.rl.evaluation import evaluate_nominal
@@ -281,15 +282,8 @@ def plot_front(rows: list[dict], path: Path) -> None:
                 capsize=3,
                 label=r["label"],
             )
-        ax.set_title(f"behind {filt}")
-        ax.set_xlabel("h_min (worst overlap over the trials; right is safer)")
-        ax.set_ylabel("mean convergence time (s)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        finish_front_axes(ax, f"behind {filt}")
+    save_figure(fig, path)
 
 
 def plot_curves(curves: dict[str, list[list[dict]]], path: Path) -> None:
