@@ -71,6 +71,7 @@ nav:
       - Safe-RL comparison: results/safe_rl.md
       - Scene tables: results/scenes.md
       - Scene tables per nominal (N = 8): results/scene_tables_n8.md
+      - Scene tables, ORCA (N = 8): results/scene_tables_n8_orca.md
       - Scene tables per nominal (N = 16): results/scene_tables_n16.md
       - Liveness targets:
           - N = 8: results/scene_targets_n8.md
