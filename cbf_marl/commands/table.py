@@ -158,13 +158,7 @@ def parse_policy_options(values: list[str], rows: tuple[str, ...]) -> dict[str, 
 
     An option that no row accepts is an error (a typo would otherwise be silently ignored).
     """
-    opts: dict[str, object] = {}
-    for item in values:
-        key, eq, val = item.partition("=")
-        key = key.strip()
-        if not eq or not key.isidentifier():
-            raise ValueError(f"--policy-option needs KEY=VALUE, got {item!r}")
-        opts[key] = parse_option_value(val)
+    opts = parse_key_values(values, "--policy-option")
     per_row: dict[str, dict] = {}
     for name, value in opts.items():
         takers = [r for r in rows if option_accepted(r, name)]
