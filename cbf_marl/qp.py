@@ -32,6 +32,9 @@ round-off (tests/test_scale.py).
 
 from __future__ import annotations
 
+import ctypes
+import importlib.metadata
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -388,6 +391,15 @@ def solve_stack(
     ub = _UB.get(m)
     if ub is None:
         ub = _UB[m] = np.full(m, _INF)
+    if (
+        K
+        and A.shape == (K, m, n)
+        and H.shape == (n, n)
+        and lb.shape == (K, m)
+        and _float64_rows(H, f, A, lb)
+        and _daqp_c() is not None
+    ):
+        return _daqp_c_stack(H, f, A, lb, ub)
     daqp_solve = daqp.solve
     for k in range(K):
         try:
@@ -396,4 +408,135 @@ def solve_stack(
             continue
         if exitflag == 1:
             X[k], found[k] = x, True
+    return found, X
+
+
+# DAQP's C entry point in a tight loop (solve_stack). daqp.solve builds a DAQPProblem, the
+# default DAQPSettings and a DAQPResult around the caller's arrays and calls daqp_quadprog;
+# _daqp_c_stack builds them once and, per problem, points them at row k of the caller's stacks
+# and calls daqp_quadprog through ctypes: the same C call on the same bytes, so the same floats
+# (bit for bit, checked against daqp.solve when first used), with ~1 us of Python per problem
+# instead of ~4 us. Only for the DAQP versions whose struct layouts are written below (the
+# layout is not part of DAQP's Python API); any other version takes daqp.solve.
+
+#: DAQP versions whose DAQPProblem / DAQPSettings / DAQPResult layouts are those below
+_DAQP_C_VERSIONS = ("0.11.0",)
+
+
+class _DaqpProblem(ctypes.Structure):
+    _fields_ = [
+        ("n", ctypes.c_int), ("m", ctypes.c_int), ("ms", ctypes.c_int),
+        ("H", ctypes.c_void_p), ("f", ctypes.c_void_p), ("A", ctypes.c_void_p),
+        ("bupper", ctypes.c_void_p), ("blower", ctypes.c_void_p), ("sense", ctypes.c_void_p),
+        ("break_points", ctypes.c_void_p), ("nh", ctypes.c_int), ("problem_type", ctypes.c_int),
+    ]
+
+
+class _DaqpSettings(ctypes.Structure):
+    _fields_ = [
+        *[(k, ctypes.c_double) for k in ("primal_tol", "dual_tol", "zero_tol", "pivot_tol",
+                                         "progress_tol")],
+        ("cycle_tol", ctypes.c_int), ("iter_limit", ctypes.c_int),
+        *[(k, ctypes.c_double) for k in ("fval_bound", "eps_prox", "eta_prox", "rho_soft",
+                                         "rel_subopt", "abs_subopt", "sing_tol", "refactor_tol",
+                                         "time_limit", "w_soft")],
+        ("eq_reduction", ctypes.c_int), ("presolve", ctypes.c_int),
+        ("_spare", ctypes.c_char * 256),  # room should a build's struct be longer
+    ]
+
+
+class _DaqpResult(ctypes.Structure):
+    _fields_ = [
+        ("x", ctypes.c_void_p), ("lam", ctypes.c_void_p), ("fval", ctypes.c_double),
+        ("soft_slack", ctypes.c_double), ("exitflag", ctypes.c_int), ("iter", ctypes.c_int),
+        ("nodes", ctypes.c_int), ("solve_time", ctypes.c_double),
+        ("setup_time", ctypes.c_double), ("_spare", ctypes.c_char * 256),
+    ]
+
+
+#: [the C entry (function, settings) or None once decided; decided?]
+_DAQP_C: list[Any] = [None, False]
+
+
+def _daqp_c() -> Any:
+    """(daqp_quadprog, default settings) if DAQP's C entry is usable here, else None (decided
+    once: the installed version's layout is known and a check against daqp.solve agrees)."""
+    if _DAQP_C[1]:
+        return _DAQP_C[0]
+    _DAQP_C[1] = True
+    if os.environ.get("CBF_MARL_DAQP_C", "1") == "0":
+        return None
+    try:
+        if importlib.metadata.version("daqp") not in _DAQP_C_VERSIONS:
+            return None
+        lib = ctypes.CDLL(daqp.__file__)
+        quadprog = lib.daqp_quadprog
+        quadprog.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+        quadprog.restype = None
+        defaults = lib.daqp_default_settings
+        defaults.argtypes = (ctypes.c_void_p,)
+        defaults.restype = None
+        settings = _DaqpSettings()
+        defaults(ctypes.addressof(settings))
+    except Exception:  # noqa: BLE001 - no C entry: daqp.solve
+        return None
+    _DAQP_C[0] = (quadprog, settings)
+    if not _daqp_c_agrees():
+        _DAQP_C[0] = None
+    return _DAQP_C[0]
+
+
+def _daqp_c_agrees() -> bool:
+    """The C loop gives daqp.solve's exit flags and bits on a few random QPs (with infeasible
+    and inactive ones)."""
+    rng = np.random.default_rng(0)
+    K, n, m = 24, 6, 8
+    H = np.diag(rng.uniform(0.5, 2.0, n))
+    f = rng.normal(size=(K, n))
+    A = rng.normal(size=(K, m, n))
+    lb = rng.normal(size=(K, m))
+    A[:4, 1] = -A[:4, 0]  # infeasible: a'z >= 1 and -a'z >= 1
+    lb[:4, :2] = 1.0
+    lb[4:8] -= 50.0  # no active row
+    ub = np.full(m, _INF)
+    found, X = _daqp_c_stack(H, f, A, lb, ub)
+    for k in range(K):
+        x, _fval, exitflag, _info = daqp.solve(H, f[k], A[k], ub, lb[k])
+        if found[k] != (exitflag == 1) or (found[k] and x.tobytes() != X[k].tobytes()):
+            return False
+    return bool(found.any() and not found.all())
+
+
+def _float64_rows(*arrays: FloatArray) -> bool:
+    """All float64 and C-contiguous (what the C loop reads as it is)."""
+    return all(
+        isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous
+        for a in arrays
+    )
+
+
+def _daqp_c_stack(
+    H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray, ub: FloatArray
+) -> tuple[NDArray[np.bool_], FloatArray]:
+    """solve_stack's DAQP loop through daqp_quadprog (the comment above)."""
+    quadprog, settings = _DAQP_C[0]
+    K, n = f.shape
+    m = lb.shape[1]
+    X = np.zeros((K, n))
+    sense = np.zeros(m, dtype=np.intc)  # read, not written, by daqp_quadprog (no warm start)
+    lam = np.empty(m)
+    prob = _DaqpProblem(n, m, m - A.shape[1], H.ctypes.data, 0, 0, ub.ctypes.data, 0,
+                        sense.ctypes.data, None, 0, 0)
+    res = _DaqpResult()
+    res.lam = lam.ctypes.data
+    pf, pA, pl, px = f.ctypes.data, A.ctypes.data, lb.ctypes.data, X.ctypes.data
+    sf, sA, sl = 8 * n, 8 * m * n, 8 * m
+    rp, pp, sp = ctypes.addressof(res), ctypes.addressof(prob), ctypes.addressof(settings)
+    flags = [0] * K
+    for k in range(K):
+        prob.f, prob.A, prob.blower, res.x = pf + k * sf, pA + k * sA, pl + k * sl, px + k * sf
+        quadprog(rp, pp, sp)
+        flags[k] = res.exitflag
+    found = np.array(flags) == 1
+    X[~found] = 0.0  # as solve_stack leaves them
     return found, X
