@@ -515,28 +515,50 @@ def _float64_rows(*arrays: FloatArray) -> bool:
     )
 
 
+def _struct_dtype(struct: type[ctypes.Structure], names: tuple[str, ...]) -> np.dtype:
+    """A numpy dtype laid out as ``struct`` (its size, the fields ``names`` at their offsets):
+    K structs filled at once in numpy."""
+    fields = {k: getattr(struct, k) for k in names}
+    formats = [np.uint64 if f.size == 8 else np.int32 for f in fields.values()]
+    return np.dtype({
+        "names": list(names), "formats": formats,
+        "offsets": [f.offset for f in fields.values()], "itemsize": ctypes.sizeof(struct),
+    })
+
+
+_PROBLEM_DTYPE = _struct_dtype(
+    _DaqpProblem, ("n", "m", "ms", "H", "f", "A", "bupper", "blower", "sense")
+)
+_RESULT_DTYPE = _struct_dtype(_DaqpResult, ("x", "lam", "exitflag"))
+
+
 def _daqp_c_stack(
     H: FloatArray, f: FloatArray, A: FloatArray, lb: FloatArray, ub: FloatArray
 ) -> tuple[NDArray[np.bool_], FloatArray]:
-    """solve_stack's DAQP loop through daqp_quadprog (the comment above)."""
+    """solve_stack's DAQP loop through daqp_quadprog (the comment above): K DAQPProblem and
+    DAQPResult structs filled in numpy (problem k on row k of f, A, lb, its solution into row k
+    of X), then one C call per problem."""
     quadprog, settings = _DAQP_C[0]
     K, n = f.shape
     m = lb.shape[1]
     X = np.zeros((K, n))
     sense = np.zeros(m, dtype=np.intc)  # read, not written, by daqp_quadprog (no warm start)
-    lam = np.empty(m)
-    prob = _DaqpProblem(n, m, m - A.shape[1], H.ctypes.data, 0, 0, ub.ctypes.data, 0,
-                        sense.ctypes.data, None, 0, 0)
-    res = _DaqpResult()
-    res.lam = lam.ctypes.data
-    pf, pA, pl, px = f.ctypes.data, A.ctypes.data, lb.ctypes.data, X.ctypes.data
-    sf, sA, sl = 8 * n, 8 * m * n, 8 * m
-    rp, pp, sp = ctypes.addressof(res), ctypes.addressof(prob), ctypes.addressof(settings)
-    flags = [0] * K
-    for k in range(K):
-        prob.f, prob.A, prob.blower, res.x = pf + k * sf, pA + k * sA, pl + k * sl, px + k * sf
+    lam = np.empty(m)  # every problem's multipliers, not kept
+    k = np.arange(K, dtype=np.uint64)
+    prob = np.zeros(K, _PROBLEM_DTYPE)
+    prob["n"], prob["m"], prob["ms"] = n, m, m - A.shape[1]
+    prob["H"], prob["bupper"], prob["sense"] = H.ctypes.data, ub.ctypes.data, sense.ctypes.data
+    prob["f"] = f.ctypes.data + k * (8 * n)
+    prob["A"] = A.ctypes.data + k * (8 * m * n)
+    prob["blower"] = lb.ctypes.data + k * (8 * m)
+    res = np.zeros(K, _RESULT_DTYPE)
+    res["x"] = X.ctypes.data + k * (8 * n)
+    res["lam"] = lam.ctypes.data
+    sp = ctypes.addressof(settings)
+    rps = (res.ctypes.data + k * _RESULT_DTYPE.itemsize).tolist()
+    pps = (prob.ctypes.data + k * _PROBLEM_DTYPE.itemsize).tolist()
+    for rp, pp in zip(rps, pps, strict=True):
         quadprog(rp, pp, sp)
-        flags[k] = res.exitflag
-    found = np.array(flags) == 1
+    found = res["exitflag"] == 1
     X[~found] = 0.0  # as solve_stack leaves them
     return found, X
