@@ -97,7 +97,7 @@ def test_zero_residual_is_the_path_nominal():
         np.testing.assert_allclose(a.a_prev, np.clip(u, -a.max_accel, a.max_accel))
 
 
-def test_train_config_scenes_need_the_supersuit_path():
+def test_train_config_the_path_base_needs_the_supersuit_path():
     pytest.importorskip("stable_baselines3")
     from cbf_marl.rl.training import TrainConfig
 
@@ -106,8 +106,10 @@ def test_train_config_scenes_need_the_supersuit_path():
     cmd = cfg.command("out")
     assert "--scene doorway,crossing" in cmd and "--base-nominal path" in cmd
     assert "--k-obstacles 2" in cmd
-    with pytest.raises(ValueError, match="vec_env 'arena' has no scenes"):
-        TrainConfig(n_agents=8, scenes=("doorway",), vec_env="arena")
+    with pytest.raises(ValueError, match="vec_env 'arena' has no path base"):
+        TrainConfig(n_agents=8, spec=PATH_SPEC, scenes=("doorway",), vec_env="arena")
+    # plain policies on scenes run on the array vector env (one map per arena)
+    assert TrainConfig(n_agents=8, scenes=("doorway",)).vec_env_used == "arena"
     with pytest.raises(ValueError, match="unknown scene"):
         TrainConfig(n_agents=8, scenes=("nowhere",))
 

@@ -13,6 +13,15 @@ over the leading batch axis. The shield runs the lock-step batched filter of
 at their defaults, no obstacles, no finite sensing radius) and B per-sub-env filters
 otherwise; both give the single-env shield's floats.
 
+Per-sub-env maps: ``vector_env(..., scenarios=[sc_0, ..., sc_{B-1}])`` gives sub-env b its own
+fixed scenario (its map included): sub-env b is ``parallel_env(scenario=sc_b,
+observed_obstacles=K)`` bit for bit. The maps are held as padded arrays ``obstacles``
+(B, M, 3) with ``n_obstacles`` (B,) (rows k >= n_obstacles[b] are zero padding); while every
+sub-env has the same map the measures and observations broadcast over the batch as before,
+otherwise they are computed per sub-env with the single env's functions (the same floats).
+The RL vector env draws benchmark scenes per episode this way (``arena_rl_v0.vector_env(...,
+scenes=...)``, :mod:`cbf_marl.rl.vector`).
+
 Autoreset: Gymnasium 1.x ``AutoresetMode.SAME_STEP`` (``metadata["autoreset_mode"]``). When
 sub-env b terminates or truncates at a step, that step returns its rewards, terminations and
 truncations, but the observation and infos of the *next* episode's reset (drawn from the
@@ -27,6 +36,7 @@ share one path, :meth:`ArenaVectorEnv.reset_at`.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -38,6 +48,7 @@ from numpy.typing import NDArray
 from cbf_marl.envs.arena import ArenaEnv, Measures, advance, measure, observations
 from cbf_marl.envs.infos import ARENA_INFO_KEYS, SHIELD_INFO_KEYS, STATUS_RESET
 from cbf_marl.envs.setup import MAX_NOMINAL
+from cbf_marl.metrics import SafetyViolations
 from cbf_marl.policies import PublicState, SafetyFilter, make_policy
 from cbf_marl.policies.base import NOMINAL
 from cbf_marl.policies.batch import BatchFilter, BatchStep, batch_filter
@@ -79,9 +90,11 @@ def check_actions(actions: object, shape: tuple[int, ...], name: str = "actions"
 class VectorShield:
     """One CBF policy for B sub-envs: the batched filter where there is one, else B filters.
 
-    ``__call__(p, v, a_prev, k, u_nom, obstacles)`` returns a :class:`BatchStep` with the
-    single-env shield's floats; ``reset_at(mask)`` restarts the filters of the sub-envs
-    ``mask`` (as :meth:`SafetyShield.reset` does). ``batched`` says which path runs.
+    ``__call__(p, v, a_prev, k, u_nom, obstacles)`` (``obstacles``: one (M_b, 3) array per
+    sub-env) returns a :class:`BatchStep` with the single-env shield's floats;
+    ``reset_at(mask)`` restarts the filters of the sub-envs ``mask`` (as
+    :meth:`SafetyShield.reset` does). ``batched`` says which path runs (``maps=True``: the
+    sub-envs may have obstacles, so one filter per sub-env).
     """
 
     def __init__(
@@ -91,6 +104,7 @@ class VectorShield:
         num_envs: int,
         policy_options: dict[str, Any] | None = None,
         batch_solver: str = "loop",
+        maps: bool = False,
     ) -> None:
         opts = dict(policy_options or {})
         if math.isfinite(arena.sensing_radius):  # as SafetyShield: the env's radius, unless given
@@ -99,7 +113,9 @@ class VectorShield:
         filt = make_policy(policy, arena.params, **opts)
         self.name = filt.display_name or filt.name
         self.passthrough = type(filt) is Passthrough
-        obstacles = arena.fixed_scenario is not None and arena.fixed_scenario.n_obstacles > 0
+        obstacles = maps or (
+            arena.fixed_scenario is not None and arena.fixed_scenario.n_obstacles > 0
+        )
         self.bf: BatchFilter | None = None
         self.filters: list[SafetyFilter] = []
         if not self.passthrough:
@@ -130,7 +146,7 @@ class VectorShield:
         a_prev: FloatArray,
         k: NDArray[np.int64],
         u_nom: FloatArray,
-        obstacles: FloatArray,
+        obstacles: Sequence[FloatArray],
     ) -> BatchStep:
         B, n = u_nom.shape[:2]
         if self.passthrough:  # Passthrough.__call__: u = u_nom, status NOMINAL
@@ -147,7 +163,7 @@ class VectorShield:
         slack = np.empty((B, n))
         viol = np.empty((B, n))
         for b, filt in enumerate(self.filters):
-            res = filt(PublicState(p[b], v[b], a_prev[b], int(k[b]), obstacles), u_nom[b])
+            res = filt(PublicState(p[b], v[b], a_prev[b], int(k[b]), obstacles[b]), u_nom[b])
             u[b], status[b], infeasible[b] = res.u, res.status, res.infeasible
             slack[b], viol[b] = res.wall_slack, res.violation
         return BatchStep(u, status, infeasible, slack, viol)
@@ -177,13 +193,18 @@ class ArenaVectorEnv:
       ``_final_info`` (module docstring, docs/env.md "Vectorised env").
 
     State arrays (read-only, replaced or updated every step): ``p``, ``v``, ``a_prev``,
-    ``goals``, ``starts`` (B, N, 2), ``num_steps`` (B,), and the per-agent info arrays.
+    ``goals``, ``starts`` (B, N, 2), ``num_steps`` (B,), the maps ``obstacles`` (B, M, 3)
+    (rows (c_x, c_y, rho), zero padding from ``n_obstacles[b]`` on) and ``n_obstacles``
+    (B,) int, and the per-agent info arrays.
 
     Args:
         num_envs: B, the number of arenas.
         shield: None (no filter) or a policy registry key (``"pcca"``, ``"centralized"``,
             ``"none"``: passthrough with the ``filter_*`` infos).
         policy_options: options of the shield's policy (``shielded_env``'s).
+        scenarios: one fixed scenario per sub-env (B of them; excludes ``scenario``): sub-env b
+            is ``parallel_env(scenario=scenarios[b], observed_obstacles=K)``, K the given
+            ``observed_obstacles`` (default: min(4, the most obstacles of a scenario)).
         **env_kwargs: ``arena_v0.parallel_env``'s keyword arguments (no ``render_mode``).
     """
 
@@ -198,6 +219,8 @@ class ArenaVectorEnv:
         shield: str | None = None,
         policy_options: dict[str, Any] | None = None,
         batch_solver: str = "loop",
+        scenarios: Sequence[Scenario] | None = None,
+        maps: bool = False,
         **env_kwargs: Any,
     ) -> None:
         self.num_envs = check_num_envs(num_envs)
@@ -208,8 +231,27 @@ class ArenaVectorEnv:
             raise ValueError(f"shield must be None or a policy key, got {shield!r}")
         if policy_options and shield is None:
             raise ValueError("policy_options need a shield")
+        self._fixed_scenarios: list[Scenario] | None = None
+        if scenarios is not None:
+            scenarios = list(scenarios)
+            if env_kwargs.get("scenario") is not None:
+                raise ValueError("scenarios and scenario exclude each other")
+            if len(scenarios) != self.num_envs or not all(
+                isinstance(sc, Scenario) for sc in scenarios
+            ):
+                raise ValueError(
+                    f"scenarios must be a sequence of num_envs = {self.num_envs} Scenario "
+                    f"objects, got {len(scenarios)} items"
+                )
+            if env_kwargs.get("observed_obstacles") is None:
+                env_kwargs["observed_obstacles"] = min(4, max(sc.n_obstacles for sc in scenarios))
+            env_kwargs.setdefault("n_agents", scenarios[0].n_agents)
+            self._fixed_scenarios = scenarios
+            maps = True
         self.arena = ArenaEnv(**env_kwargs)  # validates the arguments; the per-env constants
         a = self.arena
+        for b, sc in enumerate(self._fixed_scenarios or ()):
+            a._check_scenario(sc, a.params, f"scenarios[{b}]")
         self.params, self.n = a.params, a.n
         self.max_cycles, self.max_accel = a.max_cycles, a.max_accel
         self.reward_weights = a.reward_weights
@@ -231,7 +273,9 @@ class ArenaVectorEnv:
             dtype=np.float32,
         )
         self.shield = (
-            None if shield is None else VectorShield(shield, a, B, policy_options, batch_solver)
+            None
+            if shield is None
+            else VectorShield(shield, a, B, policy_options, batch_solver, maps=maps)
         )
         self.info_keys = ARENA_INFO_KEYS + (() if self.shield is None else SHIELD_INFO_KEYS)
         self._arena_info_keys = self.info_keys  # those of _infos (a subclass may add keys)
@@ -251,9 +295,17 @@ class ArenaVectorEnv:
         self.a_prev = np.zeros((B, n, 2))
         self.num_steps = np.zeros(B, dtype=np.int64)
         self.accel_clipped = np.zeros((B, n), dtype=np.int64)
-        self.obstacles = (
+        obst = (
             self.fixed_scenario.obstacles if self.fixed_scenario is not None else np.zeros((0, 3))
         )
+        self._maps: list[FloatArray] = (  # sub-env b's obstacles (M_b, 3)
+            [sc.obstacles for sc in self._fixed_scenarios]
+            if self._fixed_scenarios is not None
+            else [obst] * B
+        )
+        m0 = self._maps[0]  # every sub-env has the map self._maps[0]:
+        self._shared_map = all(o is m0 or np.array_equal(o, m0) for o in self._maps)
+        self._pad_maps()
         if self.shield is not None:
             self.u_nominal = np.zeros((B, n, 2))
             self.filter_result = BatchStep(
@@ -264,6 +316,28 @@ class ArenaVectorEnv:
                 np.zeros((B, n)),
             )
             self.n_infeasible = np.zeros((B, n), dtype=np.int64)
+
+    def _pad_maps(self) -> None:
+        """``obstacles`` (B, M, 3), zero padded, and ``n_obstacles`` (B,) from ``_maps``."""
+        self.n_obstacles = np.array([len(o) for o in self._maps], dtype=np.int64)
+        self.obstacles = np.zeros((self.num_envs, int(self.n_obstacles.max(initial=0)), 3))
+        for b, o in enumerate(self._maps):
+            self.obstacles[b, : len(o)] = o
+
+    def _measure_rows(self, rows: NDArray[np.intp]) -> Measures:
+        """:func:`measure` of the sub-envs ``rows``: one call over the batch while the map is
+        shared, else one call per sub-env with its own map (the single env's floats)."""
+        if self._shared_map:
+            return measure(self.p[rows], self.v[rows], self.goals[rows], self.params,
+                           self._maps[0])
+        ms = [
+            measure(self.p[b], self.v[b], self.goals[b], self.params, self._maps[b]) for b in rows
+        ]
+        vi = SafetyViolations(*(np.stack(x) for x in zip(*(m.violations for m in ms), strict=True)))
+        return Measures(
+            np.stack([m.D for m in ms]), vi,
+            *(np.stack(x) for x in zip(*(m[2:] for m in ms), strict=True)),
+        )
 
     def _set_measures(self, m: Measures, rows: Any = slice(None)) -> None:
         if isinstance(rows, slice):
@@ -284,6 +358,8 @@ class ArenaVectorEnv:
             return scenario
         if self.fixed_scenario is not None:
             return self.fixed_scenario
+        if self._fixed_scenarios is not None:
+            return self._fixed_scenarios[b]
         assert self._gens is not None
         return sample_scenario(self._gens[b], self.params)
 
@@ -300,11 +376,15 @@ class ArenaVectorEnv:
             self.starts[b] = sc.starts
             self.goals[b] = sc.goals
             self.v[b] = sc.velocities
+            self._maps[b] = sc.obstacles
+        m0 = self._maps[0]
+        self._shared_map = all(o is m0 or np.array_equal(o, m0) for o in self._maps)
+        self._pad_maps()
         self.p[rows] = self.starts[rows]
         self.a_prev[rows] = 0.0
         self.num_steps[rows] = 0
         self.accel_clipped[rows] = 0
-        m = measure(self.p[rows], self.v[rows], self.goals[rows], self.params, self.obstacles)
+        m = self._measure_rows(rows)
         if rows.size == self.num_envs:  # reset(): every sub-env (the first call included)
             self._set_measures(m)
             self.episode_cost = m.violations.cost.copy()
@@ -364,7 +444,7 @@ class ArenaVectorEnv:
         """Filter (with a shield), clip and apply the validated accelerations u (B, N, 2);
         returns (rewards, terminated (B,), truncated (B,)), before any autoreset."""
         if self.shield is not None:
-            res = self.shield(self.p, self.v, self.a_prev, self.num_steps, u, self.obstacles)
+            res = self.shield(self.p, self.v, self.a_prev, self.num_steps, u, self._maps)
             self.filter_result, self.u_nominal = res, u
             self.n_infeasible = self.n_infeasible + res.infeasible
             u = np.array(res.u, dtype=np.float64)
@@ -402,19 +482,21 @@ class ArenaVectorEnv:
         return rewards, terminated, truncated
 
     def _measure(self) -> None:
-        self._set_measures(measure(self.p, self.v, self.goals, self.params, self.obstacles))
+        self._set_measures(self._measure_rows(np.arange(self.num_envs)))
 
     def _observations(self) -> NDArray[np.float32]:
-        return observations(
-            self.p,
-            self.v,
-            self.goals,
-            self.a_prev,
-            self._others,
-            self.obs_dim,
-            self.observed_obstacles,
-            self.obstacles,
-        )
+        if self._shared_map:
+            return observations(
+                self.p, self.v, self.goals, self.a_prev, self._others, self.obs_dim,
+                self.observed_obstacles, self._maps[0],
+            )
+        return np.stack([
+            observations(
+                self.p[b], self.v[b], self.goals[b], self.a_prev[b], self._others, self.obs_dim,
+                self.observed_obstacles, self._maps[b],
+            )
+            for b in range(self.num_envs)
+        ])
 
     def _infos(self) -> dict[str, Any]:
         """The per-agent infos as (B, N) arrays (``arena_infos`` / ``shield_infos`` keys)."""
@@ -456,6 +538,7 @@ def vector_env(
     *,
     policy_options: dict[str, Any] | None = None,
     batch_solver: str = "loop",
+    scenarios: Sequence[Scenario] | None = None,
     **env_kwargs: Any,
 ) -> ArenaVectorEnv:
     """B arenas as one :class:`ArenaVectorEnv` (keyword arguments of ``parallel_env``).
@@ -464,5 +547,8 @@ def vector_env(
     its QPs: ``"loop"`` (default) the filter's own solver per QP, the single-env shield's
     floats bit for bit; ``"pdas"`` all QPs of a step at once (:mod:`cbf_marl.qp_batch`), the
     same optimum to solver tolerance (not the same floats), 2-3x faster (docs/scale.md,
-    "Batched shield"). Infeasible QPs take the shield's fallback either way."""
-    return ArenaVectorEnv(num_envs, shield, policy_options, batch_solver, **env_kwargs)
+    "Batched shield"). Infeasible QPs take the shield's fallback either way. ``scenarios``:
+    one fixed scenario (map) per sub-env (:class:`ArenaVectorEnv`)."""
+    return ArenaVectorEnv(
+        num_envs, shield, policy_options, batch_solver, scenarios=scenarios, **env_kwargs
+    )

@@ -228,7 +228,8 @@ def rl_features(
         params: the arena (``agent_radius``, ``arena_radius``).
         spec: the interface (default :class:`RLSpec()`).
         obstacles: the static obstacles (M, 3) rows (c_x, c_y, rho), observed when
-            ``spec.k_obstacles`` > 0 (one map for the whole batch; default none).
+            ``spec.k_obstacles`` > 0 (one map for the whole batch; default none; the vector
+            env calls it per sub-env when the maps differ).
     """
     spec = spec or RLSpec()
     p = np.asarray(p, dtype=np.float64)

@@ -142,9 +142,9 @@ class TrainConfig:
             ``arena_rl_v0.vector_env``; the same episodes as SuperSuit's, faster);
             ``"supersuit"``, PettingZoo envs through SuperSuit
             (:class:`~cbf_marl.rl.vec_env.SuperSuitVecEnv`); ``"auto"``: arena, unless the
-            shield is a comma list (cycled over episodes, which only SuperSuit's path does),
-            scenes are drawn or the residual's base is the path nominal (SuperSuit's path: the
-            array env has one map for all arenas, and the path nominal is one per arena).
+            shield is a comma list (cycled over episodes, which only SuperSuit's path does) or
+            the residual's base is the path nominal (one per arena, not vectorised). Scenes
+            run on both (the array env holds one map per arena, the same episodes).
         scenes: benchmark scenes (``--scene doorway,obstacles``) drawn in turn, one per
             episode (:class:`~cbf_marl.rl.env.SharedPolicyEnv`'s ``scenes``); () the random
             open-arena scenarios.
@@ -202,10 +202,10 @@ class TrainConfig:
         if self.vec_env == "arena" and "," in self.shield:
             raise ValueError("vec_env 'arena' takes one shield; a comma list needs 'supersuit'")
         object.__setattr__(self, "scenes", parse_scenes(self.scenes))
-        if self.vec_env == "arena" and (self.scenes or self.spec.residual_base != "lqr"):
+        if self.vec_env == "arena" and self.spec.residual_base != "lqr":
             raise ValueError(
-                "vec_env 'arena' has no scenes and no path base (one map for all arenas); "
-                "--scene and --base-nominal path need 'supersuit' (or 'auto')"
+                "vec_env 'arena' has no path base (the path nominal is not vectorised); "
+                "--base-nominal path needs 'supersuit' (or 'auto')"
             )
         if "residual_base" in self.deploy or "k_obstacles" in self.deploy:
             raise ValueError("deploy cannot change residual_base or k_obstacles")
@@ -248,8 +248,8 @@ class TrainConfig:
         """``vec_env`` with ``"auto"`` resolved (``"arena"`` or ``"supersuit"``)."""
         if self.vec_env != "auto":
             return self.vec_env
-        scenes_or_path = bool(self.scenes) or self.spec.residual_base != "lqr"
-        return "supersuit" if "," in self.shield or scenes_or_path else "arena"
+        path = self.spec.residual_base != "lqr"
+        return "supersuit" if "," in self.shield or path else "arena"
 
     @property
     def algo_hyperparameters(self) -> dict[str, Any]:

@@ -10,6 +10,13 @@ function, broadcast over the batch axis, so sub-env b after ``reset(seed=s)`` eq
 ``arena_rl_v0.parallel_env(**kwargs)`` reset with ``s + b`` bit for bit until its first
 autoreset (``tests/test_vector_env.py``). Autoreset, infos and errors: ArenaVectorEnv's
 (``AutoresetMode.SAME_STEP``, ``final_obs`` / ``final_info``).
+
+Scenes (``scenes="doorway,obstacles,crossing"``, SharedPolicyEnv's): every sub-env draws its
+own benchmark scene per episode, map included (ArenaVectorEnv's per-sub-env maps), exactly as
+``arena_rl_v0.parallel_env(scenes=...)`` reset with ``s + b`` does, episode after episode
+(autoresets included: sub-env b keeps its own scene counter and generator); tested bit for bit
+in ``tests/test_vector_scenes.py``. The residual on the path nominal
+(``RLSpec.residual_base="path"``) is not vectorised: use SharedPolicyEnv.
 """
 
 from __future__ import annotations
@@ -22,9 +29,17 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 
 from cbf_marl.envs.infos import RL_INFO_KEYS
-from cbf_marl.envs.vector import ArenaVectorEnv, BoolArray, FloatArray, check_actions
+from cbf_marl.envs.vector import (
+    ArenaVectorEnv,
+    BoolArray,
+    FloatArray,
+    check_actions,
+    check_num_envs,
+)
 from cbf_marl.rl.env import DEFAULT_SHIELD, TASK_REWARDS, SharedPolicyEnv, task_rewards
 from cbf_marl.rl.features import count_clipped, nominal_accel, rl_features
+from cbf_marl.scenarios import Scenario
+from cbf_marl.scenes import named_scenario
 
 __all__ = ["RLVectorEnv", "vector_env"]
 
@@ -57,6 +72,14 @@ class RLVectorEnv(ArenaVectorEnv):
         self.spec = template.spec
         if template.terminate_on_arrival:
             raise ValueError("terminate_on_arrival is not supported by the vector env")
+        if self.spec.residual_base != "lqr":
+            raise ValueError(
+                f"spec.residual_base {self.spec.residual_base!r} is not supported by the vector "
+                "env (only the LQR base); use SharedPolicyEnv"
+            )
+        self.scenes: tuple[str, ...] = template.scenes
+        self._scene_episode = [0] * check_num_envs(num_envs)  # SharedPolicyEnv._episode
+        self._scene_rngs = [np.random.default_rng(0) for _ in self._scene_episode]
         for name in (*TASK_REWARDS, "proximity_margin"):
             setattr(self, name, getattr(template, name))
         super().__init__(
@@ -68,6 +91,7 @@ class RLVectorEnv(ArenaVectorEnv):
             max_cycles=a.max_cycles,
             scenario=a.fixed_scenario,
             max_accel=a.max_accel,
+            maps=bool(self.scenes),
             **dataclasses.asdict(a.reward_weights),
         )
         B, n = self.num_envs, self.n
@@ -80,6 +104,27 @@ class RLVectorEnv(ArenaVectorEnv):
         self.info_keys = self.info_keys + RL_INFO_KEYS
         self.action_clipped = np.zeros((B, n), dtype=np.int64)
 
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """ArenaVectorEnv's reset; with scenes, sub-env b's scene counter and generator
+        restart at ``seed + b`` (SharedPolicyEnv.reset's)."""
+        if seed is not None and not isinstance(seed, bool) and isinstance(seed, (int, np.integer)):
+            self._scene_episode = [int(seed) + b for b in range(self.num_envs)]
+            if self.scenes:
+                self._scene_rngs = [
+                    np.random.default_rng(int(seed) + b) for b in range(self.num_envs)
+                ]
+        return super().reset(seed=seed, options=options)
+
+    def _scenario_of(self, b: int, options: dict[str, Any] | None) -> Scenario:
+        self._scene_episode[b] += 1
+        if self.scenes and not (options and options.get("scenario") is not None):
+            name = self.scenes[(self._scene_episode[b] - 1) % len(self.scenes)]
+            seed = int(self._scene_rngs[b].integers(2**31))
+            return named_scenario(name, self.n, self.params, seed=seed)
+        return super()._scenario_of(b, options)
+
     def reset_at(self, mask: BoolArray, options: dict[str, Any] | None = None) -> None:
         super().reset_at(mask, options)
         if hasattr(self, "action_clipped"):  # not yet during the base constructor
@@ -91,7 +136,17 @@ class RLVectorEnv(ArenaVectorEnv):
         return infos
 
     def _observations(self) -> NDArray[np.float32]:
-        return rl_features(self.p, self.v, self.goals, self.a_prev, self.params, self.spec)
+        if self._shared_map:
+            return rl_features(
+                self.p, self.v, self.goals, self.a_prev, self.params, self.spec, self._maps[0]
+            )
+        return np.stack([
+            rl_features(
+                self.p[b], self.v[b], self.goals[b], self.a_prev[b], self.params, self.spec,
+                self._maps[b],
+            )
+            for b in range(self.num_envs)
+        ])
 
     def step(
         self, actions: Any
