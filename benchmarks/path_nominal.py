@@ -5,11 +5,13 @@
 1. Replays the states of one recorded trial (PCCA with the path nominal on trial 0 of the scene,
    seed 0) through ``LQR`` and ``PathNominal`` and prints the best-of-``repeat`` time per call
    of each and their ratio (the target: <= 2x), with and without the replans of agents pushed
-   off their paths. The path nominal's planning (its roadmap and every agent's first plan, once
-   per trial) is timed separately.
+   off their paths; once with the compiled loops of :mod:`cbf_marl.policies.path_kernels`
+   (numba) and once with their numpy versions (what runs without numba). The path nominal's
+   planning (its roadmap and every agent's first plan, once per trial) is timed separately.
 2. The closed loop: wall time per sample of the whole trial (nominal + PCCA filter) with either
    nominal on the same scene, and the ratio.
-3. The graph search of one plan: scipy.sparse.csgraph.dijkstra (used) against networkx's
+3. One plan of an agent whose straight path is blocked: the compiled search (numba), the
+   numpy one (scipy.sparse.csgraph.dijkstra on the same CSR graph) and networkx's
    ``dijkstra_path`` on the same roadmap (when networkx is installed).
 """
 
@@ -22,9 +24,17 @@ import timeit
 
 import numpy as np
 
+import cbf_marl.policies.nominal as nominal_mod
 from cbf_marl.montecarlo import run_trial
+from cbf_marl.policies import path as path_mod
 from cbf_marl.policies.nominal import LQR, PathNominal, reset_nominal
+from cbf_marl.policies.path_kernels import NUMPY_KERNELS, compiled_kernels
 from cbf_marl.scenes import scene_trials
+
+
+def use_kernels(kern) -> None:  # noqa: ANN001
+    """Make PathNominal and Roadmap use ``kern`` (compiled or numpy) from now on."""
+    nominal_mod.kernels = path_mod.kernels = lambda: kern  # type: ignore[assignment]
 
 
 def main() -> None:
@@ -52,33 +62,39 @@ def main() -> None:
 
     reset_nominal(lqr, sc.goals, sc.obstacles)
     t_lqr = min(timeit.repeat(replay(lqr), number=1, repeat=args.repeat))
-    t_plan, t_path, t_track = np.inf, np.inf, np.inf
-    for _ in range(args.repeat):
-        nom = PathNominal(params)
-        t0 = time.perf_counter()
-        reset_nominal(nom, sc.goals, sc.obstacles)
-        nom(*states[0])  # the roadmap and every agent's first plan
-        t1 = time.perf_counter()
-        replan = [0.0]
-        plan = nom._plan
-
-        def timed(i, p_i, plan=plan, replan=replan):  # noqa: ANN001, ANN202
-            t = time.perf_counter()
-            plan(i, p_i)
-            replan[0] += time.perf_counter() - t
-
-        nom._plan = timed  # type: ignore[method-assign]
-        replay(nom)()
-        t2 = time.perf_counter()
-        t_plan, t_path = min(t_plan, t1 - t0), min(t_path, t2 - t1)
-        t_track = min(t_track, t2 - t1 - replan[0])
-        path = nom
     k = len(states) - 1
-    t_lqr, t_path, t_track = t_lqr / k, t_path / k, t_track / k
-    print(f"per call: LQR {1e6 * t_lqr:.1f} us; path {1e6 * t_path:.1f} us with its "
-          f"{path.n_replans} replans (pushed off its path), ratio {t_path / t_lqr:.2f}x; "
-          f"tracking only {1e6 * t_track:.1f} us, ratio {t_track / t_lqr:.2f}x "
-          f"(planning once per trial: {1e3 * t_plan:.1f} ms)")
+    compiled = compiled_kernels()
+    variants = [("numba", compiled)] if compiled is not None else []
+    variants.append(("numpy", NUMPY_KERNELS))
+    print(f"per call: LQR {1e6 * t_lqr / k:.1f} us")
+    for label, kern in variants:
+        use_kernels(kern)
+        t_plan, t_path, t_track = np.inf, np.inf, np.inf
+        for _ in range(args.repeat):
+            nom = PathNominal(params)
+            t0 = time.perf_counter()
+            reset_nominal(nom, sc.goals, sc.obstacles)
+            nom(*states[0])  # the roadmap and every agent's first plan
+            t1 = time.perf_counter()
+            replan = [0.0]
+            plan = nom._plan
+
+            def timed(i, p_i, plan=plan, replan=replan):  # noqa: ANN001, ANN202
+                t = time.perf_counter()
+                plan(i, p_i)
+                replan[0] += time.perf_counter() - t
+
+            nom._plan = timed  # type: ignore[method-assign]
+            replay(nom)()
+            t2 = time.perf_counter()
+            t_plan, t_path = min(t_plan, t1 - t0), min(t_path, t2 - t1)
+            t_track = min(t_track, t2 - t1 - replan[0])
+            path = nom
+        print(f"  path ({label} loops) {1e6 * t_path / k:.1f} us with its {path.n_replans} "
+              f"replans (pushed off its path), ratio {t_path / t_lqr:.2f}x; tracking only "
+              f"{1e6 * t_track / k:.1f} us, ratio {t_track / t_lqr:.2f}x (planning once per "
+              f"trial: {1e3 * t_plan:.1f} ms)")
+    use_kernels(compiled or NUMPY_KERNELS)
 
     walls = {}
     for nom in ("lqr", "path"):
@@ -93,12 +109,24 @@ def main() -> None:
 
     assert path.roadmap is not None
     rm = path.roadmap
-    start, goal = sc.starts[0], sc.goals[0]
-    t_sp = min(timeit.repeat(lambda: rm.plan(start, goal), number=20, repeat=args.repeat)) / 20
+    blocked = [i for i in range(sc.n_agents)
+               if not rm.clear(sc.starts[i][None], sc.goals[i][None])[0]]
+    if not blocked:
+        print("one plan: every straight path of trial 0 is clear")
+        return
+    start, goal = sc.starts[blocked[0]], sc.goals[blocked[0]]
+    t_plans = {}
+    for label, kern in variants:
+        use_kernels(kern)
+        t_plans[label] = min(timeit.repeat(lambda: rm.plan(start, goal), number=20,
+                                           repeat=args.repeat)) / 20
+    use_kernels(compiled or NUMPY_KERNELS)
+    line = ", ".join(f"{label} {1e3 * t:.3f} ms" for label, t in t_plans.items())
+    t_sp = t_plans["numpy"]
     try:
         import networkx as nx
     except ImportError:
-        print(f"one plan: scipy {1e3 * t_sp:.2f} ms (networkx not installed)")
+        print(f"one plan: {line} (networkx not installed)")
         return
     V = len(rm.nodes)
     rows, cols, w = rm._edges
@@ -115,8 +143,8 @@ def main() -> None:
         return nx.dijkstra_path(g, V, V + 1)
 
     t_nx = min(timeit.repeat(nx_plan, number=20, repeat=args.repeat)) / 20
-    print(f"one plan ({V} roadmap nodes): scipy.sparse.csgraph {1e3 * t_sp:.2f} ms, networkx "
-          f"{1e3 * t_nx:.2f} ms ({t_nx / t_sp:.1f}x)")
+    print(f"one plan ({V} roadmap nodes, agent {blocked[0]}): {line} (numpy: scipy.sparse."
+          f"csgraph), networkx {1e3 * t_nx:.3f} ms ({t_nx / t_sp:.1f}x the numpy one's)")
 
 
 if __name__ == "__main__":

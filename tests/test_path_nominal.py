@@ -121,3 +121,107 @@ def test_path_nominal_errors():
         make_nominal("paths")
     with pytest.raises(RuntimeError, match="reset"):
         PathNominal()(np.zeros((1, 2)), np.zeros((1, 2)))
+
+
+# ----- the compiled per-step loops (path_kernels): the numpy bits, faster -------------------
+
+def _coo_plan(rm, start, goal):
+    """Roadmap.plan as it was first written: the graph through scipy's COO constructor."""
+    import scipy.sparse
+    from scipy.sparse.csgraph import dijkstra
+
+    if rm.clear(start[None], goal[None])[0]:
+        return goal[None].copy()
+    V = len(rm.nodes)
+    s_idx = np.flatnonzero(rm.clear(np.broadcast_to(start, (V, 2)), rm.nodes))
+    g_idx = np.flatnonzero(rm.clear(rm.nodes, np.broadcast_to(goal, (V, 2))))
+    if s_idx.size == 0 or g_idx.size == 0:
+        return None
+    rows, cols, w = rm._edges
+    ws = np.linalg.norm(rm.nodes[s_idx] - start, axis=1)
+    wg = np.linalg.norm(rm.nodes[g_idx] - goal, axis=1)
+    graph = scipy.sparse.csr_matrix(
+        (np.concatenate([w, ws, wg]),
+         (np.concatenate([rows, np.full(s_idx.size, V), g_idx]),
+          np.concatenate([cols, s_idx, np.full(g_idx.size, V + 1)]))),
+        shape=(V + 2, V + 2))
+    dist, pred = dijkstra(graph, directed=True, indices=V, return_predecessors=True)
+    if not np.isfinite(dist[V + 1]):
+        return None
+    chain, k = [], int(pred[V + 1])
+    while k != V:
+        chain.append(k)
+        k = int(pred[k])
+    return np.vstack([rm.nodes[chain[::-1]], goal[None]])
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_plans_are_those_of_the_coo_graph_with_and_without_numba(compiled, monkeypatch):
+    from cbf_marl.policies import path, path_kernels
+    from cbf_marl.scenes import scene_trials
+
+    kern = path_kernels.compiled_kernels() if compiled else path_kernels.NUMPY_KERNELS
+    if kern is None:
+        pytest.skip("numba is not installed")
+    monkeypatch.setattr(path, "kernels", lambda: kern)
+    rng = np.random.default_rng(3)
+    n_paths = 0
+    for scene, n in (("obstacles_dense", 8), ("doorway", 8), ("obstacles_dense", 16)):
+        sc = scene_trials(scene, 1, 5, n_agents=n)[0]
+        prm = sc.default_params()
+        rm = Roadmap(sc.obstacles, prm)
+        for _ in range(150):
+            a, b = rng.uniform(-prm.wall_radius, prm.wall_radius, (2, 2))
+            want, got = _coo_plan(rm, a, b), rm.plan(a, b)
+            assert (want is None) == (got is None)
+            if want is not None:
+                np.testing.assert_array_equal(got, want)
+                n_paths += len(want) > 1
+    assert n_paths > 100  # most pairs need a detour: the search itself was compared
+
+
+def test_compiled_kernels_give_the_numpy_bits():
+    from cbf_marl.policies.path_kernels import NUMPY_KERNELS, compiled_kernels
+
+    nb = compiled_kernels()
+    if nb is None:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        n = int(rng.integers(1, 30))
+        scale = 10.0 ** rng.uniform(-2, 2)
+        p, v, g, t, T = (rng.normal(size=(n, 2)) * scale for _ in range(5))
+        e_max = float(rng.uniform(0.1, 10))
+        np.testing.assert_array_equal(nb.saturated_lqr(p, v, g, e_max, 0.447, 1.046),
+                                      NUMPY_KERNELS.saturated_lqr(p, v, g, e_max, 0.447, 1.046))
+        c, leg2 = rng.normal(size=n) * scale, rng.uniform(0, 2, n) * scale**2
+        c[::3], leg2[::4] = np.inf, np.inf  # agents on their last leg
+        for x, y in zip(nb.corner_check(p, t, c, T, leg2),
+                        NUMPY_KERNELS.corner_check(p, t, c, T, leg2), strict=True):
+            np.testing.assert_array_equal(x, y)
+        m = int(rng.integers(0, 6))
+        centres, radii = rng.normal(size=(m, 2)) * 5, rng.uniform(0.5, 4, m)
+        a, b = rng.normal(size=(n, 2)) * 6, rng.normal(size=(n, 2)) * 6
+        b[::5] = a[::5]  # zero-length segments
+        for aa, bb in ((a, b), (a[:1], b), (a, b[:1])):  # and one point against many
+            want = NUMPY_KERNELS.segments_clear(aa, bb, centres, radii)
+            np.testing.assert_array_equal(nb.segments_clear(aa, bb, centres, radii), want)
+            assert want.shape == (n,)
+
+
+def test_a_scene_trial_is_the_same_with_and_without_numba(monkeypatch):
+    from cbf_marl.policies import path, path_kernels
+    from cbf_marl.scenes import scene_trials
+
+    if path_kernels.compiled_kernels() is None:
+        pytest.skip("numba is not installed")
+    sc = scene_trials("obstacles_dense", 1, 2, n_agents=8)[0]
+    fast = run_trial("pcca", sc, nominal="path", max_steps=400, deadlock_resolution=True)
+    monkeypatch.setattr(path_kernels, "kernels", lambda: path_kernels.NUMPY_KERNELS)
+    monkeypatch.setattr(path, "kernels", lambda: path_kernels.NUMPY_KERNELS)
+    import cbf_marl.policies.nominal as nominal_mod
+
+    monkeypatch.setattr(nominal_mod, "kernels", lambda: path_kernels.NUMPY_KERNELS)
+    slow = run_trial("pcca", sc, nominal="path", max_steps=400, deadlock_resolution=True)
+    np.testing.assert_array_equal(fast.p, slow.p)
+    np.testing.assert_array_equal(fast.u, slow.u)

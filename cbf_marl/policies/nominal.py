@@ -19,6 +19,7 @@ from cbf_marl.dynamics import continuous_matrices, discrete_matrices
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.orca import ORCAConfig, ORCANominal
 from cbf_marl.policies.path import DEFAULT_MARGIN, DEFAULT_MAX_SPEED, DEFAULT_SIDES, Roadmap
+from cbf_marl.policies.path_kernels import NUMPY_KERNELS, kernels
 from cbf_marl.policies.rl import RLNominal, read_spec, resolve_model_path
 from cbf_marl.rl.features import RLSpec, contact_gate
 
@@ -252,6 +253,8 @@ class PathNominal(LQR):
         self.check_every = check_every
         self.obstacles: FloatArray = np.zeros((0, 3))
         self.roadmap: Roadmap | None = None
+        self._kern = NUMPY_KERNELS
+        self._fast_control = False
         self._planned = False
         self._stale: list[int] = []
         #: agent replans after the first plan (diagnostics) and plans that found no path
@@ -267,6 +270,9 @@ class PathNominal(LQR):
         self.roadmap = Roadmap(obst, self.params, self.margin, self.n_sides) if len(obst) else None
         # with obstacles the speed bound; without, the LQR's own saturation (the paper's: none)
         self.max_error = self._lqr_max_error if self.roadmap is None else self._path_max_error
+        # the per-sample loops, compiled when numba is installed (the same bits either way)
+        self._kern = kernels() if self.roadmap is not None else NUMPY_KERNELS
+        self._fast_control = (self._scalar is not None and self.max_error < np.inf)
 
     def reset(self, goals: FloatArray) -> None:
         super().reset(goals)
@@ -356,14 +362,16 @@ class PathNominal(LQR):
         self._k += 1
         if self._k % self.check_every == 0:
             self._check(p)
+        if self._fast_control:  # one compiled loop (path_kernels): the same bits as _control
+            kp, kv = self._scalar  # type: ignore[misc]
+            return self._kern.saturated_lqr(p, v, self._vgoal, self.max_error, kp, kv)
         return self._control(p - self._vgoal, v)
 
     def _check(self, p: FloatArray) -> None:
         """Corners passed: next corner; pushed back or blocked: replan (module docstring)."""
         if self._turning:
-            passed = np.add.reduce(p * self._tangent, axis=1) > self._c
-            d = p - self._target
-            off = np.add.reduce(d * d, axis=1) > self._leg2
+            passed, off = self._kern.corner_check(p, self._tangent, self._c, self._target,
+                                                  self._leg2)
         elif self._k % (10 * self.check_every):
             return
         else:

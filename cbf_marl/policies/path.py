@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 from scipy.sparse.csgraph import dijkstra
 
 from cbf_marl.params import ArenaParams
+from cbf_marl.policies.path_kernels import CLEAR_TOL, kernels
 
 FloatArray = NDArray[np.float64]
 
@@ -61,7 +62,7 @@ DEFAULT_MARGIN = 0.3
 DEFAULT_MAX_SPEED = 3.0
 #: default number of polygon vertices per inflated obstacle
 DEFAULT_SIDES = 16
-_TOL = 1e-9
+_TOL = CLEAR_TOL
 
 
 def segments_clear(
@@ -70,23 +71,10 @@ def segments_clear(
     """Whether each segment a_p -> b_p (shape (P, 2) each) misses every disc (c_k, R_k).
 
     A disc that contains an endpoint only blocks the segment where it comes closer to c_k than
-    that endpoint is (so a segment may leave a disc it starts in). Shape (P,).
+    that endpoint is (so a segment may leave a disc it starts in). Shape (P,). One compiled
+    loop with numba, else numpy: the same bits (:mod:`cbf_marl.policies.path_kernels`).
     """
-    if len(centres) == 0 or len(a) == 0:
-        return np.ones(len(a), dtype=bool)
-    # component arithmetic on (P, M) arrays (einsum and clip cost more on these tiny arrays)
-    ax, ay, bx, by = a[:, :1], a[:, 1:], b[:, :1], b[:, 1:]
-    cx, cy = centres[:, 0], centres[:, 1]
-    abx, aby = bx - ax, by - ay
-    acx, acy = cx - ax, cy - ay  # c_k - a_p
-    L2 = np.maximum(abx * abx + aby * aby, 1e-300)
-    t = np.minimum(np.maximum((acx * abx + acy * aby) / L2, 0.0), 1.0)
-    dx, dy = acx - t * abx, acy - t * aby  # c_k - (a + t (b - a))
-    d2 = dx * dx + dy * dy
-    bcx, bcy = cx - bx, cy - by
-    r = np.minimum(radii, np.sqrt(np.minimum(acx * acx + acy * acy, bcx * bcx + bcy * bcy)))
-    lim = np.maximum(r - _TOL * (1.0 + r), 0.0)
-    return np.all(d2 >= lim * lim, axis=1)
+    return kernels().segments_clear(a, b, centres, radii)
 
 
 def roadmap_nodes(
@@ -149,28 +137,43 @@ class Roadmap:
         V = len(self.nodes)
         if V == 0:
             return None
-        s_ok = self.clear(np.broadcast_to(start, (V, 2)), self.nodes)
-        g_ok = self.clear(self.nodes, np.broadcast_to(goal, (V, 2)))
+        s_ok = self.clear(start[None], self.nodes)  # one point against every node
+        g_ok = self.clear(self.nodes, goal[None])
         s_idx, g_idx = np.flatnonzero(s_ok), np.flatnonzero(g_ok)
         if s_idx.size == 0 or g_idx.size == 0:
             return None
-        rows, cols, w = self._edges
         ws = np.linalg.norm(self.nodes[s_idx] - start, axis=1)
         wg = np.linalg.norm(self.nodes[g_idx] - goal, axis=1)
-        # node V: the start (edges out only), node V + 1: the goal (edges in only)
+        search = kernels().shortest_path
+        if search is not None:  # compiled: the same relaxations as scipy's, without the CSR
+            d_goal, pred = search(self.graph.indptr, self.graph.indices, self.graph.data,
+                                  s_idx, ws, g_idx, wg)
+            return None if not np.isfinite(d_goal) else self._chain(pred, goal)
+        # node V: the start (edges out only), node V + 1: the goal (edges in only). The CSR
+        # matrix is built directly, in the canonical form (sorted columns per row) that the
+        # COO constructor would give: the same matrix, so the same search, at a third the cost.
+        base = self.graph
+        ends = base.indptr[1:][g_idx]  # the edge into the goal closes each row of g_idx
+        indices = np.concatenate([np.insert(base.indices, ends, V + 1), s_idx])
+        data = np.concatenate([np.insert(base.data, ends, wg), ws])
+        counts = np.diff(base.indptr)
+        counts[g_idx] += 1
+        indptr = np.zeros(V + 3, dtype=base.indptr.dtype)
+        np.cumsum(counts, out=indptr[1:V + 1])
+        indptr[V + 1] = indptr[V] + s_idx.size
+        indptr[V + 2] = indptr[V + 1]
         graph = scipy.sparse.csr_matrix(
-            (
-                np.concatenate([w, ws, wg]),
-                (
-                    np.concatenate([rows, np.full(s_idx.size, V), g_idx]),
-                    np.concatenate([cols, s_idx, np.full(g_idx.size, V + 1)]),
-                ),
-            ),
-            shape=(V + 2, V + 2),
+            (data, indices.astype(base.indices.dtype, copy=False), indptr), shape=(V + 2, V + 2)
         )
         dist, pred = dijkstra(graph, directed=True, indices=V, return_predecessors=True)
         if not np.isfinite(dist[V + 1]):
             return None
+        return self._chain(pred, goal)
+
+    def _chain(self, pred: NDArray[np.intp], goal: FloatArray) -> FloatArray:
+        """The waypoints from the predecessors of nodes 0..V + 1 (V: the start, V + 1: the
+        goal)."""
+        V = len(self.nodes)
         chain = []
         k = int(pred[V + 1])
         while k != V:
