@@ -237,6 +237,28 @@ def test_param_flag_changes_the_gain_and_recomputes(reference, copy_of, monkeypa
     assert read_outputs(run)["trials.csv"] != read_outputs(reference)["trials.csv"]
 
 
+def test_table_one_margin_flag_sets_every_row_and_recomputes(reference, copy_of, monkeypatch):
+    """``--param barrier_margin=M --tables 1``: every row's radius margin (issue 21's scenes)."""
+    run = copy_of(reference)
+    counter = CountingRunTrial().install(monkeypatch)
+    with pytest.warns(RuntimeWarning, match="do not match"):
+        assert table_cli(run, "--tables", "1", "--param", "barrier_margin=0.25") == 0
+    assert counter.calls == len(POLS) * TRIALS  # Table I only, none reused (the cache key)
+    meta = json.loads((run / "tables.json").read_text())
+    assert meta["margins"] == {p: 0.25 for p in POLS}
+    assert "--param barrier_margin=0.25" in meta["command"]
+    assert "radius margin m = 0.25" in (run / "tables.md").read_text()
+    _, recs = read_csv(run / "trials.csv")
+    assert {r["margin"] for r in recs} == {"0.25"}
+    _, ref = read_csv(reference / "trials.csv")
+    ref1 = [r for r in ref if r["table"] == "1"]
+    # a larger barrier keeps the agents further apart: h_min against 2 r0 grows
+    assert min(float(r["h_min"]) for r in recs) > min(float(r["h_min"]) for r in ref1)
+    with pytest.raises(ValueError, match="barrier_margin 0.25 is a Table I margin"):
+        TableConfig(trials=2, policies=POLS, tables=(1, 2),
+                    params=replace(ArenaParams(), barrier_margin=0.25))
+
+
 def test_parse_param_overrides_types_and_order():
     got = parse_param_overrides(["n_agents=3", "lqr_q=1", "lqr_q=2.5", "dt= 0.01"])
     assert got == {"n_agents": 3, "lqr_q": 2.5, "dt": 0.01}
@@ -330,7 +352,8 @@ def test_table_two_implies_table_one():
         (["--param", "lqr_q=fast"], "--param lqr_q=fast: lqr_q must be a real number"),
         (["--param", "lqr_q=-1"], "--param: lqr_q must be > 0"),
         (["--param", "lqr_q"], "--param needs KEY=VALUE"),
-        (["--param", "barrier_margin=1"], "--param barrier_margin: not settable here"),
+        (["--param", "barrier_margin=1"], "--param barrier_margin: only with --tables 1"),
+        (["--param", "barrier_margin=-1", "--tables", "1"], "barrier_margin must be >= 0"),
     ],
 )
 def test_bad_arguments_one_line_error(argv, needle, tmp_path, capsys):

@@ -58,7 +58,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "policy, drawn in a panel to the right (e.g. --nominal rl:shipped --vs lqr)")
     p.add_argument("--param", action="append", default=[], metavar="KEY=VALUE",
                    help="override an ArenaParams field as in `cbf-marl table --param`, e.g. "
-                   "lqr_q=2 (the LQR's gain); repeatable")
+                   "lqr_q=2 (the LQR's gain) or barrier_margin=M (the radius margin, with "
+                   "--table 1); repeatable")
     p.add_argument("--out", default=None, help="output .gif (default POLICY_trialK.gif)")
     p.add_argument("--stride", type=int, default=4, help="draw every k-th step (default 4)")
     p.add_argument("--fps", type=int, default=20, help="frames per second (default 20)")
@@ -116,8 +117,11 @@ def run(args: argparse.Namespace) -> int:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
-    params = apply_param_overrides(params, args.param, forbidden=("n_agents", "barrier_margin"))
-    margin = 0.0
+    params = apply_param_overrides(params, args.param, forbidden=("n_agents",))
+    margin, params = params.barrier_margin, replace(params, barrier_margin=0.0)
+    if margin and args.table == 2:
+        raise ValueError("--param barrier_margin: only with --table 1 (Table II's margin is "
+                         "read from --from-dir)")
     if args.table == 2:
         seed = None if sc is not None or args.scene else args.seed  # not the paper's trials
         margin = _table2_margin(args.from_dir, args.policy, seed, args.n_agents, args.nominal)

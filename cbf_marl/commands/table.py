@@ -115,7 +115,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="KEY=VALUE",
         help="override an ArenaParams field for every row, e.g. lqr_q=1 (the LQR gain front), "
         "max_accel=30; VALUE is converted to the field's type; repeatable; part of the cache "
-        "key (n_agents: use --n-agents; barrier_margin is set by Table II)",
+        "key (n_agents: use --n-agents; barrier_margin=M, the radius margin r^2 = (2 r0)^2 + M "
+        "of every row, only with --tables 1: Table II sets its own)",
     )
     p.add_argument("--tables", default="1,2", help="tables to report: 1, 2 or 1,2 (default)")
     p.add_argument("--jobs", type=int, default=-1, help="parallel workers (default -1: all)")
@@ -219,7 +220,12 @@ def run(args: argparse.Namespace) -> int:
         if not args.horizon > 0:
             raise ValueError(f"--horizon must be > 0, got {args.horizon}")
         params = replace(params, horizon=args.horizon)
-    params = apply_param_overrides(params, args.param, forbidden=("n_agents", "barrier_margin"))
+    params = apply_param_overrides(params, args.param, forbidden=("n_agents",))
+    if params.barrier_margin and 2 in parse_tables(args.tables):
+        raise ValueError(
+            "--param barrier_margin: only with --tables 1 (a Table I margin for every row; "
+            "Table II sets each row's margin to |h_min| of its Table I row)"
+        )
     mixes = parse_mixes(args.mix)
     if args.policies is None:
         policies = () if mixes else parse_policy_list("all")

@@ -41,8 +41,10 @@ class TableConfig:
         nominal: nominal controller spec, ``"lqr"`` or ``"rl:PATH"``.
         n_agents: agents per trial (paper: 5).
         tables: which tables to report, a subset of (1, 2); Table II implies Table I.
-        params: arena and controller parameters (``n_agents`` and ``barrier_margin`` are set
-            by the run).
+        params: arena and controller parameters (``n_agents`` is set by the run). Its
+            ``barrier_margin`` m is Table I's radius margin for every row (r^2 = (2 r0)^2 + m;
+            default 0, the paper's Table I); m > 0 only with ``tables=(1,)``, since Table II
+            sets each row's own margin (|h_min| of its Table I row).
         policy_options: per policy, keyword options of its filter (e.g.
             ``{"pcca_lpf": {"lowpass_tau": 0.1}}``).
         max_steps: optional cap on the control steps per trial (default: the horizon).
@@ -102,6 +104,11 @@ class TableConfig:
             if p not in policies:
                 raise ValueError(f"policy_options given for {p!r}, which is not run")
         object.__setattr__(self, "policy_options", opts)
+        if self.params.barrier_margin and 2 in tables:
+            raise ValueError(
+                f"barrier_margin {self.params.barrier_margin!r} is a Table I margin: it needs "
+                "tables (1,) (Table II sets each row's margin to |h_min| of its Table I row)"
+            )
         if self.max_steps is not None and self.max_steps < 0:
             raise ValueError(f"max_steps must be >= 0, got {self.max_steps!r}")
         if not isinstance(self.nominal, str):
@@ -153,6 +160,11 @@ class TableConfig:
         return replace(self.params, n_agents=self.n_agents, barrier_margin=0.0)
 
     @property
+    def table1_margin(self) -> float:
+        """Table I's barrier margin m of every row (``params.barrier_margin``; 0: the paper's)."""
+        return float(self.params.barrier_margin)
+
+    @property
     def computed_tables(self) -> tuple[int, ...]:
         """Tables that must be simulated: Table II needs Table I's h_min for its margins."""
         return (1, 2) if 2 in self.tables else (1,)
@@ -184,6 +196,8 @@ class TableConfig:
         if prm.horizon != base.horizon:
             parts.append(f"--horizon {prm.horizon:g}")
         extra = []
+        if self.table1_margin:
+            parts.append(f"--param barrier_margin={self.table1_margin!r}")
         for f in dataclasses.fields(prm):  # every other ArenaParams field is a --param flag
             if f.name not in ("horizon", "arena_radius", "n_agents", "barrier_margin"):
                 value = getattr(prm, f.name)

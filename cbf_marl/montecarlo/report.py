@@ -209,6 +209,8 @@ def tables_markdown(run: TablesRun) -> str:
         head += " h_obs_min |"
     for t in cfg.computed_tables:
         title = {1: "Table I: no radius margin", 2: "Table II: margin m = |h_min| of Table I"}
+        if cfg.table1_margin:
+            title[1] = f"Table I with radius margin m = {cfg.table1_margin:g} for every row"
         lines += ["", f"## {title[t]}", "", head, "|---" * len(cols) + "|---|"]
         paper = PAPER_TABLES[t] if scene is None else {}
         for p in cfg.policies:

@@ -281,7 +281,7 @@ def run_tables(
     all_results: dict[tuple[int, str], list[dict]] = {}
     all_stats: dict[tuple[int, str], PolicyStats] = {}
     wall: dict[int, float] = {}
-    margins0 = {p: 0.0 for p in config.policies}
+    margins0 = {p: config.table1_margin for p in config.policies}  # 0: the paper's Table I
     margins = dict(margins0)
     version = code_version()
 
