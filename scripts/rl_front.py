@@ -21,11 +21,12 @@ that carries a gate; writes rl_front_gated_seedS.md/.json and leaves rl_front.md
 over the grid ``--qp`` x ``--qv`` (default qp in 0.2, 2, 5, 20, 50, 100 and qv in 0.2, 1, 5,
 qp; ``qp`` in ``--qv`` means qv = qp, the Q = q I4 point). With ``--gated-front`` each point is
 the model's interface with residual_q = qp, residual_qv = qv and the residual off (the gated
-two-weight LQR). Writes rl_front_2w[_gated]_seedS.md/.json and, with ``--plot``, a t_mean
-against h_min figure of the grid (the Q = q I4 points joined as a curve) with the model's point.
+two-weight LQR). Writes rl_front_2w[_gated]_seedS.md/.json and, with ``--plot [PNG]``, a t_mean
+against h_min figure of the grid (the Q = q I4 points joined as a curve) with the model's point
+(default PNG: docs/figures/rl_front_2w[_gated]_seedS.png, beside the other figures).
 
     python scripts/rl_front.py --model shipped --trials 100 --seed 12 --two-weight \
-        [--gated-front] --out docs/results --plot docs/results/figures/rl_front_2w_seed12.png
+        [--gated-front] --out docs/results --plot docs/figures/rl_front_2w_seed12.png
 """
 
 from __future__ import annotations
@@ -206,8 +207,9 @@ def main() -> int:
     ap.add_argument("--qv", default=",".join(f"{q:g}" if q != "qp" else q for q in QV_GRID),
                     help="--two-weight: the velocity weights, 'qp' = qv equal to qp "
                     "(default %(default)s)")
-    ap.add_argument("--plot", default=None, metavar="PNG",
-                    help="--two-weight: write the t_mean against h_min figure here")
+    ap.add_argument("--plot", default=None, nargs="?", const=DEFAULT_PLOT, metavar="PNG",
+                    help="--two-weight: write the t_mean against h_min figure here (bare "
+                    "--plot: docs/figures/rl_front_2w[_gated]_seedS.png)")
     ap.add_argument("--summary", default=None, metavar="SEEDS",
                     help="write rl_front_2w.md under --out: the model against the two-weight "
                     "fronts (plain and gated) of these seeds' records there, e.g. 8,9,10,11,12")
@@ -443,6 +445,10 @@ def two_weight_summary(out: Path, seeds: list[int], tuning: set[int]) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: ``--plot`` without a path: docs/figures/rl_front_2w[_gated]_seedS.png
+DEFAULT_PLOT = "<docs/figures>"
+
+
 def write_two_weight(record: dict, out: Path, plot: str | None) -> None:
     """rl_front_2w[_gated]_seedS.md/.json under ``out`` (and the figure at ``plot``)."""
     text = render_two_weight(record)
@@ -451,6 +457,8 @@ def write_two_weight(record: dict, out: Path, plot: str | None) -> None:
     (out / f"{stem}.md").write_text(text)
     (out / f"{stem}.json").write_text(json.dumps(record, indent=1) + "\n")
     if plot:
+        if plot == DEFAULT_PLOT:  # beside the other figures (docs/figures)
+            plot = str(Path("docs") / "figures" / f"{stem}.png")
         plot_two_weight(record, Path(plot))
     print(text)
 

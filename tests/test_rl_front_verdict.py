@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import runpy
+import sys
 from pathlib import Path
 
 import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+if str(SCRIPTS) not in sys.path:  # rl_front.py imports _docs and rl_respec from scripts/
+    sys.path.insert(0, str(SCRIPTS))
 
 
 @pytest.fixture(scope="module")
@@ -63,3 +66,21 @@ def test_respec_parses_numbers_booleans_and_none():
         parse(["residual_contact"])
     with pytest.raises(SystemExit, match="--set"):
         parse(["residual_contact=big"])
+
+
+def test_bare_plot_writes_beside_the_other_figures(tmp_path, monkeypatch):
+    """``--plot`` without a path: docs/figures/rl_front_2w_seedS.png (where docs/rl.md links
+    them), not a figures folder of its own."""
+    import json
+
+    src = Path(__file__).resolve().parents[1] / "docs" / "results" / "rl_front_2w_seed12.json"
+    rec = json.loads(src.read_text())
+    (tmp_path / "rec.json").write_text(json.dumps(rec))
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", ["rl_front.py", "--render", "rec.json", "--out", "pages",
+                                      "--plot"])
+    with pytest.raises(SystemExit) as done:
+        runpy.run_path(str(SCRIPTS / "rl_front.py"), run_name="__main__")
+    assert done.value.code == 0
+    assert (tmp_path / "docs" / "figures" / f"rl_front_2w_seed{rec['seed']}.png").is_file()
+    assert not (tmp_path / "docs" / "results").exists()
