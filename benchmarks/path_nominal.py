@@ -8,11 +8,13 @@
    off their paths; once with the compiled loops of :mod:`cbf_marl.policies.path_kernels`
    (numba) and once with their numpy versions (what runs without numba). The path nominal's
    planning (its roadmap and every agent's first plan, once per trial) is timed separately.
-2. The closed loop: wall time per sample of the whole trial (nominal + PCCA filter) with either
+2. The closed loop: time per sample of the whole trial (nominal + PCCA filter) with either
    nominal on the same scene, and the ratio.
 3. One plan of an agent whose straight path is blocked: the compiled search (numba), the
    numpy one (scipy.sparse.csgraph.dijkstra on the same CSR graph) and networkx's
    ``dijkstra_path`` on the same roadmap (when networkx is installed).
+
+Every time is this process's CPU time (``time.process_time``), best of ``repeat``.
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ from cbf_marl.policies import path as path_mod
 from cbf_marl.policies.nominal import LQR, PathNominal, reset_nominal
 from cbf_marl.policies.path_kernels import NUMPY_KERNELS, compiled_kernels
 from cbf_marl.scenes import scene_trials
+
+#: CPU time of this process: on the shared, loaded machine a wall clock also counts the time
+#: the process waits for a core, which a long replay always does and a short one may not
+CLOCK = time.process_time
 
 
 def use_kernels(kern) -> None:  # noqa: ANN001
@@ -61,7 +67,7 @@ def main() -> None:
         return run
 
     reset_nominal(lqr, sc.goals, sc.obstacles)
-    t_lqr = min(timeit.repeat(replay(lqr), number=1, repeat=args.repeat))
+    t_lqr = min(timeit.repeat(replay(lqr), number=1, repeat=args.repeat, timer=CLOCK))
     k = len(states) - 1
     compiled = compiled_kernels()
     variants = [("numba", compiled)] if compiled is not None else []
@@ -72,21 +78,21 @@ def main() -> None:
         t_plan, t_path, t_track = np.inf, np.inf, np.inf
         for _ in range(args.repeat):
             nom = PathNominal(params)
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             reset_nominal(nom, sc.goals, sc.obstacles)
             nom(*states[0])  # the roadmap and every agent's first plan
-            t1 = time.perf_counter()
+            t1 = CLOCK()
             replan = [0.0]
             plan = nom._plan
 
             def timed(i, p_i, plan=plan, replan=replan):  # noqa: ANN001, ANN202
-                t = time.perf_counter()
+                t = CLOCK()
                 plan(i, p_i)
-                replan[0] += time.perf_counter() - t
+                replan[0] += CLOCK() - t
 
             nom._plan = timed  # type: ignore[method-assign]
             replay(nom)()
-            t2 = time.perf_counter()
+            t2 = CLOCK()
             t_plan, t_path = min(t_plan, t1 - t0), min(t_path, t2 - t1)
             t_track = min(t_track, t2 - t1 - replan[0])
             path = nom
@@ -100,9 +106,9 @@ def main() -> None:
     for nom in ("lqr", "path"):
         best = np.inf
         for _ in range(max(1, args.repeat // 2)):
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             res = run_trial("pcca", sc, nominal=nom, record=False, max_steps=len(states))
-            best = min(best, (time.perf_counter() - t0) / max(res.steps, 1))
+            best = min(best, (CLOCK() - t0) / max(res.steps, 1))
         walls[nom] = best
     print(f"closed loop per sample (PCCA + nominal): LQR {1e3 * walls['lqr']:.2f} ms, path "
           f"{1e3 * walls['path']:.2f} ms, ratio {walls['path'] / walls['lqr']:.2f}x")
@@ -119,7 +125,7 @@ def main() -> None:
     for label, kern in variants:
         use_kernels(kern)
         t_plans[label] = min(timeit.repeat(lambda: rm.plan(start, goal), number=20,
-                                           repeat=args.repeat)) / 20
+                                           repeat=args.repeat, timer=CLOCK)) / 20
     use_kernels(compiled or NUMPY_KERNELS)
     line = ", ".join(f"{label} {1e3 * t:.3f} ms" for label, t in t_plans.items())
     t_sp = t_plans["numpy"]
@@ -142,7 +148,7 @@ def main() -> None:
                                   for k in g_ok)
         return nx.dijkstra_path(g, V, V + 1)
 
-    t_nx = min(timeit.repeat(nx_plan, number=20, repeat=args.repeat)) / 20
+    t_nx = min(timeit.repeat(nx_plan, number=20, repeat=args.repeat, timer=CLOCK)) / 20
     print(f"one plan ({V} roadmap nodes, agent {blocked[0]}): {line} (numpy: scipy.sparse."
           f"csgraph), networkx {1e3 * t_nx:.3f} ms ({t_nx / t_sp:.1f}x the numpy one's)")
 

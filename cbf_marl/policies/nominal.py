@@ -300,8 +300,12 @@ class PathNominal(LQR):
             self.n_unplanned += 1
             wp = self.goals[i][None].copy()
         self._wp[i] = wp
-        legs = np.linalg.norm(np.diff(wp, axis=0), axis=1)
-        self._rem_after[i] = np.concatenate([np.cumsum(legs[::-1])[::-1], [0.0]])
+        # the leg lengths: np.linalg.norm(np.diff(wp, axis=0), axis=1), the same ufuncs
+        d = wp[1:] - wp[:-1]
+        legs = np.sqrt(np.add.reduce(d * d, axis=1))
+        rem = np.zeros(len(wp))
+        np.cumsum(legs[::-1], out=rem[-2::-1])  # rem[k] = length from corner k to the goal
+        self._rem_after[i] = rem
         self._idx[i] = 0
         self._set_target(i, p_i)
 
@@ -317,11 +321,14 @@ class PathNominal(LQR):
             self._direct[i] = True
             return
         self._direct[i] = False
+        # |x| of a vector as np.linalg.norm computes it, sqrt(x . x), without its overhead
         to_T = T - p_i
-        dist = float(np.linalg.norm(to_T))
-        n_i = to_T / dist if dist > 1e-9 else (wp[k + 1] - T) / np.linalg.norm(wp[k + 1] - T)
+        dist = math.sqrt(to_T.dot(to_T))
+        leg = wp[k + 1] - T
+        leg_len = math.sqrt(leg.dot(leg))
+        n_i = to_T / dist if dist > 1e-9 else leg / leg_len
         self._vgoal[i] = T + self._rem_after[i][k] * n_i  # G_i = T_i + L_i n_i
-        t_i = (wp[k + 1] - T) / max(float(np.linalg.norm(wp[k + 1] - T)), 1e-12)
+        t_i = leg / max(leg_len, 1e-12)
         self._tangent[i] = t_i
         self._c[i] = float(T @ t_i) - self.switch  # passed: p_i . t_i > T_i . t_i - switch
         self._leg2[i] = (dist + self.params.agent_radius) ** 2

@@ -132,6 +132,15 @@ class Roadmap:
         roadmap does not connect them."""
         start = np.asarray(start, dtype=float)
         goal = np.asarray(goal, dtype=float)
+        fused = kernels().plan_path
+        if fused is not None:  # compiled: the same tests, weights and relaxations, one call
+            code, chain = fused(self.nodes, self.graph.indptr, self.graph.indices,
+                                self.graph.data, self.centres, self.radii, CLEAR_TOL,
+                                float(start[0]), float(start[1]), float(goal[0]),
+                                float(goal[1]))
+            if code == 1:
+                return goal[None].copy()
+            return None if code == 0 else np.vstack([self.nodes[chain], goal[None]])
         if self.clear(start[None], goal[None])[0]:
             return goal[None].copy()
         V = len(self.nodes)
@@ -144,11 +153,6 @@ class Roadmap:
             return None
         ws = np.linalg.norm(self.nodes[s_idx] - start, axis=1)
         wg = np.linalg.norm(self.nodes[g_idx] - goal, axis=1)
-        search = kernels().shortest_path
-        if search is not None:  # compiled: the same relaxations as scipy's, without the CSR
-            d_goal, pred = search(self.graph.indptr, self.graph.indices, self.graph.data,
-                                  s_idx, ws, g_idx, wg)
-            return None if not np.isfinite(d_goal) else self._chain(pred, goal)
         # node V: the start (edges out only), node V + 1: the goal (edges in only). The CSR
         # matrix is built directly, in the canonical form (sorted columns per row) that the
         # COO constructor would give: the same matrix, so the same search, at a third the cost.

@@ -77,7 +77,7 @@ NUMPY_KERNELS = SimpleNamespace(
     saturated_lqr=saturated_lqr_numpy,
     corner_check=corner_check_numpy,
     segments_clear=segments_clear_numpy,
-    shortest_path=None,  # Roadmap.plan's scipy.sparse.csgraph.dijkstra
+    plan_path=None,  # Roadmap.plan in numpy, searched by scipy.sparse.csgraph.dijkstra
     compiled=False,
 )
 
@@ -117,39 +117,41 @@ def _compile() -> SimpleNamespace:  # pragma: no cover - exercised only with num
         return passed, off
 
     @jit
+    def _seg_clear(ax, ay, bx, by, centres, radii, tol):  # noqa: ANN001, ANN202
+        # segments_clear_numpy for one segment, operation for operation; np.maximum(x, y) is
+        # x if x >= y or x is NaN, else y, and np.minimum likewise
+        abx, aby = bx - ax, by - ay
+        L2 = abx * abx + aby * aby
+        if L2 < 1e-300:
+            L2 = 1e-300
+        for k in range(centres.shape[0]):
+            acx, acy = centres[k, 0] - ax, centres[k, 1] - ay  # c_k - a_p
+            t = (acx * abx + acy * aby) / L2
+            if t < 0.0:
+                t = 0.0
+            if t > 1.0:
+                t = 1.0
+            dx, dy = acx - t * abx, acy - t * aby  # c_k - (a + t (b - a))
+            d2 = dx * dx + dy * dy
+            bcx, bcy = centres[k, 0] - bx, centres[k, 1] - by
+            a2, b2 = acx * acx + acy * acy, bcx * bcx + bcy * bcy
+            r = math.sqrt(b2 if b2 < a2 else a2)
+            rk = radii[k]
+            if rk <= r or rk != rk:
+                r = rk
+            lim = r - tol * (1.0 + r)
+            if lim < 0.0:
+                lim = 0.0
+            if not d2 >= lim * lim:
+                return False
+        return True
+
+    @jit
     def _segments_clear(a, b, centres, radii, tol, out):  # noqa: ANN001, ANN202
         one_a, one_b = a.shape[0] == 1, b.shape[0] == 1  # one point against many: broadcast
         for q in range(out.shape[0]):
             qa, qb = 0 if one_a else q, 0 if one_b else q
-            ax, ay, bx, by = a[qa, 0], a[qa, 1], b[qb, 0], b[qb, 1]
-            abx, aby = bx - ax, by - ay
-            # np.maximum(x, y) is x if x >= y or x is NaN, else y; np.minimum likewise
-            L2 = abx * abx + aby * aby
-            if L2 < 1e-300:
-                L2 = 1e-300
-            ok = True
-            for k in range(centres.shape[0]):
-                acx, acy = centres[k, 0] - ax, centres[k, 1] - ay  # c_k - a_p
-                t = (acx * abx + acy * aby) / L2
-                if t < 0.0:
-                    t = 0.0
-                if t > 1.0:
-                    t = 1.0
-                dx, dy = acx - t * abx, acy - t * aby  # c_k - (a + t (b - a))
-                d2 = dx * dx + dy * dy
-                bcx, bcy = centres[k, 0] - bx, centres[k, 1] - by
-                a2, b2 = acx * acx + acy * acy, bcx * bcx + bcy * bcy
-                r = math.sqrt(b2 if b2 < a2 else a2)
-                rk = radii[k]
-                if rk <= r or rk != rk:
-                    r = rk
-                lim = r - tol * (1.0 + r)
-                if lim < 0.0:
-                    lim = 0.0
-                if not d2 >= lim * lim:
-                    ok = False
-                    break
-            out[q] = ok
+            out[q] = _seg_clear(a[qa, 0], a[qa, 1], b[qb, 0], b[qb, 1], centres, radii, tol)
 
     def segments_clear(a, b, centres, radii):  # noqa: ANN001, ANN202
         n = max(len(a), len(b)) if min(len(a), len(b)) else 0
@@ -159,17 +161,37 @@ def _compile() -> SimpleNamespace:  # pragma: no cover - exercised only with num
         return out
 
     @jit
-    def shortest_path(indptr, indices, data, s_idx, ws, g_idx, wg):  # noqa: ANN001, ANN202
-        # Dijkstra from node V (the start: edges V -> s_idx) to node V + 1 (the goal: edges
-        # g_idx -> V + 1) over the roadmap's CSR graph; the relaxation of scipy's
-        # (dist_v = dist_u + w_uv, updated when strictly shorter), by scanning (V < ~100)
-        V = indptr.shape[0] - 1
+    def plan_path(nodes, indptr, indices, data, centres, radii, tol, sx, sy, gx, gy):  # noqa: ANN001, ANN202
+        # Roadmap.plan in one call: (1, _) when the straight segment is clear, (0, _) when the
+        # roadmap does not connect start and goal, else (2, the path's node indices). The
+        # search is Dijkstra from node V (the start: edges to the nodes it sees, weighted
+        # |n_v - s| = sqrt(dx dx + dy dy), np.linalg.norm's sum) to node V + 1 (the goal) with
+        # scipy's relaxation (dist_v = dist_u + w_uv, updated when strictly shorter), by
+        # scanning (V < ~100)
+        no_path = np.zeros(0, dtype=np.int64)
+        if _seg_clear(sx, sy, gx, gy, centres, radii, tol):
+            return 1, no_path
+        V = nodes.shape[0]
+        if V == 0:
+            return 0, no_path
+        ws = np.full(V, -1.0)  # -1: no edge
+        wg = np.full(V, -1.0)
+        any_s, any_g = False, False
+        for v in range(V):
+            nx_, ny_ = nodes[v, 0], nodes[v, 1]
+            if _seg_clear(sx, sy, nx_, ny_, centres, radii, tol):
+                dx, dy = nx_ - sx, ny_ - sy
+                ws[v] = math.sqrt(dx * dx + dy * dy)
+                any_s = True
+            if _seg_clear(nx_, ny_, gx, gy, centres, radii, tol):
+                dx, dy = nx_ - gx, ny_ - gy
+                wg[v] = math.sqrt(dx * dx + dy * dy)
+                any_g = True
+        if not (any_s and any_g):
+            return 0, no_path
         dist = np.full(V + 2, np.inf)
         pred = np.full(V + 2, -1)
         done = np.zeros(V + 2, dtype=np.bool_)
-        to_goal = np.full(V, -1.0)
-        for j in range(g_idx.shape[0]):
-            to_goal[g_idx[j]] = wg[j]
         dist[V] = 0.0
         while True:
             u, best = -1, np.inf
@@ -180,23 +202,36 @@ def _compile() -> SimpleNamespace:  # pragma: no cover - exercised only with num
                 break
             done[u] = True
             if u == V:
-                for j in range(s_idx.shape[0]):
-                    t, nxt = s_idx[j], best + ws[j]
-                    if not done[t] and dist[t] > nxt:
-                        dist[t], pred[t] = nxt, u
+                for t in range(V):
+                    if ws[t] >= 0.0:
+                        nxt = best + ws[t]
+                        if not done[t] and dist[t] > nxt:
+                            dist[t], pred[t] = nxt, u
                 continue
             for j in range(indptr[u], indptr[u + 1]):
                 t, nxt = indices[j], best + data[j]
                 if not done[t] and dist[t] > nxt:
                     dist[t], pred[t] = nxt, u
-            if to_goal[u] >= 0.0:
-                nxt = best + to_goal[u]
+            if wg[u] >= 0.0:
+                nxt = best + wg[u]
                 if dist[V + 1] > nxt:
                     dist[V + 1], pred[V + 1] = nxt, u
-        return dist[V + 1], pred
+        if not dist[V + 1] < np.inf:
+            return 0, no_path
+        n_hops = 0
+        k = pred[V + 1]
+        while k != V:
+            n_hops += 1
+            k = pred[k]
+        chain = np.empty(n_hops, dtype=np.int64)
+        k = pred[V + 1]
+        for j in range(n_hops - 1, -1, -1):
+            chain[j] = k
+            k = pred[k]
+        return 2, chain
 
     return SimpleNamespace(saturated_lqr=saturated_lqr, corner_check=corner_check,
-                           segments_clear=segments_clear, shortest_path=shortest_path,
+                           segments_clear=segments_clear, plan_path=plan_path,
                            compiled=True)
 
 
