@@ -13,7 +13,13 @@ import pytest
 
 from cbf_marl import arena_rl_v0
 from cbf_marl.params import ArenaParams
-from cbf_marl.rl.env import DEFAULT_SHIELD, TASK_REWARDS, SharedPolicyEnv, task_rewards
+from cbf_marl.rl.env import (
+    DEFAULT_BARRIER_MARGIN,
+    DEFAULT_SHIELD,
+    TASK_REWARDS,
+    SharedPolicyEnv,
+    task_rewards,
+)
 from cbf_marl.rl.features import RLSpec, count_clipped, rl_features, rl_state
 from cbf_marl.rl.rewards import ARENA_RL_REWARDS
 from cbf_marl.scenarios import Scenario
@@ -120,6 +126,67 @@ def test_one_default_shield_and_the_documented_default_rewards():
         assert re.search(rf"`{key}`\s*\|\s*`?{w:g}`?\s*\|", doc), key
 
 
+def test_the_shields_barrier_margin_default_and_overrides():
+    m = DEFAULT_BARRIER_MARGIN
+    assert m > 0
+    env = arena_rl_v0.parallel_env(shield="pcca")
+    assert env.params.barrier_margin == m
+    assert env.shield.filter.params.r_sq == pytest.approx(16.0 + m)  # r^2 = (2 r0)^2 + m
+    assert arena_rl_v0.vector_env(2, shield="pcca").params.barrier_margin == m
+    assert arena_rl_v0.parallel_env(n_agents=8).params.barrier_margin == m  # scaled arena too
+    assert arena_rl_v0.parallel_env(barrier_margin=0.0).params.barrier_margin == 0.0
+    given = ArenaParams(barrier_margin=0.5)
+    assert arena_rl_v0.parallel_env(params=given).params.barrier_margin == 0.5  # params' own
+    assert arena_rl_v0.parallel_env(params=given, barrier_margin=0.1).params.barrier_margin == 0.1
+    sc = Scenario(np.array([[-5.0, 0.0], [5.0, 0.0], [0.0, 6.0]]),
+                  np.array([[5.0, 0.0], [-5.0, 0.0], [0.0, -6.0]]), np.zeros((3, 2)))
+    assert arena_rl_v0.parallel_env(scenario=sc).params.n_agents == 3  # the scenario's N
+    for bad in (-0.1, "0.2", True, float("nan")):
+        with pytest.raises(ValueError, match="barrier_margin"):
+            arena_rl_v0.parallel_env(barrier_margin=bad)
+
+
+def test_the_margin_changes_nothing_unshielded():
+    """m only enters the shield's barrier: the unshielded env (SB3's training env) steps bit for
+    bit the same with and without it (observations, rewards, costs, h_min)."""
+    runs = []
+    for m in (0.0, 1.0):
+        env = arena_rl_v0.parallel_env(barrier_margin=m, max_cycles=40)
+        obs, _ = env.reset(seed=3)
+        rng = np.random.default_rng(0)
+        trace = [np.stack([obs[a] for a in env.possible_agents])]
+        while env.agents:
+            act = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents}
+            obs, rew, _, _, infos = env.step(act)
+            trace.append(np.stack([obs[a] for a in env.possible_agents]))
+            trace.append(np.array([[rew[a], infos[a]["cost"], infos[a]["h_min"]]
+                                   for a in env.possible_agents]))
+        runs.append(trace)
+    assert len(runs[0]) == len(runs[1])
+    for x, y in zip(*runs, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_the_margin_keeps_a_head_on_push_off_contact_and_h_is_the_true_radius():
+    """Two agents pushing at each other with saturated nominals behind PCCA: the margin keeps
+    the true h_min (against 2 r0, not the inflated r) higher than without it."""
+    sc = Scenario(np.array([[-3.0, 0.0], [3.0, 0.0]]), np.array([[6.0, 0.0], [-6.0, 0.0]]),
+                  np.zeros((2, 2)))
+    h = {}
+    for m in (0.0, DEFAULT_BARRIER_MARGIN):
+        env = arena_rl_v0.parallel_env(shield="pcca", scenario=sc, barrier_margin=m,
+                                       max_cycles=80)
+        env.reset(seed=0)
+        push = {"agent_0": np.array([1.0, 0.0]), "agent_1": np.array([-1.0, 0.0])}
+        while env.agents:
+            _, _, _, _, infos = env.step(push)
+        h[m] = min(infos[a]["h_min"] for a in env.possible_agents)
+        d = np.linalg.norm(env.arena.p[0] - env.arena.p[1])
+        assert env.arena.h_min <= d**2 - 16.0 + 1e-9  # measured against (2 r0)^2
+    assert h[DEFAULT_BARRIER_MARGIN] > h[0.0] + 0.5 * DEFAULT_BARRIER_MARGIN
+    assert h[DEFAULT_BARRIER_MARGIN] > 0.0
+
+
 def test_training_keeps_its_own_reward_weights():
     pytest.importorskip("stable_baselines3")
     from cbf_marl.rl.training import DEFAULT_REWARDS, TrainConfig, make_env
@@ -128,6 +195,7 @@ def test_training_keeps_its_own_reward_weights():
     assert set(DEFAULT_REWARDS) | {"reward_cost"} == set(ARENA_RL_REWARDS)
     got = make_env(TrainConfig(n_agents=2)).reward_weights
     assert got == {**DEFAULT_REWARDS, "reward_cost": 0.0}
+    assert make_env(TrainConfig(n_agents=2)).params.barrier_margin == 0.0  # the paper's barrier
 
 
 def test_the_action_box_is_plus_minus_10_everywhere_in_the_docs():

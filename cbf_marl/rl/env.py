@@ -73,6 +73,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
@@ -99,6 +100,7 @@ from cbf_marl.scenes import SCENES, named_scenario
 from cbf_marl.shield import SafetyShield
 
 __all__ = [
+    "DEFAULT_BARRIER_MARGIN",
     "DEFAULT_MAX_CYCLES",
     "DEFAULT_SHIELD",
     "INTERVENTION_SCALE",
@@ -109,6 +111,12 @@ __all__ = [
 
 #: the training horizon: 400 steps = 20 s, ample for LQR-like agents to converge (~15 s)
 DEFAULT_MAX_CYCLES = 400
+
+#: m (m^2) of the shields' barrier r^2 = (2 r0)^2 + m (eq. h_ij) when ``params`` is not given: the
+#: paper's Table II method (m = the measured |h_min| without a margin) applied to SB3 PPO's default
+#: policy behind PCCA, whose h_min was -0.07 to -0.19 over its 500k-1M checkpoints (docs/env.md,
+#: "Shield margin"); h_min is always measured against the true 2 r0
+DEFAULT_BARRIER_MARGIN = 0.2
 
 #: normalisation of the intervention term (m/s^2): the plain policy's default action scale, fixed so
 #: that a residual with a small scale is not punished more for the shield clipping its LQR part
@@ -198,6 +206,10 @@ class SharedPolicyEnv(ParallelEnv):
             params, seed=s_k)`` with s_k from the env's own generator (seeded by
             ``reset(seed)``, which also sets k = seed, as for the shields: arena k of a vector
             env starts at scene k), a mix of layouts; the obstacles are the scene's.
+        barrier_margin: m >= 0 of the shield's barrier r^2 = (2 r0)^2 + m (eq. h_ij; the
+            arena measures contact, cost and h_min against the true 2 r0). None (default):
+            ``params.barrier_margin`` when ``params`` is given, else
+            :data:`DEFAULT_BARRIER_MARGIN`.
         policy_options: options of the shield's policy (e.g. ``{"lowpass_tau": 0.1}``).
         reward_success: weight of the team success term (module docstring).
         reward_intervention: weight of the shield-intervention term (module docstring).
@@ -248,6 +260,7 @@ class SharedPolicyEnv(ParallelEnv):
         arena_radius: float | None = None,
         max_accel: float | None = None,
         scenes: str | Sequence[str] | None = None,
+        barrier_margin: float | None = None,
         **reward_weights: float,
     ) -> None:
         self.spec = spec or RLSpec()
@@ -259,6 +272,16 @@ class SharedPolicyEnv(ParallelEnv):
             raise ValueError(
                 f"terminate_on_arrival must be True or False, got {terminate_on_arrival!r}"
             )
+        if params is None and n_agents is None and isinstance(scenario, Scenario):
+            n_agents = scenario.n_agents  # as ArenaEnv without params
+        if barrier_margin is None:
+            barrier_margin = DEFAULT_BARRIER_MARGIN if params is None else params.barrier_margin
+        elif isinstance(barrier_margin, bool) or not isinstance(barrier_margin, (int, float)):
+            raise ValueError(
+                f"barrier_margin must be a number >= 0 or None, got {barrier_margin!r}"
+            )
+        # r^2 = (2 r0)^2 + m (eq. h_ij); ArenaParams rejects m < 0 and non-finite m by name
+        params = dataclasses.replace(params or ArenaParams(), barrier_margin=float(barrier_margin))
         arena_weights = {k: ARENA_RL_REWARDS[k] for k in ARENA_REWARD_KEYS}
         arena_weights.update(reward_weights)  # unknown names: ArenaEnv's TypeError
         self.arena = ArenaEnv(

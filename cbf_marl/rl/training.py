@@ -359,6 +359,8 @@ def env_kwargs(config: TrainConfig, params: ArenaParams | None = None) -> dict[s
         "shield": config.shield,
         "spec": spec,
         "params": params,
+        # the paper's barrier (or params'), not arena_rl_v0's DEFAULT_BARRIER_MARGIN
+        "barrier_margin": 0.0 if params is None else params.barrier_margin,
         "n_agents": config.n_agents,
         "max_cycles": config.max_cycles,
         "reward_cost": -config.cost_penalty,
