@@ -376,17 +376,22 @@ class PathNominal(LQR):
 
     def _check(self, p: FloatArray) -> None:
         """Corners passed: next corner; pushed back or blocked: replan (module docstring)."""
-        if self._turning:
-            passed, off = self._kern.corner_check(p, self._tangent, self._c, self._target,
-                                                  self._leg2)
-        elif self._k % (10 * self.check_every):
+        full = self._k % (10 * self.check_every) == 0
+        if self._turning:  # one compiled call: the flags and how many agents have one
+            passed, off, n_hit = self._kern.corner_check(p, self._tangent, self._c,
+                                                         self._target, self._leg2)
+        elif not full:
             return
         else:
             passed = off = np.zeros(len(p), dtype=bool)
-        if self._k % (10 * self.check_every) == 0:  # pushed behind an obstacle (any leg)?
+            n_hit = 0
+        if full:  # pushed behind an obstacle (any leg)?
             assert self.roadmap is not None
-            off = off | ~self.roadmap.clear(p, self._target)
-        if not (passed.any() or off.any()):
+            blocked = self.roadmap.clear(p, self._target)
+            if not blocked.all():
+                off = off | ~blocked
+                n_hit += 1
+        if not n_hit:
             return
         for i in np.flatnonzero(off):
             self.n_replans += 1

@@ -41,13 +41,13 @@ def saturated_lqr_numpy(
 
 def corner_check_numpy(
     p: FloatArray, tangent: FloatArray, c: FloatArray, target: FloatArray, leg2: FloatArray
-) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """(passed, off): p_i . t_i > c_i (past the corner) and |p_i - T_i|^2 > leg2_i (pushed
-    back), the path nominal's corner check."""
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_], int]:
+    """(passed, off, n_hit): p_i . t_i > c_i (past the corner), |p_i - T_i|^2 > leg2_i (pushed
+    back) and how many agents are either, the path nominal's corner check."""
     passed = np.add.reduce(p * tangent, axis=1) > c
     d = p - target
     off = np.add.reduce(d * d, axis=1) > leg2
-    return passed, off
+    return passed, off, int(np.count_nonzero(passed | off))
 
 
 def segments_clear_numpy(
@@ -103,18 +103,18 @@ def _compile() -> SimpleNamespace:  # pragma: no cover - exercised only with num
         return u
 
     @jit
-    def _corner_check(p, tangent, c, target, leg2, passed, off):  # noqa: ANN001, ANN202
-        for i in range(p.shape[0]):
+    def corner_check(p, tangent, c, target, leg2):  # noqa: ANN001, ANN202
+        n = p.shape[0]
+        passed, off = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+        n_hit = 0
+        for i in range(n):
             passed[i] = p[i, 0] * tangent[i, 0] + p[i, 1] * tangent[i, 1] > c[i]
             dx = p[i, 0] - target[i, 0]
             dy = p[i, 1] - target[i, 1]
             off[i] = dx * dx + dy * dy > leg2[i]
-
-    def corner_check(p, tangent, c, target, leg2):  # noqa: ANN001, ANN202
-        n = len(p)
-        passed, off = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
-        _corner_check(p, tangent, c, target, leg2, passed, off)
-        return passed, off
+            if passed[i] or off[i]:
+                n_hit += 1
+        return passed, off, n_hit
 
     @jit
     def _seg_clear(ax, ay, bx, by, centres, radii, tol):  # noqa: ANN001, ANN202
