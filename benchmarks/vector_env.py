@@ -21,10 +21,17 @@ autoresets included where an episode ends):
 
 ``--batch-solver loop,pdas`` runs every shielded row once per QP path of the batched shield
 (``vector_env(..., batch_solver=...)``: ``loop`` the single env's floats, ``pdas`` all QPs of a
-step at once, :mod:`cbf_marl.qp_batch`). ``--workers 2`` runs the arena rows again in two
-processes at once (each its own B arenas, started together at a barrier) and reports their
-summed agent-steps/s and the ratio to one process of the same run. The measured table is in
-docs/env.md ("Vectorised env").
+step at once, :mod:`cbf_marl.qp_batch`). ``--workers 2`` then prints two more tables:
+
+* the arena rows in one process and, right after, in two processes at once (each its own B
+  arenas, started together at a barrier): summed agent-steps/s and their ratio, in wall time
+  and in each process's own CPU time (what the processes would give with a free core each:
+  on a machine shared with other jobs the wall ratio measures the load, not the code);
+* one vector env of B arenas split over the workers (B / 2 each, stepped in lock step from the
+  parent: actions out, obs, rewards, ends and infos back through a pipe per step, as
+  Gymnasium's ``AsyncVectorEnv`` does) against the same B in one process, wall time.
+
+The measured tables are in docs/env.md ("Vectorised env", Speed).
 """
 
 from __future__ import annotations
@@ -135,31 +142,90 @@ def _time(run: Callable[[int], None], warmup: int, steps: int) -> float:
     return clock() - t0
 
 
-def _worker(args: tuple) -> float:  # noqa: ANN001
+def _worker(args: tuple) -> tuple[float, float]:  # noqa: ANN001
     kind, shield, B, n, warmup, steps, seed, barrier, bs = args
     with threadpool_limits(1):
         run = _arena_runner(kind, shield, B, n, warmup + steps, seed, bs)
         for k in range(warmup):
             run(k)
         barrier.wait()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for k in range(warmup, warmup + steps):
             run(k)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, time.process_time() - c0
 
 
-def _parallel(kind: str, shield: str | None, a: argparse.Namespace, bs: str = "loop") -> float:
-    """Summed agent-steps/s of ``a.workers`` processes stepping their own B arenas at once."""
+def _parallel(
+    kind: str, shield: str | None, a: argparse.Namespace, bs: str, workers: int
+) -> tuple[float, float]:
+    """Summed agent-steps/s of ``workers`` processes stepping their own B arenas at once:
+    (in wall time, in each process's own CPU time)."""
     ctx = mp.get_context("spawn")
     with ctx.Manager() as mgr:
-        barrier = mgr.Barrier(a.workers)
+        barrier = mgr.Barrier(workers)
         jobs = [
             (kind, shield, a.num_envs, a.n_agents, a.warmup, a.steps, a.seed + w, barrier, bs)
-            for w in range(a.workers)
+            for w in range(workers)
         ]
-        with ctx.Pool(a.workers) as pool:
+        with ctx.Pool(workers) as pool:
             secs = pool.map(_worker, jobs)
-    return sum(a.steps * a.num_envs * a.n_agents / s for s in secs)
+    work = a.steps * a.num_envs * a.n_agents
+    return sum(work / w for w, _ in secs), sum(work / c for _, c in secs)
+
+
+def _split_worker(conn, kind: str, shield: str | None, B: int, n: int, seed: int, bs: str):  # noqa: ANN001, ANN201
+    """One worker of :func:`_split`: its B arenas, stepped on every actions message."""
+    with threadpool_limits(1):
+        if kind == "arena":
+            ve = arena_v0.vector_env(B, shield=shield, n_agents=n, batch_solver=bs)
+        else:
+            ve = arena_rl_v0.vector_env(B, shield=shield or "none", n_agents=n, batch_solver=bs)
+        ve.reset(seed=seed)
+        conn.send(None)
+        while (acts := conn.recv()) is not None:
+            conn.send(ve.step(acts))
+    conn.close()
+
+
+def _split(kind: str, shield: str | None, a: argparse.Namespace, bs: str) -> tuple[float, float]:
+    """(agent-steps/s of one process stepping B arenas, of B split over ``a.workers`` worker
+    processes driven in lock step from this one), wall time, the same actions."""
+    B, n, T, W, nw = a.num_envs, a.n_agents, a.steps, a.warmup, a.workers
+    if B % nw:
+        raise ValueError(f"--num-envs {B} must be a multiple of --workers {nw}")
+    with threadpool_limits(1):
+        run = _arena_runner(kind, shield, B, n, W + T, a.seed, bs)
+        secs_one = _time(run, W, T)
+    ctx = mp.get_context("spawn")
+    Bw = B // nw
+    pipes, procs = [], []
+    for w in range(nw):
+        here, there = ctx.Pipe()
+        proc = ctx.Process(
+            target=_split_worker, args=(there, kind, shield, Bw, n, a.seed + w * Bw, bs)
+        )
+        proc.start()
+        pipes.append(here)
+        procs.append(proc)
+    for c in pipes:
+        c.recv()
+    rng = np.random.default_rng(a.seed)
+    lo, hi = (-1.0, 1.0) if kind == "rl" else (-10.0, 10.0)
+    acts = rng.uniform(lo, hi, (W + T, B, n, 2)).astype(np.float32)
+
+    def step(k: int) -> None:
+        for w, c in enumerate(pipes):
+            c.send(acts[k, w * Bw : (w + 1) * Bw])
+        for c in pipes:
+            c.recv()
+
+    secs_split = _time(step, W, T)
+    for c in pipes:
+        c.send(None)
+    for proc in procs:
+        proc.join()
+    work = T * B * n
+    return work / secs_one, work / secs_split
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -263,17 +329,41 @@ def main(argv: list[str] | None = None) -> None:
         ratio = "" if rate is None or not vmas_rate else f"{rate / vmas_rate:.2f}x"
         print(f"| {label} | {batch} | {cell} | {ratio} |")
     if a.workers > 1:
-        print(f"\n{a.workers} processes at once, each B = {B} (summed agent-steps/s):\n")
-        print(f"| env | 1 process | {a.workers} processes | ratio |")
-        print("|---|---|---|---|")
+        W_ = a.workers
+        print(
+            f"\n{W_} processes at once, each its own B = {B} arenas, against 1 process run the "
+            "same way just before (summed agent-steps/s; wall time, and each process's own "
+            "CPU time, which a busy machine does not divide among the processes):\n"
+        )
+        print(f"| env | 1 process | {W_} processes | ratio | CPU-time ratio |")
+        print("|---|---|---|---|---|")
         for label0, (kind, shield) in ARENA_ROWS.items():
+            key = "rl" if kind == "rl" else (shield or "plain")
+            if want is not None and key not in want:
+                continue
             for bs in solvers if shield else solvers[:1]:
                 label = label0 if not shield or len(solvers) == 1 else f"{label0} ({bs})"
-                one = next((r for lbl, _, r, _ in results if lbl == label), None)
-                if one is None:
-                    continue
-                many = _parallel(kind, shield, a, bs)
-                print(f"| {label} | {one:,.0f} | {many:,.0f} | {many / one:.2f}x |")
+                one, one_cpu = _parallel(kind, shield, a, bs, 1)
+                many, many_cpu = _parallel(kind, shield, a, bs, W_)
+                print(
+                    f"| {label} | {one:,.0f} | {many:,.0f} | {many / one:.2f}x "
+                    f"| {many_cpu / one_cpu:.2f}x |"
+                )
+        print(
+            f"\nOne vector env of B = {B} split over {W_} worker processes (B / {W_} arenas "
+            "each, in lock step: the actions out, obs, rewards, ends and infos back through a "
+            "pipe per step), against the same B in one process (wall time):\n"
+        )
+        print(f"| env | 1 process | {W_} workers | ratio |")
+        print("|---|---|---|---|")
+        for label0, (kind, shield) in ARENA_ROWS.items():
+            key = "rl" if kind == "rl" else (shield or "plain")
+            if want is not None and key not in want:
+                continue
+            for bs in solvers if shield else solvers[:1]:
+                label = label0 if not shield or len(solvers) == 1 else f"{label0} ({bs})"
+                one, split = _split(kind, shield, a, bs)
+                print(f"| {label} | {one:,.0f} | {split:,.0f} | {split / one:.2f}x |")
 
 
 if __name__ == "__main__":
