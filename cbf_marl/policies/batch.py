@@ -32,7 +32,7 @@ import numpy as np
 
 from cbf_marl.barriers import NO_OBSTACLES
 from cbf_marl.policies.base import NOMINAL, QP, SafetyFilter
-from cbf_marl.policies.batch_base import BatchFilter, BatchStep, FloatArray, IntArray
+from cbf_marl.policies.batch_base import BatchFilter, BatchStep, FloatArray, IntArray, row_min
 from cbf_marl.policies.batch_joint import BatchCCS2, BatchCentralized, BatchPCCA
 from cbf_marl.policies.ccs2 import CCS2
 from cbf_marl.policies.centralized import Centralized
@@ -72,7 +72,7 @@ class BatchHostOnly(BatchFilter):
     def screen(self, A: FloatArray, lb: FloatArray, u_nom: FloatArray) -> tuple[IntArray, ...]:
         """The hosts (t, i) whose nominal fails a row: HostOnlyAgent.act's test
         (A2 @ u_0i - lb).min() >= 0, then the filter's screen (certain_nominal)."""
-        exact = (np.matmul(A, u_nom[..., None])[..., 0] - lb).min(axis=2) >= 0.0
+        exact = row_min(np.matmul(A, u_nom[..., None])[..., 0] - lb) >= 0.0
         t, i = np.nonzero(~exact)
         if t.size:  # the filter's screen (certain_nominal) would not ask these either
             asked = ~_rows_hold(A[t, i], lb[t, i], u_nom[t, i][:, None, :])

@@ -7,7 +7,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbf_marl.policies.base import BRAKE, QP
-from cbf_marl.policies.batch_base import BatchFilter, BatchStep, FloatArray, IntArray
+from cbf_marl.policies.batch_base import BatchFilter, BatchStep, FloatArray, IntArray, row_min
 from cbf_marl.policies.ccs2 import CCS2
 from cbf_marl.policies.centralized import Centralized
 from cbf_marl.policies.joint import JointLayout, JointQP
@@ -86,7 +86,7 @@ class BatchCentralized(BatchFilter):
         infeasible = np.zeros((B, n), bool)
         slack = np.zeros((B, n))
         viol = np.zeros((B, n))
-        t = np.flatnonzero(~(r0.min(axis=1) >= 0.0))
+        t = np.flatnonzero(~(row_min(r0) >= 0.0))
         if t.size:
             found, Z = self.J.solve(self, t, zr[t, 0], r0[t])
             tf = t[found]
@@ -123,7 +123,7 @@ class _BatchJointHosts(BatchFilter):
         zr2 = zr.reshape(B, n, 2 * n)
         c2 = c.reshape(B, n, 2 * n)
         r0 = self.J.screen(zr2, c2, None if cw is None else cw.reshape(B, n, 2 * n))
-        t, i = np.nonzero(~(r0.min(axis=2) >= 0.0))
+        t, i = np.nonzero(~(row_min(r0) >= 0.0))
         found, Z = self.J.solve(self, t, zr2[t, i], r0[t, i])
         return t, i, found, Z
 
