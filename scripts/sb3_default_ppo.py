@@ -149,8 +149,8 @@ def page(record: dict[str, Any]) -> str:
         tf, tl = tuning[0]["eval_seeds"]
         lines += [
             f"Tuning of m (`--tune-margins`): the same policy on the tuning seeds {tf}-{tl}, "
-            "disjoint from the evaluation seeds above; the env's default "
-            "(`cbf_marl.rl.env.DEFAULT_BARRIER_MARGIN`) was chosen from these rows only.",
+            "disjoint from the evaluation seeds above (the rows above use the env's default m, "
+            "`cbf_marl.rl.env.DEFAULT_BARRIER_MARGIN`, unless `--env-kw` sets it).",
             "",
             *_rows(tuning),
             "",
