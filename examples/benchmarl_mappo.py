@@ -1,35 +1,35 @@
 """BenchMARL MAPPO (or IPPO) on the RL-ready arena, with or without the PCCA shield.
 
-BenchMARL's defaults (experiment, algorithm, MLP) but the budget and 30 arenas. Prints, per
-collected batch, the episodes that ended in it: success (fraction of agents at their goal at the
-end), episode cost (summed over agents), return (per agent); ``--log`` appends JSON lines.
+BenchMARL's defaults (experiment, algorithm, MLP) but the budget, 30 arenas per batch, one torch
+thread, no loggers, ``Evaluation`` (deterministic, 30 fixed unseen seeds, every batch) for its own
+and advantages normalised per minibatch (``--normalize-advantage``; BenchMARL fixes False: see
+docs/results/baselines.md). Prints and (``--log``) appends a ``Curve`` point per batch.
 Usage: ``python examples/benchmarl_mappo.py [--algorithm mappo] [--shield pcca] [--frames 60000]``.
 """
 
 import argparse
-import json
 import tempfile
 
+import torch
 from benchmarl.algorithms import IppoConfig, MappoConfig
 from benchmarl.experiment import Experiment, ExperimentConfig
 from benchmarl.experiment.callback import Callback
 from benchmarl.models.mlp import MlpConfig
 
 from cbf_marl.integrations.benchmarl_task import ArenaTask
-from cbf_marl.integrations.torchrl_env import episode_metrics
+from cbf_marl.integrations.torchrl_env import Curve, Evaluation
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--algorithm", choices=["mappo", "ippo"], default="mappo")
 ap.add_argument("--shield", default="pcca", help="a CBF filter, or none")
-ap.add_argument("--frames", type=int, default=60_000, help="total frames (env steps x arenas)")
-ap.add_argument("--frames-per-batch", type=int, default=6000)
-ap.add_argument("--n-envs", type=int, default=30, help="arenas stepped together")
-ap.add_argument("--minibatch", type=int, default=400)
-ap.add_argument("--minibatch-iters", type=int, default=45, help="BenchMARL's default: 45")
-ap.add_argument("--max-cycles", type=int, default=200)
-ap.add_argument("--seed", type=int, default=0)
-ap.add_argument("--log", default=None, help="append one JSON line per batch to this file")
+ap.add_argument("--log", default=None, help="append one JSON line per batch (Curve) to this file")
+for flag, default in [("frames", 60_000), ("frames-per-batch", 6000), ("n-envs", 30),
+                      ("seed", 0), ("minibatch", 400), ("minibatch-iters", 45),
+                      ("max-cycles", 200), ("normalize-advantage", 1),
+                      ("eval-episodes", 30), ("eval-seed", 1000)]:  # fmt: skip
+    ap.add_argument(f"--{flag}", type=int, default=default)
 args = ap.parse_args()
+torch.set_num_threads(1)  # more threads than free cores stalls every small matmul
 shield = None if args.shield == "none" else args.shield
 task = ArenaTask.ARENA_RL.get_task({"max_steps": args.max_cycles, "shield": shield})
 cfg = ExperimentConfig.get_from_yaml()  # BenchMARL's defaults, then the budget
@@ -41,20 +41,19 @@ cfg.evaluation, cfg.loggers, cfg.create_json, cfg.checkpoint_at_end = False, [],
 cfg.save_folder = tempfile.mkdtemp()
 
 
-class Curve(Callback):
-    frames = 0
-
+class CurveCallback(Callback):
     def on_batch_collected(self, batch):
-        Curve.frames += batch.numel()
-        m = {"frames": Curve.frames, **episode_metrics(batch), "algorithm": args.algorithm,
-             "shield": args.shield, "seed": args.seed}  # fmt: skip
-        print(f"frames {m['frames']}: {m['episodes']:.0f} episodes, success {m['success']:.2f}, "
-              f"episode cost {m['cost']:.2f}, return {m['return']:.1f}", flush=True)  # fmt: skip
-        if args.log:
-            with open(args.log, "a") as f:
-                f.write(json.dumps(m) + "\n")
+        curve.collected(batch)
+
+    def on_train_end(self, training_td, group):
+        curve.trained(self.experiment.policy)
 
 
 algo = (MappoConfig if args.algorithm == "mappo" else IppoConfig).get_from_yaml()
-Experiment(task, algo, MlpConfig.get_from_yaml(), seed=args.seed, config=cfg,
-           critic_model_config=MlpConfig.get_from_yaml(), callbacks=[Curve()]).run()  # fmt: skip
+experiment = Experiment(task, algo, MlpConfig.get_from_yaml(), seed=args.seed, config=cfg,
+           critic_model_config=MlpConfig.get_from_yaml(), callbacks=[CurveCallback()])  # fmt: skip
+for loss in experiment.losses.values():  # BenchMARL builds ClipPPOLoss(normalize_advantage=False)
+    loss.normalize_advantage = bool(args.normalize_advantage)
+evaluation = Evaluation(args.eval_episodes, shield, args.eval_seed, args.max_cycles)
+curve = Curve(evaluation, args.log, algorithm=args.algorithm, shield=args.shield, seed=args.seed)
+experiment.run()

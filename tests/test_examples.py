@@ -12,12 +12,18 @@ import pytest
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TINY = {  # script: (the library it needs, tiny-budget arguments)
     "sb3_supersuit_ppo.py": ("stable_baselines3", ["--timesteps", "400", "--max-cycles", "40"]),
-    "torchrl_ppo.py": ("torchrl", ["--batches", "2", "--max-cycles", "40", "--num-envs", "2",
-                                   "--epochs", "2"]),
+    "torchrl_ppo.py": (
+        "torchrl",
+        "--batches 2 --max-cycles 40 --num-envs 2 "
+        "--frames-per-batch 80 --epochs 2 --eval-episodes 2".split(),
+    ),
     "tianshou_ppo.py": ("tianshou", ["--epochs", "2", "--max-cycles", "40"]),
-    "benchmarl_mappo.py": ("benchmarl", ["--frames", "120", "--frames-per-batch", "60",
-                                         "--n-envs", "3", "--minibatch", "60",
-                                         "--minibatch-iters", "1", "--max-cycles", "20"]),
+    "benchmarl_mappo.py": (
+        "benchmarl",
+        "--frames 120 --frames-per-batch 60 --n-envs 3 "
+        "--minibatch 60 --minibatch-iters 1 --max-cycles 20 "
+        "--eval-episodes 2".split(),
+    ),
     # ray start-up alone takes ~40 s on 2 cores; tests/test_integrations.py covers RLlib in CI
     "rllib_ppo.py": ("ray.rllib", ["--iterations", "1", "--max-cycles", "40"]),
 }

@@ -18,7 +18,10 @@ pytest.importorskip("torchrl")
 from cbf_marl.integrations.torchrl_env import (  # noqa: E402
     GROUP,
     ArenaTorchRLEnv,
+    Curve,
+    Evaluation,
     episode_metrics,
+    first_episode_metrics,
 )
 
 B, N, T = 3, 3, 12
@@ -97,6 +100,92 @@ def test_episodes_end_reset_and_report_their_metrics():
     expected = td["next", GROUP, "reward"][:, :T].sum(1)
     torch.testing.assert_close(ret, expected)
     assert np.isfinite(m["return"])
+
+
+def test_first_episode_metrics_count_each_arenas_first_episode_once():
+    """Over a rollout of two episodes and a bit, the first episode's numbers only: the same as
+    episode_metrics of the first T steps, the return summed up to each arena's first end."""
+    from torchrl.envs import RewardSum, TransformedEnv
+
+    env = TransformedEnv(make("pcca", seed=3), RewardSum(reset_keys=["_reset"]))
+    td = env.rollout(2 * T + 3, break_when_any_done=False)
+    m, ref = first_episode_metrics(td), episode_metrics(td[:, :T])
+    assert m["episodes"] == ref["episodes"] == B
+    for key in ("success", "cost", "h_min", "return"):
+        assert m[key] == pytest.approx(ref[key], rel=1e-6, abs=1e-6), key
+    # an arena whose first episode has not ended yet is left out; none ended: NaN
+    short = first_episode_metrics(td[:, : T - 1])
+    assert short["episodes"] == 0 and np.isnan(short["success"]) and np.isnan(short["return"])
+    with pytest.raises(ValueError, match="batch dims"):
+        first_episode_metrics(td[:, 0])
+
+
+def _zero_policy(td):
+    td[GROUP, "action"] = torch.zeros(*td.batch_size, N, 2)
+    return td
+
+
+def _push_policy(td):  # full throttle to the upper right: walls and contacts, a nonzero cost
+    td[GROUP, "action"] = torch.ones(*td.batch_size, N, 2)
+    return td
+
+
+def test_evaluation_replays_the_same_arenas_deterministically():
+    """Evaluation runs the parallel_env arenas of seeds seed, ..., seed + B - 1 (the same
+    success, cost, h_min and return as parallel_env), the same numbers on every call, and a
+    stochastic actor plays its mode (two calls agree; sampled actions would not)."""
+    from tensordict.nn import NormalParamExtractor, TensorDictModule
+    from torchrl.modules import ProbabilisticActor, TanhNormal
+
+    ev = Evaluation(B, None, seed=5, max_cycles=T, n_agents=N)
+    m = ev(_push_policy)
+    assert m["episodes"] == B and m == ev(_push_policy) and m["cost"] > 0
+    want: dict[str, list[float]] = {"success": [], "cost": [], "h_min": [], "return": []}
+    for b in range(B):
+        ref = arena_rl_v0.parallel_env(n_agents=N, max_cycles=T)
+        ref.reset(seed=5 + b)
+        names, ret = ref.possible_agents, 0.0
+        for _ in range(T):
+            _, r, _, _, infos = ref.step({a: np.ones(2, np.float32) for a in names})
+            ret += float(np.mean([r[a] for a in names]))
+        want["success"].append(float(np.mean([infos[a]["converged"] for a in names])))
+        want["cost"].append(sum(infos[a]["episode_cost"] for a in names))
+        want["h_min"].append(min(infos[a]["h_min"] for a in names))
+        want["return"].append(ret)
+    for key, vals in want.items():
+        assert m[key] == pytest.approx(float(np.mean(vals)), rel=1e-5, abs=1e-5), key
+    assert Evaluation(B, None, seed=6, max_cycles=T, n_agents=N)(_push_policy) != m
+
+    torch.manual_seed(0)
+    obs_dim = ev.env.full_observation_spec[GROUP, "observation"].shape[-1]
+    mlp = torch.nn.Sequential(torch.nn.Linear(obs_dim, 4), NormalParamExtractor())
+    net = TensorDictModule(mlp, [(GROUP, "observation")], [(GROUP, "loc"), (GROUP, "scale")])
+    actor = ProbabilisticActor(net, [(GROUP, "loc"), (GROUP, "scale")], [(GROUP, "action")],
+                               distribution_class=TanhNormal)  # fmt: skip
+    assert ev(actor) == ev(actor)
+    with pytest.raises(ValueError, match="seed"):
+        Evaluation(B, seed=-1)
+
+
+def test_curve_logs_one_point_per_batch_with_evaluations_every_k(tmp_path, capsys):
+    import json
+
+    from torchrl.envs import RewardSum, TransformedEnv
+
+    env = TransformedEnv(make(seed=1), RewardSum(reset_keys=["_reset"]))
+    log = tmp_path / "curve.jsonl"
+    ev = Evaluation(2, seed=9, max_cycles=T, n_agents=N)
+    curve = Curve(ev, str(log), eval_every=2, algorithm="x")
+    for _ in range(3):
+        curve.collected(env.rollout(T, _zero_policy, break_when_any_done=False))
+        curve.trained(_zero_policy)
+    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [r["frames"] for r in rows] == [B * T, 2 * B * T, 3 * B * T]
+    assert ["eval_success" in r for r in rows] == [False, True, False]
+    assert all(r["algorithm"] == "x" and r["episodes"] == B for r in rows)
+    assert rows[1]["eval_episodes"] == 2 and "deterministic" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="eval_every"):
+        Curve(eval_every=0)
 
 
 def test_bad_arguments_are_named():

@@ -33,6 +33,7 @@ Example::
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -45,7 +46,15 @@ from torchrl.envs import EnvBase
 
 from cbf_marl import arena_rl_v0
 
-__all__ = ["GROUP", "ArenaTorchRLEnv", "episode_metrics", "info_arrays"]
+__all__ = [
+    "GROUP",
+    "ArenaTorchRLEnv",
+    "Curve",
+    "Evaluation",
+    "episode_metrics",
+    "first_episode_metrics",
+    "info_arrays",
+]
 
 #: the group of every agent (VMAS's and BenchMARL's name)
 GROUP = "agents"
@@ -331,3 +340,131 @@ def episode_metrics(td: TensorDictBase) -> dict[str, float]:
     if ret is not None:
         out["return"] = float(ret[done].mean()) if n else float("nan")
     return out
+
+
+def first_episode_metrics(td: TensorDictBase) -> dict[str, float]:
+    """Means over every arena's *first* episode in a rollout ``td`` (B, T) that starts at a reset.
+
+    The keys of :func:`episode_metrics` (``episodes``, ``success``, ``cost``, ``h_min``,
+    ``return``), each arena's first episode counted once whatever the arena does after its
+    autoreset; ``return`` is summed from ``("next", "agents", "reward")`` up to that episode's
+    last step (per agent, mean over agents). Arenas whose first episode does not end within T
+    steps are left out (``episodes`` counts the others); NaN when none ends.
+    """
+    done = td.get(("next", "done")).squeeze(-1)  # (B, T)
+    if done.ndim != 2:
+        raise ValueError(f"td must have the rollout's batch dims (B, T), got {tuple(done.shape)}")
+    ended = done.any(-1)
+    last = done.float().argmax(-1)  # the first done step of each arena
+    n = int(ended.sum())
+    out = {"episodes": float(n)}
+    if n == 0:
+        return {**out, "success": float("nan"), "cost": float("nan"), "h_min": float("nan"),
+                "return": float("nan")}  # fmt: skip
+    rows = torch.arange(done.shape[0])[ended]
+    at = last[ended]
+    info = td.get(("next", GROUP, "info"))
+    out["success"] = float(info.get("converged")[rows, at].float().mean())
+    out["cost"] = float(info.get("episode_cost")[rows, at].float().sum(-1).mean())
+    out["h_min"] = float(info.get("h_min")[rows, at].float().min(-1).values.mean())
+    reward = td.get(("next", GROUP, "reward"))[..., 0]  # (B, T, N)
+    upto = torch.arange(done.shape[1])[None, :] <= last[:, None]  # (B, T)
+    ret = (reward * upto[..., None]).sum(1)  # (B, N)
+    out["return"] = float(ret[ended].mean())
+    return out
+
+
+class Evaluation:
+    """Deterministic evaluation episodes on fixed seeds, for learning curves.
+
+    Every call resets ``num_envs`` arenas as ``parallel_env`` reset with seeds ``seed``, ...,
+    ``seed + num_envs - 1`` (the same arenas on every call), runs ``policy`` with TorchRL's
+    ``ExplorationType.DETERMINISTIC`` (a ``TanhNormal`` actor plays its mode, as BenchMARL's
+    evaluation does) for one episode (``max_cycles`` steps) and returns
+    :func:`first_episode_metrics`. Keep ``seed`` apart from the training seeds.
+
+    Args:
+        num_envs: the number of evaluation episodes (arenas stepped together).
+        shield: as :class:`ArenaTorchRLEnv` (evaluate behind the training shield).
+        seed: the first arena's seed.
+        max_cycles: the episode length.
+        **kwargs: further arguments of ``arena_rl_v0.vector_env``.
+    """
+
+    def __init__(
+        self,
+        num_envs: int = 30,
+        shield: str | None = None,
+        seed: int = 1000,
+        max_cycles: int = 200,
+        **kwargs: Any,
+    ) -> None:
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        self.seed, self.max_cycles = seed, int(max_cycles)
+        self.env = ArenaTorchRLEnv(num_envs, shield, max_cycles=max_cycles, **kwargs)
+
+    def __call__(self, policy: Any) -> dict[str, float]:
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        self.env.set_seed(self.seed)
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            td = self.env.rollout(self.max_cycles, policy, break_when_any_done=False)
+        return first_episode_metrics(td)
+
+
+class Curve:
+    """A learning curve, one point per collected batch, for the examples and the baselines page.
+
+    Call :meth:`collected` with each collected batch and :meth:`trained` with the policy once
+    the batch's update is done. Each point holds ``frames`` (arena steps so far), the
+    :func:`episode_metrics` of the training episodes that ended in the batch (the stochastic
+    policy), every ``eval_every`` batches the ``eval_*`` keys of ``evaluation(policy)``
+    (:class:`Evaluation`: deterministic, fixed seeds), the wall times ``collect_s``, ``train_s``
+    and ``eval_s``, and ``tags``; it is printed and, with ``log``, appended to that file as one
+    JSON line.
+    """
+
+    def __init__(
+        self,
+        evaluation: Evaluation | None = None,
+        log: str | None = None,
+        eval_every: int = 1,
+        **tags: Any,
+    ) -> None:
+        if isinstance(eval_every, bool) or not isinstance(eval_every, int) or eval_every < 1:
+            raise ValueError(f"eval_every must be a positive int, got {eval_every!r}")
+        self.evaluation, self.log, self.eval_every, self.tags = evaluation, log, eval_every, tags
+        self.frames, self.batches = 0, 0
+        self.point: dict[str, Any] = {}
+        self.t0 = time.perf_counter()
+
+    def collected(self, batch: TensorDictBase) -> None:
+        now = time.perf_counter()
+        self.frames += batch.numel()
+        self.batches += 1
+        self.point = {"frames": self.frames, **episode_metrics(batch), "collect_s": now - self.t0}
+        self.t0 = now
+
+    def trained(self, policy: Any) -> dict[str, Any]:
+        import json
+
+        now = time.perf_counter()
+        m = {**self.point, "train_s": now - self.t0}
+        if self.evaluation is not None and self.batches % self.eval_every == 0:
+            m.update({f"eval_{k}": v for k, v in self.evaluation(policy).items()})
+            m["eval_s"] = time.perf_counter() - now
+        m.update(self.tags)
+        ret = m.get("return", float("nan"))
+        line = (f"frames {m['frames']}: {m['episodes']:.0f} episodes, success {m['success']:.2f}, "
+                f"episode cost {m['cost']:.2f}, return {ret:.1f}")  # fmt: skip
+        if "eval_success" in m:
+            line += (f"; deterministic on {m['eval_episodes']:.0f} evaluation arenas: success "
+                     f"{m['eval_success']:.2f}, episode cost {m['eval_cost']:.2f}, return "
+                     f"{m['eval_return']:.1f}")  # fmt: skip
+        print(f"{line} (collect {m['collect_s']:.1f} s, train {m['train_s']:.1f} s)", flush=True)
+        if self.log:
+            with open(self.log, "a") as f:
+                f.write(json.dumps(m) + "\n")
+        self.point, self.t0 = {}, time.perf_counter()
+        return m
