@@ -132,10 +132,12 @@ def _mpe2_runner(n: int, steps: int, seed: int) -> Callable[[int], None] | str:
 _CLOCK: list[Callable[[], float]] = [time.perf_counter]
 
 
-def _time(run: Callable[[int], None], warmup: int, steps: int) -> float:
+def _time(
+    run: Callable[[int], None], warmup: int, steps: int, clock: Callable[[], float] | None = None
+) -> float:
     for k in range(warmup):
         run(k)
-    clock = _CLOCK[0]
+    clock = clock or _CLOCK[0]
     t0 = clock()
     for k in range(warmup, warmup + steps):
         run(k)
@@ -195,7 +197,7 @@ def _split(kind: str, shield: str | None, a: argparse.Namespace, bs: str) -> tup
         raise ValueError(f"--num-envs {B} must be a multiple of --workers {nw}")
     with threadpool_limits(1):
         run = _arena_runner(kind, shield, B, n, W + T, a.seed, bs)
-        secs_one = _time(run, W, T)
+        secs_one = _time(run, W, T, time.perf_counter)  # wall: the parent mostly waits
     ctx = mp.get_context("spawn")
     Bw = B // nw
     pipes, procs = [], []
@@ -219,7 +221,7 @@ def _split(kind: str, shield: str | None, a: argparse.Namespace, bs: str) -> tup
         for c in pipes:
             c.recv()
 
-    secs_split = _time(step, W, T)
+    secs_split = _time(step, W, T, time.perf_counter)  # on pipes, its CPU time is not it
     for c in pipes:
         c.send(None)
     for proc in procs:
