@@ -47,10 +47,10 @@ COMMON = [
 #: method -> (its cbf-marl train flags, the filters it is evaluated under)
 METHODS: dict[str, tuple[list[str], tuple[str, ...]]] = {
     "ppo_unshielded": (["--shield", "none"], ("none", "pcca")),
-    "ppo_cost_penalty": (["--shield", "none", "--cost-penalty", "5"], ("none", "pcca")),
-    "ppo_lagrangian": (
-        ["--shield", "none", "--lagrangian", "--cost-limit", "20"], ("none", "pcca"),
-    ),
+    # the safe-RL methods without a shield: evaluated as trained (unshielded), which is their
+    # claim; the test-time shield is PPO unshielded's row (the evaluation budget is small)
+    "ppo_cost_penalty": (["--shield", "none", "--cost-penalty", "5"], ("none",)),
+    "ppo_lagrangian": (["--shield", "none", "--lagrangian", "--cost-limit", "20"], ("none",)),
     "ppo_shield_pcca": (["--shield", "pcca"], ("pcca",)),
 }
 LABELS = {
@@ -59,14 +59,48 @@ LABELS = {
     "ppo_lagrangian": "PPO-Lagrangian (C = 20)",
     "ppo_shield_pcca": "PPO, PCCA shield in the loop",
 }
-#: non-learned references: (label, nominal, filter, policy options)
-REFERENCES = (
-    ("path + turns", "path", "pcca", {"deadlock_resolution": True}),
-    ("LQR (paper, q = 0.2)", "lqr", "pcca", {}),
+
+
+class ZeroNominal:
+    """u_0 = 0 for every agent: the agents stay where they start (the zero action of a
+    plain policy; a reference for "learned something")."""
+
+    def reset(self, goals: np.ndarray) -> None:
+        pass
+
+    def __call__(self, p: np.ndarray, v: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
+        return np.zeros_like(p)
+
+
+class RandomNominal:
+    """u_0 uniform in [-a, a]^2 per agent and step, a = the plain policy's ``accel_scale``
+    (5 m/s^2, the acceleration of a unit action); the generator restarts at ``seed`` every
+    trial (same trial, same numbers)."""
+
+    def __init__(self, accel: float = 5.0, seed: int = 0) -> None:
+        self.accel, self.seed = accel, seed
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, goals: np.ndarray) -> None:
+        self.rng = np.random.default_rng(self.seed)
+
+    def __call__(self, p: np.ndarray, v: np.ndarray, a_prev: np.ndarray) -> np.ndarray:
+        return self.rng.uniform(-self.accel, self.accel, np.shape(p))
+
+
+#: non-learned references: (key, label, nominal, filter, policy options)
+REFERENCES: tuple[tuple[str, str, Any, str, dict[str, Any]], ...] = (
+    ("zero", "zero action (stay put)", "zero", "none", {}),
+    ("random", "random action (uniform, 5 m/s^2)", "random", "none", {}),
+    ("random", "random action (uniform, 5 m/s^2)", "random", "pcca", {}),
+    ("path_turns", "path + turns", "path", "pcca", {"deadlock_resolution": True}),
+    ("lqr", "LQR (paper, q = 0.2)", "lqr", "pcca", {}),
 )
+#: the page's text after this line is hand-written and kept when the page is regenerated
+END_GENERATED = "<!-- end of the generated part -->"
 METRICS = (
     "success_rate", "converge_time_mean", "agents_home", "h_min", "h_obs_min", "collisions",
-    "episode_cost_mean",
+    "episode_cost_mean", "contact_cost_mean",
 )
 
 
@@ -87,8 +121,12 @@ def train_missing(runs: Path, seeds: list[int], timesteps: int) -> None:
 def evaluate(nominal: str, filt: str, trials: list, options: dict[str, Any]) -> dict[str, Any]:
     """One (nominal, filter) cell on ``trials``: the EVAL columns (plain numbers)."""
     params = scaled_params(8)
-    nom = make_nominal(nominal, params)
-    times, home, costs = [], [], []
+    nom = (
+        ZeroNominal() if nominal == "zero"
+        else RandomNominal() if nominal == "random"
+        else make_nominal(nominal, params)
+    )
+    times, home, costs, contacts = [], [], [], []
     h_min, h_obs, collisions = np.inf, np.inf, 0
     for sc in trials:
         r = run_trial(filt, sc, params, nominal=nom, record=True, **options)
@@ -99,10 +137,10 @@ def evaluate(nominal: str, filt: str, trials: list, options: dict[str, Any]) -> 
         collisions += int(r.h_min < 0 or r.h_obs_min < 0)
         assert r.p is not None
         # the training env's cost: contacts with agents, obstacles and the wall, per agent-step
-        costs.append(
-            float(sum(safety_violations(p, params, obstacles=sc.obstacles).cost.sum()
-                      for p in r.p[1:]))
-        )
+        vs = [safety_violations(p, params, obstacles=sc.obstacles) for p in r.p[1:]]
+        costs.append(float(sum(v.cost.sum() for v in vs)))
+        # without the wall term: agent-agent and agent-obstacle contacts only
+        contacts.append(float(sum(v.cost.sum() - v.outside.sum() for v in vs)))
     n = len(trials)
     return {
         "trials": n,
@@ -113,6 +151,7 @@ def evaluate(nominal: str, filt: str, trials: list, options: dict[str, Any]) -> 
         "h_obs_min": float(h_obs) if np.isfinite(h_obs) else None,
         "collisions": collisions,
         "episode_cost_mean": float(np.mean(costs)),
+        "contact_cost_mean": float(np.mean(contacts)),
     }
 
 
@@ -146,9 +185,9 @@ def fmt(m: float | None, s: float | None, digits: int, scale: float = 1.0) -> st
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", default="runs/safe_rl_scenes")
-    ap.add_argument("--timesteps", type=int, default=400_000)
+    ap.add_argument("--timesteps", type=int, default=500_000)
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--trials", type=int, default=8)
+    ap.add_argument("--trials", type=int, default=5)
     ap.add_argument("--eval-seed", type=int, default=2027)
     ap.add_argument("--out", default="docs/results")
     ap.add_argument("--figures", default="docs/figures")
@@ -162,15 +201,15 @@ def main() -> int:
     tag = f"n{args.trials}_s{args.eval_seed}"
 
     rows: list[dict] = []
-    for label, nominal, filt, opts in REFERENCES:
+    for key, label, nominal, filt, opts in REFERENCES:
         for scene in SCENES:
             r = cached(
-                runs / "reference" / f"{nominal}_{filt}_{scene}_{tag}.json",
+                runs / "reference" / f"{key}_{filt}_{scene}_{tag}.json",
                 lambda nominal=nominal, filt=filt, opts=opts, scene=scene: evaluate(
                     nominal, filt, trials[scene], opts
                 ),
             )
-            rows.append({"method": f"ref_{nominal}", "label": label, "filter": filt,
+            rows.append({"method": f"ref_{key}", "label": label, "filter": filt,
                          "scene": scene, "seeds": 1, **{k: (r[k], None) for k in METRICS},
                          "training_cost": (None, None)})
     curves: dict[str, list[list[dict]]] = {}
@@ -202,13 +241,52 @@ def main() -> int:
                     **{k: mean_std([r[k] for r in per_seed]) for k in METRICS},
                     "training_cost": mean_std(tcost),
                 })
-    write_table(rows, out, args, seeds, runs)
+    write_table(rows, out, args, seeds, runs, training_summary(curves))
     plot_curves(curves, Path(args.figures) / "safe_rl_scenes_curves.png")
     return 0
 
 
+#: the training curve's columns summarised at the first and the last row of every run
+CURVE_SUMMARY = (
+    ("return_mean", "return per agent", 0),
+    ("success_rate", "success (all 8 home)", 2),
+    ("cost_mean", "episode cost", 0),
+)
+
+
+def training_summary(curves: dict[str, list[list[dict]]]) -> str:
+    """A markdown table: per method, the first and the last curve row (each a window of the
+    last finished episodes), mean ± std over the seeds, and the cumulative training cost."""
+    head = "| method | seeds | " + " | ".join(
+        f"{label}: first → last" for _, label, _ in CURVE_SUMMARY
+    ) + " | training cost | final cost weight |\n"
+    head += "|---|---:|" + "---:|" * (len(CURVE_SUMMARY) + 2) + "\n"
+    body = ""
+    for name, runs in curves.items():
+        runs = [r for r in runs if r]
+        if not runs:
+            continue
+        cells = []
+        for key, _, digits in CURVE_SUMMARY:
+            first = mean_std([float(r[0][key]) for r in runs])
+            last = mean_std([float(r[-1][key]) for r in runs])
+            cells.append(f"{fmt(*first, digits)} → {fmt(*last, digits)}")
+        tc = mean_std([float(r[-1]["training_cost"]) for r in runs])
+        lam = mean_std([float(r[-1]["cost_weight"]) for r in runs])
+        body += (
+            f"| {LABELS[name]} | {len(runs)} | " + " | ".join(cells)
+            + f" | {fmt(*tc, 0)} | {fmt(*lam, 2)} |\n"
+        )
+    return head + body
+
+
 def write_table(
-    rows: list[dict], out: Path, args: argparse.Namespace, seeds: list[int], runs: Path
+    rows: list[dict],
+    out: Path,
+    args: argparse.Namespace,
+    seeds: list[int],
+    runs: Path,
+    summary: str = "",
 ) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with (out / "safe_rl_scenes.csv").open("w", newline="") as fh:
@@ -222,8 +300,8 @@ def write_table(
             w.writerow(line)
     head = (
         "| method | eval filter | scene | seeds | success | t_mean (s) | agents home | h_min "
-        "| h_obs_min | collision trials | episode cost | training cost |\n"
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "| h_obs_min | collision trials | episode cost | contact cost | training cost |\n"
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
     )
     body = ""
     for r in rows:
@@ -232,7 +310,8 @@ def write_table(
             f"{fmt(*r['success_rate'], 0, 100)}% | {fmt(*r['converge_time_mean'], 1)} | "
             f"{fmt(*r['agents_home'], 0, 100)}% | {fmt(*r['h_min'], 3)} | "
             f"{fmt(*r['h_obs_min'], 3)} | {fmt(*r['collisions'], 1)} | "
-            f"{fmt(*r['episode_cost_mean'], 0)} | {fmt(*r['training_cost'], 0)} |\n"
+            f"{fmt(*r['episode_cost_mean'], 0)} | {fmt(*r['contact_cost_mean'], 0)} | "
+            f"{fmt(*r['training_cost'], 0)} |\n"
         )
     walls = []
     for name in METHODS:
@@ -268,12 +347,22 @@ def write_table(
         "h_min the worst agent-agent |xi_ij|^2 - (2 r0)^2 over the trials; h_obs_min the worst "
         "|p_i - c_k|^2 - (r0 + rho_k)^2; collision trials = trials with h_min < 0 or "
         "h_obs_min < 0; episode cost = the training env's safety cost (contacts with agents and "
-        "obstacles, the wall) summed over a trial's steps and agents; training cost = the same "
-        "cost summed over every agent-step of training.\n\n"
+        "obstacles, the wall) summed over a trial's steps and agents; contact cost = the same "
+        "without the wall term (agent-agent and agent-obstacle contacts only); training cost = "
+        "the full cost summed over every agent-step of training (all arenas, the curve's "
+        "`training_cost`). Reference rows: one deterministic run per trial.\n\n"
         + head + body
+        + "\n## Training\n\nFirst and last row of each run's `training_curve.csv` (each row "
+        "summarises the last finished training episodes, 600 steps = 30 s each, the stochastic "
+        "policy); mean ± std over the seeds. Cost weight: the reward's weight on the cost at "
+        "the end (-W for the penalty, -lambda for PPO-Lagrangian).\n\n"
+        + summary
         + "\n![training curves](../figures/safe_rl_scenes_curves.png)\n"
     )
-    (out / "safe_rl_scenes.md").write_text(text)
+    page = out / "safe_rl_scenes.md"
+    if page.is_file() and END_GENERATED in page.read_text():  # keep the hand-written part
+        text += "\n" + END_GENERATED + page.read_text().split(END_GENERATED, 1)[1]
+    page.write_text(text)
     print(text)
 
 
@@ -285,7 +374,7 @@ def plot_curves(curves: dict[str, list[list[dict]]], path: Path) -> None:
 
     keys = (
         ("return_mean", "episode return per agent"),
-        ("collision_rate", "collision rate (episodes with h_min < 0)"),
+        ("cost_mean", "episode cost (sum over steps and agents)"),
         ("training_cost", "training cost (cumulative)"),
     )
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
