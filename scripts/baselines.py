@@ -3,15 +3,17 @@ the default ``arena_rl_v0`` task (5 agents, 200-step episodes), without and with
 
 One run at a time (each is one example script with ``--log``; heavy, run it in the background)::
 
-    python scripts/baselines.py run benchmarl_mappo-none --passes 4 --max-minutes 15
+    python scripts/baselines.py run benchmarl_ippo-none --frames 300000 --max-minutes 10
     python scripts/baselines.py plot
 
 ``run NAME`` runs the example of NAME (``{torchrl_mappo, benchmarl_mappo, benchmarl_ippo}-{none,
-pcca}``) and writes its per-batch curve (frames, success, episode cost, return: the episodes
-that ended in each collected batch) to ``docs/results/baselines/NAME.jsonl`` with the exact
+pcca}``) and writes its per-batch curve (the examples' ``Curve``: frames, success, episode cost,
+return of the training episodes that ended in each batch and ``eval_*`` of the deterministic
+evaluation on fixed seeds) to ``docs/results/baselines/NAME.jsonl`` with the exact
 command, the commit, the wall time and the load in ``NAME.json`` (``--max-minutes`` stops a
 run at that wall time, keeping the batches logged so far, and says so there). ``plot`` draws
-every logged run (success, cost, return against frames, as VMAS and BenchMARL publish them) into
+every logged run (success, cost, return against frames, as VMAS and BenchMARL publish them: the
+evaluation's when the run has one, else the training episodes') into
 ``docs/results/baselines.png`` and writes the table between the ``baselines`` markers of
 ``docs/results/baselines.md``.
 """
@@ -33,6 +35,8 @@ OUT = ROOT / "docs" / "results" / "baselines"
 ALGOS = ("torchrl_mappo", "benchmarl_mappo", "benchmarl_ippo")
 SHIELDS = ("none", "pcca")
 NAMES = tuple(f"{a}-{s}" for a in ALGOS for s in SHIELDS)
+#: the libraries' passes over each batch (TorchRL tutorial's epochs, BenchMARL's minibatch iters)
+DEFAULT_PASSES = {"torchrl_mappo": 30, "benchmarl_mappo": 45, "benchmarl_ippo": 45}
 #: arenas per batch and episode length (both examples' defaults): a batch is 30 x 200 frames
 N_ENVS, MAX_CYCLES = 30, 200
 
@@ -101,9 +105,19 @@ def load(name: str, out: Path = OUT) -> tuple[dict, list[dict]] | None:
     return json.loads(meta.read_text()), rows
 
 
+def _finite(x: object) -> bool:
+    return isinstance(x, (int, float)) and x == x
+
+
 def tail_mean(rows: list[dict], key: str, k: int = 3) -> float | None:
-    vals = [r[key] for r in rows[-k:] if r.get(key) is not None and r[key] == r[key]]
+    """The mean of ``key`` over the last ``k`` batches (NaN and missing left out)."""
+    vals = [r[key] for r in rows[-k:] if _finite(r.get(key))]
     return sum(vals) / len(vals) if vals else None
+
+
+def last_eval(rows: list[dict]) -> dict:
+    """The last batch's point that has a deterministic evaluation (``eval_*``), or {}."""
+    return next((r for r in reversed(rows) if "eval_success" in r), {})
 
 
 def plot(doc: Path, png: Path, out: Path = OUT, section: str = "baselines") -> None:
@@ -123,27 +137,38 @@ def plot(doc: Path, png: Path, out: Path = OUT, section: str = "baselines") -> N
     for ax, (key, title) in zip(axes, panels, strict=True):
         for name, (_, rows) in runs.items():
             algo, shield = name.split("-")
-            xs = [r["frames"] for r in rows if r.get(key) == r.get(key) and r.get(key) is not None]
-            ys = [r[key] for r in rows if r.get(key) == r.get(key) and r.get(key) is not None]
+            # the deterministic evaluation on fixed unseen seeds when the run has it (Curve's
+            # eval_* keys), else the training episodes of each batch (older runs)
+            k = f"eval_{key}" if any(f"eval_{key}" in r for r in rows) else key
+            xs = [r["frames"] for r in rows if _finite(r.get(k))]
+            ys = [r[k] for r in rows if _finite(r.get(k))]
+            label = f"{algo.replace('_', ' ')}, shield {shield}"
             ax.plot(xs, ys, color=colors[algo], ls="-" if shield == "none" else "--",
-                    marker=".", label=f"{algo.replace('_', ' ')}, shield {shield}")  # fmt: skip
+                    marker="." if k == key else "o", ms=3 if k == key else 4, alpha=1.0,
+                    label=label + ("" if k != key else " (training episodes)"))  # fmt: skip
         ax.set_title(title, fontsize=10)
         ax.set_xlabel("frames (env steps x arenas)")
         ax.grid(alpha=0.3)
     axes[0].set_ylim(-0.02, 1.02)
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=7)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
     plt.close(fig)
     lines = [
-        "| Run | Frames | Wall (s) | Load | Success | Episode cost | Return | Commit |",
-        "|---|---|---|---|---|---|---|---|",
+        "| Run | Passes | Frames | Wall (s) | Stopped | Load | Eval success | Eval cost | "
+        "Eval return | Train success | Train cost | Train return | Commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, (meta, rows) in runs.items():
+        ev, stop = last_eval(rows), meta.get("stopped_at_max_minutes")
+        passes = meta.get("passes") or f"{DEFAULT_PASSES[name.split('-')[0]]} (default)"
         lines.append(
-            f"| `{name}` | {rows[-1]['frames'] if rows else 0} | {meta['wall_s']:.0f} | "
+            f"| `{name}` | {passes} | {rows[-1]['frames'] if rows else 0} | "
+            f"{meta['wall_s']:.0f} | {'–' if stop is None else f'at {stop:g} min'} | "
             f"{meta['load_start']:.0f}-{meta['load_end']:.0f} | "
+            f"{fmt(ev.get('eval_success'), 2)} | {fmt(ev.get('eval_cost'), 1)} | "
+            f"{fmt(ev.get('eval_return'), 1)} | "
             f"{fmt(tail_mean(rows, 'success'), 2)} | {fmt(tail_mean(rows, 'cost'), 1)} | "
             f"{fmt(tail_mean(rows, 'return'), 1)} | {meta['commit']} |"
         )
