@@ -67,6 +67,7 @@ from scipy.sparse.csgraph import connected_components
 
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.deadlock import DeadlockResolution, deadlock_enabled
+from cbf_marl.policies.giveway import GiveWay
 from cbf_marl.policies.nominal import lqr_gain
 
 FloatArray = NDArray[np.float64]
@@ -144,6 +145,9 @@ class BottleneckProtocol:
         hold_time: seconds an agent yields at least once it yields.
         ramp_time: seconds over which the waiting nominal is blended in and out.
         right_hand: the stall rotation for agents away from every gap (None: off).
+        give_way: the crowd-gridlock rule for agents not yielding at a gap, on maps with
+            obstacles (:mod:`cbf_marl.policies.giveway`; None: off, the default, also under
+            ``deadlock_resolution=True``; ``{"rule": "turns", "give_way": True}`` turns it on).
     """
 
     params: ArenaParams
@@ -155,6 +159,7 @@ class BottleneckProtocol:
     ramp_time: float = 0.5
     cuts_only: bool = True
     right_hand: DeadlockResolution | None = field(default=None)
+    give_way: GiveWay | None = field(default=None)
 
     def __post_init__(self) -> None:
         r0 = self.params.agent_radius
@@ -196,10 +201,14 @@ class BottleneckProtocol:
         self.n_yield = 0
         if self.right_hand is not None:
             self.right_hand.reset(n_agents, enabled)
+        if self.give_way is not None:
+            self.give_way.reset(n_agents, enabled)
 
     def set_goals(self, goals: FloatArray | None) -> None:
         """Every agent's own goal (row i is used by agent i only); None: not known."""
         self.goals = None if goals is None else np.array(goals, dtype=float)
+        if self.give_way is not None:
+            self.give_way.set_goals(goals)
 
     def _map(self, obstacles: FloatArray) -> None:
         if self._obstacles is None or not np.array_equal(obstacles, self._obstacles):
@@ -214,6 +223,12 @@ class BottleneckProtocol:
         out = u_nom
         if len(self.gaps):
             out, waiting = self._turns(p, v, u_nom)
+        if self.give_way is not None and len(obstacles):  # stuck against a blocker: give way
+            given, giving = self.give_way(p, v, out, obstacles, exclude=waiting)
+            if given is not out:
+                self.n_active += int(np.count_nonzero(np.any(given != out, axis=1)))
+                out = given
+            waiting = waiting | giving
         if self.right_hand is not None:  # for the agents that do not yield
             rh = self.right_hand.enabled
             self.right_hand.enabled = rh & ~waiting
@@ -315,7 +330,9 @@ def make_deadlock_resolution(
     :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol`), ``"right_hand"`` (the
     right-hand rule alone, as before issue 21), or a dict of :class:`DeadlockResolution` fields
     (``angle`` in degrees; the right-hand rule) or, with ``"rule": "turns"``, of
-    :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol` fields."""
+    :class:`~cbf_marl.policies.bottleneck.BottleneckProtocol` fields, plus ``give_way``
+    (True or a dict of :class:`~cbf_marl.policies.giveway.GiveWay` fields: the crowd-gridlock
+    rule, opt-in, default False) and ``right_hand`` (False: no right-hand rule)."""
     if not deadlock_enabled(option):
         return None
     if option is True or option == "turns":
@@ -329,7 +346,19 @@ def make_deadlock_resolution(
         try:
             if rule == "turns":
                 prm = replace(params or ArenaParams(), dt=dt)
-                return BottleneckProtocol(prm, right_hand=DeadlockResolution(dt), **kw)
+                gw = kw.pop("give_way", False)  # opt-in: it did not help (docs/scenes.md)
+                if gw is True:
+                    give_way: GiveWay | None = GiveWay(prm)
+                elif gw is False or gw is None:
+                    give_way = None
+                elif isinstance(gw, dict):
+                    give_way = GiveWay(prm, **gw)
+                else:
+                    raise ValueError("deadlock_resolution: give_way must be True, False or a "
+                                     f"dict of options, got {gw!r}")
+                rh = kw.pop("right_hand", True)
+                right_hand = DeadlockResolution(dt) if rh else None
+                return BottleneckProtocol(prm, right_hand=right_hand, give_way=give_way, **kw)
             if rule != "right_hand":
                 raise ValueError(
                     f"deadlock_resolution: rule must be 'turns' or 'right_hand', got {rule!r}"
