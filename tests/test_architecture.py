@@ -25,6 +25,7 @@ HEAVY = (
     "scipy.spatial",  # 0.3 s to import; only a finite sensing radius needs it (neighbors.py)
     "rvo2",  # the optional orca extra: imported where ORCA runs (policies/orca.py)
     "torchrl", "tensordict", "benchmarl",  # the integrations extra (cbf_marl/integrations)
+    "numba",  # the optional fast extra: ~0.5 s to import, only the path nominal's kernels use it
 )
 
 #: (importer prefix, forbidden target prefixes)

@@ -33,6 +33,7 @@ Example::
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -405,7 +406,7 @@ class Evaluation:
         self.env = ArenaTorchRLEnv(num_envs, shield, max_cycles=max_cycles, **kwargs)
 
     def __call__(self, policy: Any) -> dict[str, float]:
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
+        from torchrl.envs.utils import ExplorationType, set_exploration_type  # integrations extra
 
         self.env.set_seed(self.seed)
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -447,8 +448,6 @@ class Curve:
         self.t0 = now
 
     def trained(self, policy: Any) -> dict[str, Any]:
-        import json
-
         now = time.perf_counter()
         m = {**self.point, "train_s": now - self.t0}
         if self.evaluation is not None and self.batches % self.eval_every == 0:

@@ -83,7 +83,7 @@ NUMPY_KERNELS = SimpleNamespace(
 
 
 def _compile() -> SimpleNamespace:  # pragma: no cover - exercised only with numba installed
-    import numba
+    import numba  # optional (the fast extra), slow to import: only when the kernels are compiled
 
     jit = numba.njit(cache=True, nogil=True)
 
@@ -241,7 +241,7 @@ def compiled_kernels() -> SimpleNamespace | None:
     if os.environ.get("CBF_MARL_NO_NUMBA", "") not in ("", "0"):
         return None
     try:
-        import numba  # noqa: F401
+        import numba  # noqa: F401  # optional (the fast extra): is it installed?
     except ImportError:  # pragma: no cover - numba is optional
         return None
     return _compile()
