@@ -47,3 +47,28 @@ def test_shipped_model_is_faster_than_every_gain_and_safer_than_the_fastest(shie
     assert rl["h_min"] > fastest["h_min"]
     assert rl["h_min"] > -0.05  # no overlap deeper than a graze
     assert rl["episode_cost_mean"] <= paper["episode_cost_mean"]
+
+
+#: trial 0 of ``scene_trials(scene, 2, 2030, n_agents=8)`` per scene (seed 2030: never used in
+#: training or tuning). Measured (python: ``run_trial(policy, trial, nominal="rl:shipped")``):
+#: crossing converges in 9.6 s / 9.2 s behind Centralized / PCCA; in the doorway the model, a
+#: residual on the LQR that sees no map, gridlocks (5/8 and 0/8 agents home after 100 s) and
+#: among obstacles 4/8 home behind Centralized, 8/8 behind PCCA (issue 22: not live there);
+#: h_min -0.044 / -0.077 (doorway), h_obs_min >= -0.019 on both.
+SCENE_TRIAL_SEED = 2030
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shield", ["centralized", "pcca"])
+@pytest.mark.parametrize("scene", ["doorway", "obstacles", "crossing"])
+def test_shipped_model_on_scene_trials_is_kept_safe_by_the_filter(scene, shield):
+    from cbf_marl.montecarlo import run_trial
+    from cbf_marl.scenes import scene_trials
+
+    trial = scene_trials(scene, 2, SCENE_TRIAL_SEED, n_agents=8)[0]
+    r = run_trial(shield, trial, nominal="rl:shipped")
+    assert r.h_min > -0.1  # a graze at most (PCCA's one-sample delay: about -0.08)
+    assert r.h_obs_min > -0.05
+    assert r.n_infeasible_steps == 0
+    if scene == "crossing":  # free space: the learned nominal is live
+        assert r.converge_time is not None and r.converge_time < 15.0
