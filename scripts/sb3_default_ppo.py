@@ -66,6 +66,7 @@ def evaluate(model: Any, shield: str, episodes: int, seed: int, env_kw: dict) ->
     env.close()
     return {
         "shield": shield,
+        "barrier_margin": float(env.params.barrier_margin),  # m of the shield's r^2
         "episodes": episodes,
         "eval_seeds": [seed, seed + episodes - 1],
         "agents_converged": float(np.mean(converged)),
@@ -78,57 +79,100 @@ def evaluate(model: Any, shield: str, episodes: int, seed: int, env_kw: dict) ->
     }
 
 
-def page(record: dict[str, Any]) -> str:
-    """The results page (docs/results/sb3_default_ppo.md) of a run's record."""
+#: issue 19's targets: share of agents converged at the end (and h_min behind PCCA)
+TARGETS = {"none": (0.90, None), "pcca": (0.95, -0.05)}
+
+
+def _rows(results: list[dict[str, Any]]) -> list[str]:
     rows = [
-        "| shield | agents converged at the end | within 0.1 m | episodes all home | h_min "
+        "| shield | m | agents converged at the end | within 0.1 m | episodes all home | h_min "
         "| episodes with contact | episode cost | steps |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for r in record["results"]:
+    for r in results:
+        m = "-" if r["shield"] == "none" else f"{r.get('barrier_margin', 0.0):g}"
         rows.append(
-            f"| {r['shield']} | {100 * r['agents_converged']:.1f} % "
+            f"| {r['shield']} | {m} | {100 * r['agents_converged']:.1f} % "
             f"| {100 * r['agents_within_tol']:.1f} % | {r['episodes_all_home']}/{r['episodes']} "
             f"| {r['h_min']:+.3f} | {r['episodes_collided']} | {r['episode_cost_mean']:.1f} "
             f"| {r['episode_steps_mean']:.0f} |"
         )
+    return rows
+
+
+def targets(results: list[dict[str, Any]]) -> str:
+    """Issue 19's targets checked on ``results`` (rows without a target are left out)."""
+    parts = []
+    for r in results:
+        if r["shield"] not in TARGETS:
+            continue
+        share, h = TARGETS[r["shield"]]
+        ok = r["agents_converged"] >= share and (h is None or r["h_min"] >= h)
+        want = f">= {100 * share:.0f} %" + ("" if h is None else f" with h_min >= {h:g}")
+        got = f"{100 * r['agents_converged']:.1f} %" + (
+            "" if h is None else f", h_min {r['h_min']:+.3f}"
+        )
+        parts.append(f"`{r['shield']}` {want}: {'met' if ok else 'NOT met'} ({got})")
+    return "Targets of issue 19 on these seeds: " + "; ".join(parts) + "." if parts else ""
+
+
+def page(record: dict[str, Any]) -> str:
+    """The results page (docs/results/sb3_default_ppo.md) of a run's record."""
     first, last = record["results"][0]["eval_seeds"]
-    return "\n".join(
-        [
-            "# SB3 PPO with its defaults on `arena_rl_v0`",
+    train_shield = record.get("train_shield", "default")
+    trained = "unshielded" if train_shield in ("default", "none") else f"behind `{train_shield}`"
+    tuning = record.get("tuning") or []
+    lines = [
+        "# SB3 PPO with its defaults on `arena_rl_v0`",
+        "",
+        "PettingZoo's SuperSuit recipe on `arena_rl_v0.parallel_env()` with every default "
+        "(5 agents, no shield, 400-step episodes, the rewards and observations of docs/env.md), "
+        f"`ss.concat_vec_envs_v1(venv, {record['n_arenas']}, "
+        'base_class="stable_baselines3")`, '
+        f'`PPO("MlpPolicy", venv)` with SB3\'s default hyperparameters, '
+        f"{record['timesteps']} agent-steps (training seed {record['seed']}; trained "
+        f"{trained}), then {record['results'][0]['episodes']} deterministic episodes on the "
+        f"unseen seeds {first}-{last} of `arena_rl_v0.parallel_env(shield=...)` per row (the "
+        "same policy; `pcca`: the PCCA filter put in the loop at evaluation only, with its "
+        "barrier margin m of r^2 = (2 r0)^2 + m, the env's default unless stated). Converged: "
+        'within 0.1 m of the goal at under 0.1 m/s (`infos[agent]["converged"]`) at the '
+        "episode's end; h_min: the minimum over the episodes of |xi_ij|^2 - (2 r0)^2 (the true "
+        "size, whatever m); episode cost: the safety cost summed over agents and steps.",
+        "",
+        *_rows(record["results"]),
+        "",
+    ]
+    t = targets(record["results"])
+    if t:
+        lines += [t, ""]
+    if tuning:
+        tf, tl = tuning[0]["eval_seeds"]
+        lines += [
+            f"Tuning of m (`--tune-margins`): the same policy on the tuning seeds {tf}-{tl}, "
+            "disjoint from the evaluation seeds above (the rows above use the env's default m, "
+            "`cbf_marl.rl.env.DEFAULT_BARRIER_MARGIN`, unless `--env-kw` sets it).",
             "",
-            "PettingZoo's SuperSuit recipe on `arena_rl_v0.parallel_env()` with every default "
-            "(5 agents, no shield, 400-step episodes, the rewards of docs/env.md), "
-            f"`ss.concat_vec_envs_v1(venv, {record['n_arenas']}, "
-            'base_class="stable_baselines3")`, '
-            f'`PPO("MlpPolicy", venv)` with SB3\'s default hyperparameters, '
-            f"{record['timesteps']} agent-steps (training seed {record['seed']}), then "
-            f"{record['results'][0]['episodes']} deterministic episodes on the unseen seeds "
-            f"{first}-{last} of `arena_rl_v0.parallel_env(shield=...)` per row (the same "
-            "policy; `pcca`: behind the PCCA filter). Converged: within 0.1 m of the goal at "
-            'under 0.1 m/s (`infos[agent]["converged"]`) at the episode\'s end; h_min: the '
-            "minimum over the episodes of |xi_ij|^2 - (2 r0)^2; episode cost: the safety cost "
-            "summed over agents and steps.",
-            "",
-            *rows,
-            "",
-            (
-                "Evaluation"
-                if record["train_wall_s"] is None
-                else f"Training {record['train_wall_s']:.0f} s, evaluation"
-            )
-            + f" {record['eval_wall_s']:.0f} s "
-            f"wall on the shared 2-core machine (load {record.get('load', '?')}), Python "
-            f"{record['python']}, SB3 {record.get('sb3', '?')}, SuperSuit "
-            f"{record.get('supersuit', '?')}.",
-            "",
-            *([record["note"], ""] if record.get("note") else []),
-            "```",
-            record["command"],
-            "```",
+            *_rows(tuning),
             "",
         ]
-    )
+    lines += [
+        (
+            "Evaluation"
+            if record["train_wall_s"] is None
+            else f"Training {record['train_wall_s']:.0f} s, evaluation"
+        )
+        + f" {record['eval_wall_s']:.0f} s "
+        f"wall on the shared 2-core machine (load {record.get('load', '?')}), Python "
+        f"{record['python']}, SB3 {record.get('sb3', '?')}, SuperSuit "
+        f"{record.get('supersuit', '?')}.",
+        "",
+        *([record["note"], ""] if record.get("note") else []),
+        "```",
+        record["command"],
+        "```",
+        "",
+    ]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -146,6 +190,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--eval-episodes", type=int, default=20)
     ap.add_argument("--eval-seed", type=int, default=1000, help="first evaluation seed")
     ap.add_argument("--env-kw", default="{}", help="JSON kwargs of parallel_env (default: none)")
+    ap.add_argument(
+        "--tune-margins",
+        default="",
+        help="comma list of barrier margins m evaluated behind --tune-shield on --tune-seed",
+    )
+    ap.add_argument("--tune-seed", type=int, default=1000, help="first tuning seed (default 1000)")
+    ap.add_argument("--tune-shield", default="pcca", help="shield of the margin tuning (pcca)")
     ap.add_argument("--torch-threads", type=int, default=1)
     ap.add_argument("--out", default=None, help="also write the record as JSON here")
     ap.add_argument("--save", default=None, help="save the model here (.zip)")
@@ -203,6 +254,23 @@ def main(argv: list[str] | None = None) -> int:
         model.save(args.save)
 
     t1 = time.perf_counter()
+    margins = [float(m) for m in args.tune_margins.split(",") if m.strip()]
+    if (
+        margins
+        and args.tune_seed < args.eval_seed + args.eval_episodes
+        and (args.eval_seed < args.tune_seed + args.eval_episodes)
+    ):
+        raise SystemExit("--tune-seed's episodes overlap --eval-seed's: keep them apart")
+    tuning = [
+        evaluate(
+            model,
+            args.tune_shield,
+            args.eval_episodes,
+            args.tune_seed,
+            {**env_kw, "barrier_margin": m},
+        )
+        for m in margins
+    ]
     results = [
         evaluate(model, s.strip(), args.eval_episodes, args.eval_seed, env_kw)
         for s in args.eval_shields.split(",")
@@ -224,13 +292,14 @@ def main(argv: list[str] | None = None) -> int:
         "supersuit": getattr(ss, "__version__", "?"),
         "load": " ".join(f"{x:.1f}" for x in os.getloadavg()),
         "results": results,
+        "tuning": tuning,
         "note": args.note,
     }
     what = "loaded" if args.eval_model else "trained"
     print(f"{what} {args.timesteps} agent-steps in {train_wall:.0f} s ({cmd})")
-    for r in results:
+    for r in [*tuning, *results]:
         print(
-            f"shield={r['shield']:<12} agents converged at the end"
+            f"shield={r['shield']:<12} m={r['barrier_margin']:<5g} agents converged at the end"
             f" {100 * r['agents_converged']:5.1f} %"
             f"  within 0.1 m {100 * r['agents_within_tol']:5.1f} %"
             f"  all home {r['episodes_all_home']}/{r['episodes']}"
