@@ -167,6 +167,17 @@ def page(record: dict[str, Any]) -> str:
         f"{record.get('supersuit', '?')}.",
         "",
         *([record["note"], ""] if record.get("note") else []),
+        *(
+            [
+                "The run was cut off and resumed (`--resume`) from its checkpoints at "
+                + ", ".join(str(t) for t in record["resumed_from"])
+                + " agent-steps (arenas reseeded there; the training wall above is the last"
+                " segment's).",
+                "",
+            ]
+            if record.get("resumed_from")
+            else []
+        ),
         "```",
         record["command"],
         "```",
@@ -205,6 +216,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--checkpoint-every", type=int, default=0, help="save DIR/model_T_steps.zip (with --save)"
     )
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the latest DIR/model_T_steps.zip of --save (a run cut off; the"
+        " arenas are reseeded, so not bit for bit the uninterrupted run; recorded)",
+    )
     ap.add_argument("--eval-model", default=None, help="evaluate this saved model, no training")
     ap.add_argument("--note", default="", help="a sentence for the page (e.g. the training run)")
     ap.add_argument("--render", default=None, help="only write --md from this saved --out JSON")
@@ -232,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
         train_kw["shield"] = args.train_shield
 
     t0 = time.perf_counter()
+    resumed_from: list[int] = []
     env = arena_rl_v0.parallel_env(**train_kw)
     if args.eval_model:  # a saved model (e.g. a checkpoint): evaluation only
         model = PPO.load(args.eval_model, device="cpu")
@@ -242,13 +260,26 @@ def main(argv: list[str] | None = None) -> int:
         venv = ss.concat_vec_envs_v1(venv, args.n_arenas, base_class="stable_baselines3")
         venv.venv.reset(seed=args.seed)  # SuperSuit's SB3 wrapper cannot seed (docstring)
         model = PPO("MlpPolicy", venv, verbose=args.verbose)
+        done = 0
+        if args.resume and args.save:  # continue from the latest checkpoint (a cut-off run)
+            ckpts = sorted(
+                Path(args.save).parent.glob("model_*_steps.zip"),
+                key=lambda q: int(q.stem.split("_")[1]),
+            )
+            if ckpts:
+                model = PPO.load(ckpts[-1], env=venv, device="cpu", verbose=args.verbose)
+                done = int(model.num_timesteps)
+                resumed_from.append(done)
+                print(f"resumed from {ckpts[-1]} ({done} agent-steps)")
         callback = None
         if args.checkpoint_every and args.save:
             from stable_baselines3.common.callbacks import CheckpointCallback
 
             every = max(args.checkpoint_every // venv.num_envs, 1)
             callback = CheckpointCallback(every, str(Path(args.save).parent), "model")
-        model.learn(args.timesteps, callback=callback)  # callbacks do not change training
+        model.learn(  # callbacks do not change training
+            max(args.timesteps - done, 0), callback=callback, reset_num_timesteps=done == 0
+        )
     train_wall = time.perf_counter() - t0
     if args.save and not args.eval_model:
         model.save(args.save)
@@ -290,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         "python": platform.python_version(),
         "sb3": stable_baselines3.__version__,
         "supersuit": getattr(ss, "__version__", "?"),
+        "resumed_from": resumed_from,
         "load": " ".join(f"{x:.1f}" for x in os.getloadavg()),
         "results": results,
         "tuning": tuning,
