@@ -69,6 +69,7 @@ nav:
           - Seed 11: results/rl_front_2w_gated_seed11.md
           - Seed 12 (tuning): results/rl_front_2w_gated_seed12.md
       - Safe-RL comparison: results/safe_rl.md
+      - Safe RL on the hard scenes: results/safe_rl_scenes.md
       - Scene tables: results/scenes.md
       - Scene tables per nominal (N = 8): results/scene_tables_n8.md
       - Scene tables, ORCA (N = 8): results/scene_tables_n8_orca.md
