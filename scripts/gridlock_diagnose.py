@@ -32,18 +32,11 @@ import time
 from collections import Counter
 
 import numpy as np
+from giveway_tune import seeds_of  # the tuning seeds' "100-119" syntax
 
 from cbf_marl.montecarlo import run_trial
 from cbf_marl.policies.path import Roadmap
 from cbf_marl.scenes import scene_trials
-
-
-def seeds_of(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        lo, dash, hi = part.partition("-")
-        out.extend(range(int(lo), int(hi) + 1) if dash else [int(lo)])
-    return out
 
 
 def classify(p_end, v_tail, goals, obstacles, params):  # noqa: ANN001, ANN201
