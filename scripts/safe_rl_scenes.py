@@ -52,12 +52,15 @@ METHODS: dict[str, tuple[list[str], tuple[str, ...]]] = {
     # claim; the test-time shield is PPO unshielded's row (the evaluation budget is small)
     "ppo_cost_penalty": (["--shield", "none", "--cost-penalty", "5"], ("none",)),
     "ppo_lagrangian": (["--shield", "none", "--lagrangian", "--cost-limit", "20"], ("none",)),
+    # the penalty at a tenth of the weight: the reward's scale stays O(1) (W = 5 diverges)
+    "ppo_cost_penalty_w05": (["--shield", "none", "--cost-penalty", "0.5"], ("none",)),
     "ppo_shield_pcca": (["--shield", "pcca"], ("pcca",)),
 }
 LABELS = {
     "ppo_unshielded": "PPO unshielded",
     "ppo_cost_penalty": "PPO + cost penalty (W = 5)",
     "ppo_lagrangian": "PPO-Lagrangian (C = 20)",
+    "ppo_cost_penalty_w05": "PPO + cost penalty (W = 0.5)",
     "ppo_shield_pcca": "PPO, PCCA shield in the loop",
 }
 
