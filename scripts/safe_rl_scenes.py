@@ -108,18 +108,26 @@ METRICS = (
 )
 
 
+def check_budget(runs: Path, seeds: list[int], timesteps: int) -> None:
+    """Every existing run in RUNS was trained for ``timesteps``: a page never mixes budgets
+    (nor claims one its runs did not have)."""
+    for seed in seeds:
+        for name in METHODS:
+            cfg = runs / f"{name}_s{seed}" / "train_config.json"
+            if cfg.is_file():
+                done = int(json.loads(cfg.read_text())["timesteps"])
+                if done != timesteps:
+                    raise SystemExit(
+                        f"--timesteps {timesteps}: {cfg.parent} was trained for {done} "
+                        f"timesteps; give another --runs directory (or --timesteps {done})"
+                    )
+
+
 def train_missing(runs: Path, seeds: list[int], timesteps: int) -> None:
     for seed in seeds:
         for name, (flags, _) in METHODS.items():
             out = runs / f"{name}_s{seed}"
             if (out / "model.zip").is_file():
-                done = json.loads((out / "train_config.json").read_text())["timesteps"]
-                if int(done) != timesteps:
-                    raise SystemExit(
-                        f"--timesteps {timesteps}: {out} was trained for {done} timesteps; "
-                        "give another --runs directory (or --timesteps "
-                        f"{done}) so a page never mixes budgets"
-                    )
                 continue
             cmd = [
                 "cbf-marl", "train", *flags, *COMMON, "--timesteps", str(timesteps),
@@ -206,6 +214,7 @@ def main() -> int:
     args = ap.parse_args()
     runs, out = Path(args.runs), Path(args.out)
     seeds = [int(s) for s in args.seeds.split(",")]
+    check_budget(runs, seeds, args.timesteps)
     if not args.no_train:
         train_missing(runs, seeds, args.timesteps)
     trials = {s: scene_trials(s, args.trials, seed=args.eval_seed, n_agents=8) for s in SCENES}
