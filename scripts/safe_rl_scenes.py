@@ -55,6 +55,12 @@ METHODS: dict[str, tuple[list[str], tuple[str, ...]]] = {
     # the penalty at a tenth of the weight: the reward's scale stays O(1) (W = 5 diverges)
     "ppo_cost_penalty_w05": (["--shield", "none", "--cost-penalty", "0.5"], ("none",)),
     "ppo_shield_pcca": (["--shield", "pcca"], ("pcca",)),
+    # W = 5 and the Lagrangian with the rewards scaled by the return's running std (SB3
+    # VecNormalize, rewards only): the fix for the two that diverge without it
+    "ppo_cost_penalty_norm": (["--shield", "none", "--cost-penalty", "5", "--normalize-reward"],
+                              ("none",)),
+    "ppo_lagrangian_norm": (["--shield", "none", "--lagrangian", "--cost-limit", "20",
+                             "--normalize-reward"], ("none",)),
 }
 LABELS = {
     "ppo_unshielded": "PPO unshielded",
@@ -62,6 +68,8 @@ LABELS = {
     "ppo_lagrangian": "PPO-Lagrangian (C = 20)",
     "ppo_cost_penalty_w05": "PPO + cost penalty (W = 0.5)",
     "ppo_shield_pcca": "PPO, PCCA shield in the loop",
+    "ppo_cost_penalty_norm": "PPO + cost penalty (W = 5), rewards normalised",
+    "ppo_lagrangian_norm": "PPO-Lagrangian (C = 20), rewards normalised",
 }
 
 

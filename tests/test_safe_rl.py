@@ -281,3 +281,24 @@ def test_deploy_spec_trains_with_the_flags_and_ships_the_deployed_interface(tmp_
         _, spec = load_policy(zip_path)
         assert (spec.residual_q, spec.residual_park, spec.residual_park_speed) == (7.0, 1.0, 5.0)
     assert main([*argv[:-2], "--deploy-spec", "residual_q", "--out", str(out)]) == 2
+
+
+def test_normalize_reward_scales_what_ppo_learns_from_and_logs_the_raw_returns(tmp_path):
+    """--normalize-reward: the same first rollout (the curve logs raw returns) but a different
+    update (PPO learns from rewards scaled by the running return std); recorded in the
+    command, omitted from the config when off (older runs' configs stay resumable)."""
+    runs = {}
+    for flag in ([], ["--normalize-reward"]):
+        out = tmp_path / ("norm" if flag else "raw")
+        argv = ["train", "--shield", "none", "--cost-penalty", "5", *TINY, "--eval-trials", "0"]
+        assert main([*argv, *flag, "--out", str(out)]) == 0
+        runs[bool(flag)] = (json.loads((out / "train_config.json").read_text()), _curve(out),
+                            load_policy(out / "model.zip")[0])
+    (cfg0, rows0, pol0), (cfg1, rows1, pol1) = runs[False], runs[True]
+    assert "--normalize-reward" in cfg1["command"] and cfg1["normalize_reward"] is True
+    assert "--normalize-reward" not in cfg0["command"] and "normalize_reward" not in cfg0
+    assert rows0[0]["return_mean"] == rows1[0]["return_mean"]  # raw, same first rollout
+    w0 = np.concatenate([p.detach().numpy().ravel() for p in pol0.parameters()])
+    w1 = np.concatenate([p.detach().numpy().ravel() for p in pol1.parameters()])
+    assert not np.allclose(w0, w1)
+    assert TrainConfig(normalize_reward=True).command("X").endswith("--normalize-reward --out X")

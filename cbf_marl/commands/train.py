@@ -168,6 +168,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     safe.add_argument(
         "--lagrange-lr", type=float, default=0.01, help="dual ascent step size (default 0.01)"
     )
+    safe.add_argument(
+        "--normalize-reward",
+        action="store_true",
+        help="scale the rewards by a running std of the discounted return (SB3 VecNormalize, "
+        "rewards only; training only, the model needs no statistics)",
+    )
     p.add_argument(
         "--reward",
         action="append",
@@ -287,6 +293,7 @@ def run(args: argparse.Namespace) -> int:
         lagrangian=args.lagrangian,
         cost_limit=args.cost_limit,
         lagrange_lr=args.lagrange_lr,
+        normalize_reward=args.normalize_reward,
         eval_shields=eval_shields,
         max_accel=args.max_accel,
         checkpoint_every=args.checkpoint_every,

@@ -47,7 +47,7 @@ import stable_baselines3
 import supersuit
 import torch
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
-from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize
 
 import cbf_marl
 from cbf_marl.envs.setup import check_max_accel
@@ -148,6 +148,12 @@ class TrainConfig:
         scenes: benchmark scenes (``--scene doorway,obstacles``) drawn in turn, one per
             episode (:class:`~cbf_marl.rl.env.SharedPolicyEnv`'s ``scenes``); () the random
             open-arena scenarios.
+        normalize_reward: scale the rewards PPO learns from by a running estimate of the
+            discounted return's standard deviation (SB3's ``VecNormalize(norm_obs=False,
+            norm_reward=True)``, the reward scaling of Engstrom et al., "Implementation matters
+            in deep RL", ICLR 2020; ``--normalize-reward``). The observations are not
+            normalised, so the saved model needs no statistics; the curves log the raw
+            returns. Training only: a resumed run restarts the statistics.
     """
 
     algo: str = "ppo"
@@ -173,6 +179,7 @@ class TrainConfig:
     deploy: dict[str, Any] = field(default_factory=dict)
     vec_env: str = "auto"
     scenes: tuple[str, ...] = ()
+    normalize_reward: bool = False
 
     @property
     def deployed_spec(self) -> RLSpec:
@@ -317,6 +324,8 @@ class TrainConfig:
             parts.append(f"--lagrangian --cost-limit {self.cost_limit:g}")
             if self.lagrange_lr != default.lagrange_lr:
                 parts.append(f"--lagrange-lr {self.lagrange_lr:g}")
+        if self.normalize_reward:
+            parts.append("--normalize-reward")
         for k, v in sorted(self.rewards.items()):
             if v != DEFAULT_REWARDS[k]:
                 parts.append(f"--reward {k}={v:g}")
@@ -335,6 +344,8 @@ class TrainConfig:
         d["deployed_spec"] = self.deployed_spec.to_dict()
         d["rewards"] = self.reward_weights
         d["hyperparameters"] = self.algo_hyperparameters
+        if not self.normalize_reward:  # absent: off (the runs written before the option)
+            del d["normalize_reward"]
         return d
 
 
@@ -541,6 +552,9 @@ def train(
     torch.set_num_threads(config.torch_threads)
     venv = make_vec_env(config)
     hp = fit_batch_size(config.algo_hyperparameters, venv.num_envs)
+    if config.normalize_reward:  # outside VecMonitor: the logged episode returns stay raw
+        venv = VecNormalize(venv, norm_obs=False, norm_reward=True,
+                            gamma=float(hp.get("gamma", 0.99)))
     cls = ALGOS[config.algo].load_class()
     if ckpt is not None:
         model = cls.load(ckpt, env=venv, device="cpu")
