@@ -225,3 +225,36 @@ def test_a_scene_trial_is_the_same_with_and_without_numba(monkeypatch):
     slow = run_trial("pcca", sc, nominal="path", max_steps=400, deadlock_resolution=True)
     np.testing.assert_array_equal(fast.p, slow.p)
     np.testing.assert_array_equal(fast.u, slow.u)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10**6), n_obst=st.integers(1, 9))
+def test_an_edge_cost_of_the_length_plans_the_shortest_path(seed, n_obst):
+    params = scaled_params(8)
+    obst, start, goal = _field(seed, n_obst, params)
+    plain = Roadmap(obst, params).plan(start, goal)
+    costed = Roadmap(obst, params, edge_cost=lambda a, b: np.linalg.norm(b - a, axis=1))
+    wp = costed.plan(start, goal)
+    assert (plain is None) == (wp is None)
+    if wp is not None:
+        assert path_length(start, wp) == pytest.approx(path_length(start, plain), rel=1e-9)
+
+
+def test_a_directed_edge_cost_sends_the_path_round_the_other_side():
+    params = scaled_params(1)
+    obst = np.array([[0.0, 0.0, 2.0]])
+    start, goal = np.array([-8.0, 0.1]), np.array([8.0, 0.1])  # the short way is above
+
+    def no_upper_half(a, b):  # an edge above the line y = 0 costs ten times its length
+        L = np.linalg.norm(b - a, axis=1)
+        return L * np.where(0.5 * (a[:, 1] + b[:, 1]) > 0.0, 10.0, 1.0)
+
+    up = Roadmap(obst, params).plan(start, goal)
+    down = Roadmap(obst, params, edge_cost=no_upper_half).plan(start, goal)
+    assert up is not None and down is not None
+    assert up[:-1, 1].max() > 0.0 and down[:-1, 1].max() < 0.0
+    nom = PathNominal(params, edge_cost=no_upper_half)
+    nom.set_obstacles(obst)
+    assert nom.roadmap is not None and nom.roadmap.edge_cost is no_upper_half
+    with pytest.raises(ValueError, match="edge_cost must return"):
+        Roadmap(obst, params, edge_cost=lambda a, b: -np.ones(len(a)))

@@ -18,7 +18,13 @@ from numpy.typing import NDArray
 from cbf_marl.dynamics import continuous_matrices, discrete_matrices
 from cbf_marl.params import ArenaParams
 from cbf_marl.policies.orca import ORCAConfig, ORCANominal
-from cbf_marl.policies.path import DEFAULT_MARGIN, DEFAULT_MAX_SPEED, DEFAULT_SIDES, Roadmap
+from cbf_marl.policies.path import (
+    DEFAULT_MARGIN,
+    DEFAULT_MAX_SPEED,
+    DEFAULT_SIDES,
+    EdgeCost,
+    Roadmap,
+)
 from cbf_marl.policies.path_kernels import NUMPY_KERNELS, kernels
 from cbf_marl.policies.rl import RLNominal, read_spec, resolve_model_path
 from cbf_marl.rl.features import RLSpec, contact_gate
@@ -216,6 +222,9 @@ class PathNominal(LQR):
             clipped to e_max = (k_v / k_p) v_max, :class:`~cbf_marl.policies.nominal.LQR`;
             default :data:`DEFAULT_MAX_SPEED`; ``params.lqr_max_speed`` when that is finite;
             inf: none). Without obstacles it is not used: the paper's LQR.
+        edge_cost: the roadmap's edge weights (:class:`~cbf_marl.policies.path.Roadmap`;
+            default None: lengths, the shortest path). A function of the map only keeps the
+            nominal legal for the decentralized policies.
     """
 
     def __init__(
@@ -226,8 +235,10 @@ class PathNominal(LQR):
         switch: float | None = None,
         check_every: int = 2,
         max_speed: float | None = None,
+        edge_cost: EdgeCost | None = None,
     ) -> None:
         super().__init__(params)
+        self.edge_cost = edge_cost
         prm_vmax = self.params.lqr_max_speed
         vmax = (prm_vmax if math.isfinite(prm_vmax) else DEFAULT_MAX_SPEED) if max_speed is None \
             else float(max_speed)
@@ -267,7 +278,8 @@ class PathNominal(LQR):
         if np.array_equal(obst, self.obstacles) and (self.roadmap is not None or not len(obst)):
             return
         self.obstacles = obst
-        self.roadmap = Roadmap(obst, self.params, self.margin, self.n_sides) if len(obst) else None
+        self.roadmap = (Roadmap(obst, self.params, self.margin, self.n_sides, self.edge_cost)
+                        if len(obst) else None)
         # with obstacles the speed bound; without, the LQR's own saturation (the paper's: none)
         self.max_error = self._lqr_max_error if self.roadmap is None else self._path_max_error
         # the per-sample loops, compiled when numba is installed (the same bits either way)

@@ -45,6 +45,7 @@ legal for the decentralized policies.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse
@@ -63,6 +64,9 @@ DEFAULT_MAX_SPEED = 3.0
 #: default number of polygon vertices per inflated obstacle
 DEFAULT_SIDES = 16
 _TOL = CLEAR_TOL
+
+#: a directed edge's weight from its endpoints a -> b, shapes (P, 2) each -> (P,) (>= 0)
+EdgeCost = Callable[[FloatArray, FloatArray], FloatArray]
 
 
 def segments_clear(
@@ -99,7 +103,13 @@ class Roadmap:
 
     Attributes:
         nodes: the polygon vertices, shape (V, 2).
-        graph: their visibility edges, a (V, V) sparse matrix of segment lengths.
+        graph: their visibility edges, a (V, V) sparse matrix of segment lengths (with
+            ``edge_cost``: of its weights, directed).
+        edge_cost: None (the default): an edge weighs its length, the shortest path. Else a
+            function of the directed edges' endpoints (a, b) -> weights >= 0, used for every
+            edge, those from the start and to the goal and the straight segment included (a
+            traffic rule's costs, e.g. scripts/field_rules_tune.py); the search is then
+            scipy's Dijkstra, not the compiled one.
     """
 
     def __init__(
@@ -108,7 +118,9 @@ class Roadmap:
         params: ArenaParams,
         margin: float = DEFAULT_MARGIN,
         n_sides: int = DEFAULT_SIDES,
+        edge_cost: EdgeCost | None = None,
     ) -> None:
+        self.edge_cost = edge_cost
         self.obstacles = np.asarray(obstacles, dtype=float).reshape(-1, 3)
         self.centres = np.ascontiguousarray(self.obstacles[:, :2])
         self.radii = self.obstacles[:, 2] + params.agent_radius + margin
@@ -120,6 +132,9 @@ class Roadmap:
         iu, ju = iu[ok], ju[ok]
         w = np.linalg.norm(self.nodes[iu] - self.nodes[ju], axis=1)
         self._edges = (np.concatenate([iu, ju]), np.concatenate([ju, iu]), np.concatenate([w, w]))
+        if edge_cost is not None:
+            a, b = self.nodes[self._edges[0]], self.nodes[self._edges[1]]
+            self._edges = (*self._edges[:2], self._cost(a, b))
         self.graph = scipy.sparse.csr_matrix((self._edges[2], self._edges[:2]), shape=(V, V))
 
     def clear(self, a: FloatArray, b: FloatArray) -> NDArray[np.bool_]:
@@ -132,6 +147,8 @@ class Roadmap:
         roadmap does not connect them."""
         start = np.asarray(start, dtype=float)
         goal = np.asarray(goal, dtype=float)
+        if self.edge_cost is not None:
+            return self._plan_costed(start, goal)
         fused = kernels().plan_path
         if fused is not None:  # compiled: the same tests, weights and relaxations, one call
             code, chain = fused(self.nodes, self.graph.indptr, self.graph.indices,
@@ -172,6 +189,46 @@ class Roadmap:
         dist, pred = dijkstra(graph, directed=True, indices=V, return_predecessors=True)
         if not np.isfinite(dist[V + 1]):
             return None
+        return self._chain(pred, goal)
+
+    def _cost(self, a: FloatArray, b: FloatArray) -> FloatArray:
+        assert self.edge_cost is not None
+        w = np.asarray(self.edge_cost(a, b), dtype=float)
+        if w.shape != (len(a),) or not (np.isfinite(w).all() and (w >= 0).all()):
+            raise ValueError(f"edge_cost must return {len(a)} finite weights >= 0")
+        return w
+
+    def _plan_costed(self, start: FloatArray, goal: FloatArray) -> FloatArray | None:
+        """:meth:`plan` with ``edge_cost``: the straight segment is one more edge (it is taken
+        only when it is the cheapest way), searched with the rest."""
+        V = len(self.nodes)
+        direct = bool(self.clear(start[None], goal[None])[0])
+        s_idx = np.flatnonzero(self.clear(start[None], self.nodes)) if V else np.zeros(0, int)
+        g_idx = np.flatnonzero(self.clear(self.nodes, goal[None])) if V else np.zeros(0, int)
+        rows, cols, ws = [self._edges[0]], [self._edges[1]], [self._edges[2]]
+        for r, c, a, b in (
+            (np.full(s_idx.size, V), s_idx, np.broadcast_to(start, (s_idx.size, 2)),
+             self.nodes[s_idx]),
+            (g_idx, np.full(g_idx.size, V + 1), self.nodes[g_idx],
+             np.broadcast_to(goal, (g_idx.size, 2))),
+        ):
+            if r.size:
+                rows.append(r)
+                cols.append(c)
+                ws.append(self._cost(np.ascontiguousarray(a), np.ascontiguousarray(b)))
+        if direct:
+            rows.append(np.array([V]))
+            cols.append(np.array([V + 1]))
+            ws.append(self._cost(start[None], goal[None]))
+        graph = scipy.sparse.csr_matrix(
+            (np.concatenate(ws), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(V + 2, V + 2),
+        )
+        dist, pred = dijkstra(graph, directed=True, indices=V, return_predecessors=True)
+        if not np.isfinite(dist[V + 1]):
+            return None
+        if pred[V + 1] == V:
+            return goal[None].copy()
         return self._chain(pred, goal)
 
     def _chain(self, pred: NDArray[np.intp], goal: FloatArray) -> FloatArray:
