@@ -1,7 +1,7 @@
 """How much turn-taking a scene's trials demand (issue 21): the one-at-a-time orders that work.
 
     python scripts/field_feasibility.py --scene obstacles_dense --n-agents 8 --trials 100 \\
-        --seed 0 [--trials-csv runs/scene_tables/n8/obstacles_dense/path_turns_m0.2/trials.csv]
+        --seed 0 [--trials-csv results/scene_tables/n8/obstacles_dense/path_turns_m0.2/trials.csv]
 
 A trial is solved *one agent at a time* by an order i_1, ..., i_N when each agent i_k has a
 collision-free way from its start to its goal while the agents before it stand at their goals
