@@ -14,9 +14,9 @@ layouts: arena b of a run with seed s draws episode k's layout from ``default_rn
 seed=EVAL_SEED)`` (children of ``SeedSequence(EVAL_SEED)``, a different generator), over the
 paper's 100 s horizon, cached per run, filter and scene as RUNS/METHOD_sSEED/eval_*.json.
 Reference rows: the path nominal with the bottleneck protocol (``path+turns``) and the paper's
-LQR, behind PCCA, on the same trials. Writes docs/results/safe_rl_scenes.md, .csv and
-docs/figures/safe_rl_scenes_curves.png (return, success and cumulative training cost per
-method against timesteps).
+LQR, behind PCCA, on the same trials. Writes docs/results/PAGE.md, .csv and
+docs/figures/PAGE_curves.png (``--page``, default safe_rl_scenes: return, success and
+cumulative training cost per method against timesteps); ``--methods`` picks the methods.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import subprocess
 import sys
 import time
@@ -116,11 +117,12 @@ METRICS = (
 )
 
 
-def check_budget(runs: Path, seeds: list[int], timesteps: int) -> None:
+def check_budget(runs: Path, seeds: list[int], timesteps: int,
+                 methods: tuple[str, ...] = tuple(METHODS)) -> None:
     """Every existing run in RUNS was trained for ``timesteps``: a page never mixes budgets
     (nor claims one its runs did not have)."""
     for seed in seeds:
-        for name in METHODS:
+        for name in methods:
             cfg = runs / f"{name}_s{seed}" / "train_config.json"
             if cfg.is_file():
                 done = int(json.loads(cfg.read_text())["timesteps"])
@@ -131,9 +133,11 @@ def check_budget(runs: Path, seeds: list[int], timesteps: int) -> None:
                     )
 
 
-def train_missing(runs: Path, seeds: list[int], timesteps: int) -> None:
+def train_missing(runs: Path, seeds: list[int], timesteps: int,
+                  methods: tuple[str, ...] = tuple(METHODS)) -> None:
     for seed in seeds:
-        for name, (flags, _) in METHODS.items():
+        for name in methods:
+            flags = METHODS[name][0]
             out = runs / f"{name}_s{seed}"
             if (out / "model.zip").is_file():
                 continue
@@ -219,12 +223,20 @@ def main() -> int:
     ap.add_argument("--out", default="docs/results")
     ap.add_argument("--figures", default="docs/figures")
     ap.add_argument("--no-train", action="store_true")
+    ap.add_argument("--page", default="safe_rl_scenes",
+                    help="the page's name: OUT/PAGE.md, OUT/PAGE.csv, FIGURES/PAGE_curves.png")
+    ap.add_argument("--methods", default=",".join(METHODS),
+                    help="comma list of the methods to train and tabulate (default: all)")
     args = ap.parse_args()
     runs, out = Path(args.runs), Path(args.out)
     seeds = [int(s) for s in args.seeds.split(",")]
-    check_budget(runs, seeds, args.timesteps)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        ap.error(f"--methods: unknown {unknown}; known: {', '.join(METHODS)}")
+    check_budget(runs, seeds, args.timesteps, methods)
     if not args.no_train:
-        train_missing(runs, seeds, args.timesteps)
+        train_missing(runs, seeds, args.timesteps, methods)
     trials = {s: scene_trials(s, args.trials, seed=args.eval_seed, n_agents=8) for s in SCENES}
     tag = f"n{args.trials}_s{args.eval_seed}"
 
@@ -241,7 +253,8 @@ def main() -> int:
                          "scene": scene, "seeds": 1, **{k: (r[k], None) for k in METRICS},
                          "training_cost": (None, None)})
     curves: dict[str, list[list[dict]]] = {}
-    for name, (_, filters) in METHODS.items():
+    for name in methods:
+        filters = METHODS[name][1]
         done = [s for s in seeds if (runs / f"{name}_s{s}" / "model.zip").is_file()]
         if not done:
             continue
@@ -269,8 +282,10 @@ def main() -> int:
                     **{k: mean_std([r[k] for r in per_seed]) for k in METRICS},
                     "training_cost": mean_std(tcost),
                 })
-    write_table(rows, out, args, seeds, runs, training_summary(curves))
-    plot_curves(curves, Path(args.figures) / "safe_rl_scenes_curves.png")
+    figure = Path(args.figures) / f"{args.page}_curves.png"
+    write_table(rows, out, args, seeds, runs, training_summary(curves),
+                Path(os.path.relpath(figure, out)).as_posix(), methods)
+    plot_curves(curves, figure)
     return 0
 
 
@@ -315,9 +330,11 @@ def write_table(
     seeds: list[int],
     runs: Path,
     summary: str = "",
+    figure: str = "../figures/safe_rl_scenes_curves.png",
+    methods: tuple[str, ...] = tuple(METHODS),
 ) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    with (out / "safe_rl_scenes.csv").open("w", newline="") as fh:
+    with (out / f"{args.page}.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["method", "filter", "scene", "seeds"]
                    + [f"{c}_{x}" for c in (*METRICS, "training_cost") for x in ("mean", "std")])
@@ -342,7 +359,7 @@ def write_table(
             f"{fmt(*r['training_cost'], 0)} |\n"
         )
     walls = []
-    for name in METHODS:
+    for name in methods:
         for s in seeds:
             cfg = runs / f"{name}_s{s}" / "train_config.json"
             if cfg.is_file():
@@ -351,11 +368,13 @@ def write_table(
         f"python scripts/safe_rl_scenes.py --timesteps {args.timesteps} --seeds "
         f"{','.join(map(str, seeds))} --trials {args.trials} --eval-seed {args.eval_seed}"
         + (f" --runs {args.runs}" if args.runs != RUNS_DEFAULT else "")
+        + (f" --methods {','.join(methods)}" if methods != tuple(METHODS) else "")
+        + (f" --page {args.page}" if args.page != "safe_rl_scenes" else "")
     )
     text = (
         f"<!-- generated by: {cmd} -->\n"
         "# Safe RL on the hard scenes\n\n"
-        f"Generated by `{cmd}` (the page, [safe_rl_scenes.csv](safe_rl_scenes.csv) and "
+        f"Generated by `{cmd}` (the page, [{args.page}.csv]({args.page}.csv) and "
         "the training curves below; method flags and discussion in "
         "[docs/rl.md](../rl.md#safe-rl-on-the-hard-scenes)).\n\n"
         f"* **Training**: every learned method {args.timesteps} timesteps (agent-steps) per run, "
@@ -386,9 +405,9 @@ def write_table(
         "policy); mean ± std over the seeds. Cost weight: the reward's weight on the cost at "
         "the end (-W for the penalty, -lambda for PPO-Lagrangian).\n\n"
         + summary
-        + "\n![training curves](../figures/safe_rl_scenes_curves.png)\n"
+        + f"\n![training curves]({figure})\n"
     )
-    page = out / "safe_rl_scenes.md"
+    page = out / f"{args.page}.md"
     if page.is_file() and END_GENERATED in page.read_text():  # keep the hand-written part
         text += "\n" + END_GENERATED + page.read_text().split(END_GENERATED, 1)[1]
     page.write_text(text)
