@@ -5,21 +5,21 @@
 
 A trial is solved *one agent at a time* by an order i_1, ..., i_N when each agent i_k has a
 collision-free way from its start to its goal while the agents before it stand at their goals
-and the agents after it at their starts (discs of radius r0 it must keep 2 r0 from, centre to
-centre), among the static obstacles (r0 + rho_k) and inside the wall (|p| <= R0 - r0). This is
-the plan of *prioritized planning* (Erdmann & Lozano-Perez 1987) with the others frozen, and a
-decentralized turn-taking protocol that never moves a parked agent off its goal can only succeed
-where some such order exists (agents may move at the same time, but an agent parked in a one-lane
-passage closes it for everyone after it). For each trial the script counts, by dynamic
-programming over the subsets of finished agents, how many of the N! orders work:
-
-* ``orders_ok``: the fraction of the N! orders that work (the chance that a random order does);
-* ``feasible``: whether any order works;
-* ``any_first``: the agents that can go first, i.e. that have a way among the others at their
-  starts.
+(discs of radius r0 it must keep 2 r0 from, centre to centre), among the static obstacles
+(r0 + rho_k) and inside the wall (|p| <= R0 - r0); the agents after it are assumed out of the
+way (``--starts-block``: they stand at their starts too). This is the plan of *prioritized
+planning* (Erdmann & Lozano-Perez 1987) with the finished agents frozen, and a turn-taking
+protocol that never moves a parked agent off its goal can only succeed where some such order
+exists (an agent parked in a one-lane passage closes it for everyone after it). For each trial
+the script counts, by dynamic programming over the subsets of finished agents, how many of the
+N! orders work, and prints per trial ``orders_ok`` (the fraction of the N! orders that work:
+the chance that a random order does; 0: none works) and ``first`` (the agents that can go
+first).
 
 Connectivity is decided on a grid of ``--cell`` metres (default 0.1; free cells 8-connected,
-:func:`scipy.ndimage.label`): a passage narrower than a cell may be missed. With
+:func:`scipy.ndimage.label`): a passage narrower than a cell may be missed. A start or goal is
+tested against the parked discs exactly and joined to the nearest free cell within two cells
+of it (a point on the wall limit may round to a cell just outside). With
 ``--trials-csv`` (the ``trials.csv`` that ``cbf-marl table`` wrote for the same scene, N, seed
 and trials, e.g. through ``scripts/scene_tables.py --targets``) the table also counts, per
 policy, the trials that converged in each class.
@@ -58,11 +58,23 @@ def count_orders(starts, goals, obstacles, params, cell, starts_block=False):  #
     at_start = [disc(s) for s in starts]
     at_goal = [disc(g) for g in goals]
 
-    def idx(pt):  # noqa: ANN001, ANN202
-        return tuple(np.clip(np.round((np.asarray(pt) + R0) / cell).astype(int), 0, len(ax) - 1))
+    offsets = [(a, b) for a in range(-2, 3) for b in range(-2, 3)]
+    offsets.sort(key=lambda o: o[0] ** 2 + o[1] ** 2)
 
-    s_idx = [idx(s) for s in starts]
-    g_idx = [idx(g) for g in goals]
+    def cell_of(pt, free):  # noqa: ANN001, ANN202
+        """The free cell nearest pt within two cells (its own first), or None."""
+        k = np.floor((np.asarray(pt) + R0) / cell).astype(int)
+        best, d2 = None, np.inf
+        for a, b in offsets:
+            c = (int(k[0] + a), int(k[1] + b))
+            if 0 <= c[0] < len(ax) and 0 <= c[1] < len(ax) and free[c]:
+                e = float(np.sum((Q[c] - pt) ** 2))
+                if e < d2:
+                    best, d2 = c, e
+        return best
+
+    def hit(pt, discs):  # noqa: ANN001, ANN202
+        return any(float(np.sum((pt - c) ** 2)) < (2.0 * r0) ** 2 for c in discs)
     full = (1 << n) - 1
     ways = np.zeros(1 << n)
     ways[0] = 1.0
@@ -74,15 +86,21 @@ def count_orders(starts, goals, obstacles, params, cell, starts_block=False):  #
             if done >> i & 1:
                 continue
             free = free0.copy()
+            discs = []
             for j in range(n):
                 if j != i and done >> j & 1:
                     free &= ~at_goal[j]
+                    discs.append(goals[j])
                 elif j != i and starts_block:
                     free &= ~at_start[j]
-            if not (free[s_idx[i]] and free[g_idx[i]]):
+                    discs.append(starts[j])
+            if hit(starts[i], discs) or hit(goals[i], discs):
+                continue
+            cs, cg = cell_of(starts[i], free), cell_of(goals[i], free)
+            if cs is None or cg is None:
                 continue
             lab, _ = ndimage.label(free, structure=STRUCT)
-            if lab[s_idx[i]] != lab[g_idx[i]]:
+            if lab[cs] != lab[cg]:
                 continue
             ways[done | 1 << i] += ways[done]
             if done == 0:
@@ -106,6 +124,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.cell > 0:
         ap.error(f"--cell must be > 0, got {args.cell}")
+    if args.trials < 1:
+        ap.error(f"--trials must be >= 1, got {args.trials}")
+    if not 1 <= args.n_agents <= 12:
+        ap.error(f"--n-agents must be in 1..12 (2^N subsets are searched), got {args.n_agents}")
     scs = scene_trials(args.scene, args.trials, seed=args.seed, n_agents=args.n_agents)
     rows = []
     for k, sc in enumerate(scs):
@@ -127,8 +149,10 @@ def main(argv: list[str] | None = None) -> int:
             for row in csv.DictReader(fh):
                 flags = conv.setdefault(row["policy"], np.zeros(len(rows), dtype=bool))
                 k = int(row["trial"])
-                if k < len(rows):
-                    flags[k] = row["converge_time"] != ""
+                if k >= len(rows):
+                    ap.error(f"--trials-csv: trial {k} in {args.trials_csv}, but --trials is "
+                             f"{args.trials}: it is not the table of these trials")
+                flags[k] = row["converge_time"] != ""
         cmd = f" --trials-csv {args.trials_csv}"
     else:
         cmd = ""

@@ -26,6 +26,7 @@ Prints converged trials, the worst h_min and h_obs_min per (rule, policy). Tunin
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from dataclasses import replace
 
@@ -72,20 +73,26 @@ def rule_cost(rule: str, obstacles: np.ndarray, params: ArenaParams) -> EdgeCost
     if rule == "stack":
         return None
     name, _, val = rule.partition(":")
-    lam = float(val)
+    try:
+        lam = float(val)
+    except ValueError:
+        lam = math.nan
+    if name not in ("lane_cost", "roundabout") or not (math.isfinite(lam) and lam >= 0):
+        raise SystemExit(f"--rules: {rule!r} is not stack, lane_cost:LAM or roundabout:LAM "
+                         "with LAM a number >= 0")
     if name == "lane_cost":
         return lambda a, b: np.linalg.norm(b - a, axis=1) * (
             1.0 + lam * lane_fraction(a, b, obstacles, params))
-    if name == "roundabout":
-        def cost(a, b):  # noqa: ANN001, ANN202
-            d = b - a
-            L = np.linalg.norm(d, axis=1)
-            mid = 0.5 * (a + b)
-            t = (mid[:, 0] * d[:, 1] - mid[:, 1] * d[:, 0]) / np.maximum(
-                np.linalg.norm(mid, axis=1) * L, 1e-9)
-            return L * (1.0 + lam * np.maximum(0.0, -t))
-        return cost
-    raise SystemExit(f"--rules: unknown rule {rule!r} (stack, lane_cost:LAM, roundabout:LAM)")
+
+    def cost(a, b):  # noqa: ANN001, ANN202 - the roundabout
+        d = b - a
+        L = np.linalg.norm(d, axis=1)
+        mid = 0.5 * (a + b)
+        t = (mid[:, 0] * d[:, 1] - mid[:, 1] * d[:, 0]) / np.maximum(
+            np.linalg.norm(mid, axis=1) * L, 1e-9)
+        return L * (1.0 + lam * np.maximum(0.0, -t))
+
+    return cost
 
 
 def one(scene: str, n: int, seed: int, policy: str, rule: str, margin: float) -> tuple:

@@ -54,3 +54,12 @@ def test_pair_minimum_finds_the_closest_pair_and_its_time():
     t, i, j, h = pair_minimum(p, 1.0)
     assert (t, i, j) == (4, 0, 1)
     assert h[4] == 6.0**2 - 4.0 and h[0] == 100.0 - 4.0
+
+
+def test_a_start_on_the_wall_limit_is_joined_to_the_grid():
+    # |p| = R0 - r0 exactly, at 1 degree: its nearest grid cell lies just outside the free disc
+    rim = (R0 - R_0) * np.array([np.cos(np.radians(1.0)), np.sin(np.radians(1.0))])
+    starts = np.array([rim, [-5.0, 0.0]])
+    goals = np.array([[0.0, 5.0], [-5.0, -5.0]])
+    frac, first = count_orders(starts, goals, np.zeros((0, 3)), P, 0.1)
+    assert frac == 1.0 and first == [0, 1]

@@ -171,8 +171,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     safe.add_argument(
         "--normalize-reward",
         action="store_true",
-        help="scale the rewards by a running std of the discounted return (SB3 VecNormalize, "
-        "rewards only; training only, the model needs no statistics)",
+        help="scale the rewards by a running std of the discounted return, clipped to +-10 "
+        "(SB3 VecNormalize's defaults, rewards only; training only, the model needs no "
+        "statistics)",
     )
     p.add_argument(
         "--reward",

@@ -150,8 +150,9 @@ class TrainConfig:
             open-arena scenarios.
         normalize_reward: scale the rewards PPO learns from by a running estimate of the
             discounted return's standard deviation (SB3's ``VecNormalize(norm_obs=False,
-            norm_reward=True)``, the reward scaling of Engstrom et al., "Implementation matters
-            in deep RL", ICLR 2020; ``--normalize-reward``). The observations are not
+            norm_reward=True)`` with its default clip of the scaled reward to +-10, the reward
+            scaling of Engstrom et al., "Implementation matters in deep RL", ICLR 2020;
+            ``--normalize-reward``). The observations are not
             normalised, so the saved model needs no statistics; the curves log the raw
             returns. Training only: a resumed run restarts the statistics.
     """
