@@ -7,9 +7,11 @@ Reruns the trials of ``scene_trials(scene, trials, seed)`` whose h_min is below 
 (or the ``--worst`` lowest) with the recommended stack (``nominal="path"``,
 ``deadlock_resolution=True``, ``barrier_margin``), and prints for each the pair (i, j) and the
 time of its minimum of h_ij = |p_i - p_j|^2 - (2 r0)^2, h_ij at t = 0 (a pair that starts inside
-the filter's margin, h_ij(0) < m, has no room to absorb a first-sample mismatch), and the pair's
+the filter's margin, h_ij(0) < m, has no room to absorb a first-sample mismatch), the pair's
 approach d . (u_i - u_j) (d = p_i - p_j; negative: the applied accelerations close the pair) at
-the first samples. The trials' h_min is read from a rerun, not from a cache.
+the first samples, and the largest one-sample change of either agent's applied acceleration in
+the second before the minimum (a nominal that switches: PCCA predicts a neighbour from its last
+sample). The trials' h_min is read from a rerun, not from a cache.
 """
 
 from __future__ import annotations
@@ -69,10 +71,19 @@ def main(argv: list[str] | None = None) -> int:
         t, i, j, h = pair_minimum(p, params.agent_radius)
         d = p[:3, i] - p[:3, j]
         approach = [float(d[s] @ (u[s, i] - u[s, j])) for s in range(min(3, len(u)))]
+        # the largest one-sample change of either agent's applied acceleration in the second
+        # before the minimum (a nominal that switches: PCCA predicts from the last sample)
+        lo = max(1, t - round(1.0 / params.dt))
+        jump, who, when = 0.0, i, 0
+        for a_ in (i, j):
+            du = np.linalg.norm(np.diff(u[lo - 1 : t + 1, a_], axis=0), axis=1)
+            if du.size and float(du.max()) > jump:
+                jump, who, when = float(du.max()), a_, lo + int(np.argmax(du))
         print(f"  trial {k}: h_min {float(h[t]):.4f} at t = {t * params.dt:.2f} s, pair "
               f"({i}, {j}), h_ij(0) = {float(h[0]):.4f}, d.(u_i - u_j) at k = 0, 1, 2: "
               + ", ".join(f"{a:.2f}" for a in approach)
-              + f"; converged {r.converged}")
+              + f"; largest |u(k) - u(k-1)| of the pair in the second before: {jump:.2f} "
+              f"m/s^2 (agent {who}, t = {when * params.dt:.2f} s); converged {r.converged}")
     return 0
 
 
