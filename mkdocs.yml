@@ -70,6 +70,7 @@ nav:
           - Seed 12 (tuning): results/rl_front_2w_gated_seed12.md
       - Safe-RL comparison: results/safe_rl.md
       - Safe RL on the hard scenes: results/safe_rl_scenes.md
+      - Safe RL on the hard scenes, 5M agent-steps: results/safe_rl_scenes_5m.md
       - Scene tables: results/scenes.md
       - Scene tables per nominal (N = 8): results/scene_tables_n8.md
       - Scene tables, ORCA (N = 8): results/scene_tables_n8_orca.md
