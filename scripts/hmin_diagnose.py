@@ -5,13 +5,14 @@
 
 Reruns the trials of ``scene_trials(scene, trials, seed)`` whose h_min is below ``--below``
 (or the ``--worst`` lowest) with the recommended stack (``nominal="path"``,
-``deadlock_resolution=True``, ``barrier_margin``), and prints for each the pair (i, j) and the
-time of its minimum of h_ij = |p_i - p_j|^2 - (2 r0)^2, h_ij at t = 0 (a pair that starts inside
-the filter's margin, h_ij(0) < m, has no room to absorb a first-sample mismatch), the pair's
-approach d . (u_i - u_j) (d = p_i - p_j; negative: the applied accelerations close the pair) at
-the first samples, and the largest one-sample change of either agent's applied acceleration in
-the second before the minimum (a nominal that switches: PCCA predicts a neighbour from its last
-sample). The trials' h_min is read from a rerun, not from a cache.
+``deadlock_resolution=True``, or False with ``--no-resolution``; ``barrier_margin``), and
+prints for each the pair (i, j) and the time of its minimum of h_ij = |p_i - p_j|^2 -
+(2 r0)^2, h_ij at t = 0 (a pair that starts inside the filter's margin, h_ij(0) < m, has no
+room to absorb a first-sample mismatch), the pair's approach d . (u_i - u_j) (d = p_i - p_j;
+negative: the applied accelerations close the pair) at the first samples, and the largest
+one-sample change of either agent's applied acceleration in the second before the minimum (a
+nominal that switches: PCCA predicts a neighbour from its last sample). The trials' h_min is
+read from a rerun, not from a cache.
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", default="pcca")
     ap.add_argument("--barrier-margin", type=float, default=0.2)
     ap.add_argument("--below", type=float, default=-0.05)
+    ap.add_argument("--no-resolution", action="store_true",
+                    help="deadlock_resolution=False instead of True (what the protocol costs)")
     ap.add_argument("--worst", type=int, default=0,
                     help="also the WORST lowest trials, whatever their h_min")
     args = ap.parse_args(argv)
@@ -55,18 +58,20 @@ def main(argv: list[str] | None = None) -> int:
     for k, sc in enumerate(scs):
         params = replace(sc.default_params(), barrier_margin=args.barrier_margin)
         r = run_trial(args.policy, sc, params=params, nominal="path", record=False,
-                      deadlock_resolution=True)
+                      deadlock_resolution=not args.no_resolution)
         res.append((float(r.h_min), k))
     res.sort()
     pick = [k for h, k in res if h < args.below]
     pick += [k for _, k in res[: args.worst] if k not in pick]
-    print(f"{args.scene} N={args.n_agents} {args.policy} m={args.barrier_margin}: "
+    print(f"{args.scene} N={args.n_agents} {args.policy} m={args.barrier_margin}"
+          + (" deadlock_resolution=False" if args.no_resolution else "") + ": "
           f"{len([h for h, _ in res if h < args.below])}/{len(res)} trials with h_min < "
           f"{args.below}; worst {res[0][0]:.4f} (trial {res[0][1]})")
     for k in pick:
         sc = scs[k]
         params = replace(sc.default_params(), barrier_margin=args.barrier_margin)
-        r = run_trial(args.policy, sc, params=params, nominal="path", deadlock_resolution=True)
+        r = run_trial(args.policy, sc, params=params, nominal="path",
+                      deadlock_resolution=not args.no_resolution)
         p, u = np.asarray(r.p), np.asarray(r.u)
         t, i, j, h = pair_minimum(p, params.agent_radius)
         d = p[:3, i] - p[:3, j]
