@@ -37,6 +37,27 @@ def pair_minimum(p, r0):  # noqa: ANN001, ANN201
     return int(t), int(iu[k]), int(ju[k]), h[:, iu[k], ju[k]]
 
 
+def describe(k: int, r, r0: float, dt: float) -> str:  # noqa: ANN001
+    """Trial k's line (module docstring) from its recorded run r."""
+    p, u = np.asarray(r.p), np.asarray(r.u)
+    t, i, j, h = pair_minimum(p, r0)
+    d = p[:3, i] - p[:3, j]
+    approach = [float(d[s] @ (u[s, i] - u[s, j])) for s in range(min(3, len(u)))]
+    # the largest one-sample change of either agent's applied acceleration in the second
+    # before the minimum (a nominal that switches: PCCA predicts from the last sample)
+    lo = max(1, t - round(1.0 / dt))
+    jump, who, when = 0.0, i, 0
+    for a_ in (i, j):
+        du = np.linalg.norm(np.diff(u[lo - 1 : t + 1, a_], axis=0), axis=1)
+        if du.size and float(du.max()) > jump:
+            jump, who, when = float(du.max()), a_, lo + int(np.argmax(du))
+    return (f"  trial {k}: h_min {float(h[t]):.4f} at t = {t * dt:.2f} s, pair ({i}, {j}), "
+            f"h_ij(0) = {float(h[0]):.4f}, d.(u_i - u_j) at k = 0, 1, 2: "
+            + ", ".join(f"{a:.2f}" for a in approach)
+            + f"; largest |u(k) - u(k-1)| of the pair in the second before: {jump:.2f} m/s^2 "
+            f"(agent {who}, t = {when * dt:.2f} s); converged {r.converged}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scene", default="obstacles")
@@ -54,41 +75,21 @@ def main(argv: list[str] | None = None) -> int:
     if args.trials < 1:
         ap.error(f"--trials must be >= 1, got {args.trials}")
     scs = scene_trials(args.scene, args.trials, seed=args.seed, n_agents=args.n_agents)
-    res = []
+    res = []  # (h_min, trial, its line): one run per trial, the trajectory dropped after it
     for k, sc in enumerate(scs):
-        params = replace(sc.default_params(), barrier_margin=args.barrier_margin)
-        r = run_trial(args.policy, sc, params=params, nominal="path", record=False,
-                      deadlock_resolution=not args.no_resolution)
-        res.append((float(r.h_min), k))
-    res.sort()
-    pick = [k for h, k in res if h < args.below]
-    pick += [k for _, k in res[: args.worst] if k not in pick]
-    print(f"{args.scene} N={args.n_agents} {args.policy} m={args.barrier_margin}"
-          + (" deadlock_resolution=False" if args.no_resolution else "") + ": "
-          f"{len([h for h, _ in res if h < args.below])}/{len(res)} trials with h_min < "
-          f"{args.below}; worst {res[0][0]:.4f} (trial {res[0][1]})")
-    for k in pick:
-        sc = scs[k]
         params = replace(sc.default_params(), barrier_margin=args.barrier_margin)
         r = run_trial(args.policy, sc, params=params, nominal="path",
                       deadlock_resolution=not args.no_resolution)
-        p, u = np.asarray(r.p), np.asarray(r.u)
-        t, i, j, h = pair_minimum(p, params.agent_radius)
-        d = p[:3, i] - p[:3, j]
-        approach = [float(d[s] @ (u[s, i] - u[s, j])) for s in range(min(3, len(u)))]
-        # the largest one-sample change of either agent's applied acceleration in the second
-        # before the minimum (a nominal that switches: PCCA predicts from the last sample)
-        lo = max(1, t - round(1.0 / params.dt))
-        jump, who, when = 0.0, i, 0
-        for a_ in (i, j):
-            du = np.linalg.norm(np.diff(u[lo - 1 : t + 1, a_], axis=0), axis=1)
-            if du.size and float(du.max()) > jump:
-                jump, who, when = float(du.max()), a_, lo + int(np.argmax(du))
-        print(f"  trial {k}: h_min {float(h[t]):.4f} at t = {t * params.dt:.2f} s, pair "
-              f"({i}, {j}), h_ij(0) = {float(h[0]):.4f}, d.(u_i - u_j) at k = 0, 1, 2: "
-              + ", ".join(f"{a:.2f}" for a in approach)
-              + f"; largest |u(k) - u(k-1)| of the pair in the second before: {jump:.2f} "
-              f"m/s^2 (agent {who}, t = {when * params.dt:.2f} s); converged {r.converged}")
+        res.append((float(r.h_min), k, describe(k, r, params.agent_radius, params.dt)))
+    res.sort()
+    below = [line for h, _, line in res if h < args.below]
+    worst = [line for h, _, line in res[: args.worst] if not h < args.below]
+    print(f"{args.scene} N={args.n_agents} {args.policy} m={args.barrier_margin}"
+          + (" deadlock_resolution=False" if args.no_resolution else "") + ": "
+          f"{len(below)}/{len(res)} trials with h_min < {args.below}; worst {res[0][0]:.4f} "
+          f"(trial {res[0][1]})")
+    for line in below + worst:
+        print(line)
     return 0
 
 

@@ -282,10 +282,8 @@ def main() -> int:
                     **{k: mean_std([r[k] for r in per_seed]) for k in METRICS},
                     "training_cost": mean_std(tcost),
                 })
-    figure = Path(args.figures) / f"{args.page}_curves.png"
-    write_table(rows, out, args, seeds, runs, training_summary(curves),
-                Path(os.path.relpath(figure, out)).as_posix(), methods)
-    plot_curves(curves, figure)
+    write_table(rows, out, args, seeds, runs, training_summary(curves), methods)
+    plot_curves(curves, figure_path(args))
     return 0
 
 
@@ -323,6 +321,11 @@ def training_summary(curves: dict[str, list[list[dict]]]) -> str:
     return head + body
 
 
+def figure_path(args: argparse.Namespace) -> Path:
+    """FIGURES/PAGE_curves.png: the training curves' figure."""
+    return Path(args.figures) / f"{args.page}_curves.png"
+
+
 def write_table(
     rows: list[dict],
     out: Path,
@@ -330,10 +333,10 @@ def write_table(
     seeds: list[int],
     runs: Path,
     summary: str = "",
-    figure: str = "../figures/safe_rl_scenes_curves.png",
     methods: tuple[str, ...] = tuple(METHODS),
 ) -> None:
     out.mkdir(parents=True, exist_ok=True)
+    figure = Path(os.path.relpath(figure_path(args), out)).as_posix()  # the page's link
     with (out / f"{args.page}.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["method", "filter", "scene", "seeds"]
